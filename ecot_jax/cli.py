@@ -1,0 +1,87 @@
+"""The command-line convention shared by every `python -m ecot_jax.<tool>`.
+
+Each tool builds its parser with `make_parser`, which adds `--config FILE`, `--preset NAME`,
+repeated `--set a.b.c=value` and `--out DIR`; `resolve_config` turns them into a `Config`
+and prints it. `main_wrapper` turns `UserError`/`ConfigError` into a one-line message and
+exit code 2 (no traceback); any other exception is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import logging
+import os
+import sys
+from typing import Callable, Optional
+
+from ecot_jax.config import PRESETS, Config, ConfigError, load_config
+
+log = logging.getLogger("ecot_jax")
+
+
+class UserError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+def setup_logging(level: int = logging.INFO) -> None:
+    """Timestamped logging to stderr (process 0 only in multi-process runs)."""
+    root = logging.getLogger()
+    if getattr(root, "_ecot_configured", False):
+        return
+    pid = os.environ.get("ECOT_PROCESS_ID") or os.environ.get("JAX_PROCESS_ID") or "0"
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(name)s: %(message)s", "%H:%M:%S"))
+    root.addHandler(handler)
+    root.setLevel(level if pid == "0" else logging.WARNING)
+    root._ecot_configured = True  # type: ignore[attr-defined]
+    for noisy in ("absl", "jax._src", "orbax", "tensorflow"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+def make_parser(prog: str, description: str, default_out: Optional[str] = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description,
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="YAML config file (partial is fine: applied on top of its preset)")
+    p.add_argument("--preset", default=None, choices=list(PRESETS),
+                   help="named preset (default: the YAML's 'preset' key, else tiny)")
+    p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+                   help="override a config value, e.g. --set train.steps=100 (repeatable)")
+    p.add_argument("--out", metavar="DIR", default=default_out, help="output directory")
+    return p
+
+
+def resolve_config(args: argparse.Namespace, extra_overrides: Optional[list[str]] = None,
+                   echo: bool = True) -> Config:
+    cfg = load_config(preset=args.preset, yaml_file=args.config,
+                      overrides=list(extra_overrides or []) + list(args.overrides))
+    if getattr(args, "out", None):
+        cfg = cfg.replace(out=args.out)
+    if echo:
+        log.info("resolved config:\n%s", cfg.to_yaml().rstrip())
+    return cfg
+
+
+def die(msg: str, code: int = 2) -> None:
+    print(f"error: {msg}", file=sys.stderr)
+    raise SystemExit(code)
+
+
+def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[Optional[list[str]]], int]:
+    """Run a CLI main: user errors -> one line + exit 2; bugs keep their traceback."""
+
+    @functools.wraps(fn)
+    def wrapped(argv: Optional[list[str]] = None) -> int:
+        setup_logging()
+        try:
+            rc = fn(argv)
+        except (UserError, ConfigError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 130
+        return int(rc or 0)
+
+    return wrapped

@@ -1,0 +1,517 @@
+"""Typed, frozen configuration for every part of ecot_jax, with named presets.
+
+A run is described by one `Config` value: it can be printed, saved beside the outputs as
+YAML, loaded back exactly, and changed from the command line with `--set a.b.c=value`.
+
+    cfg = load_config(preset="tiny", yaml_file=None, overrides=["train.steps=10"])
+    text = cfg.to_yaml(); assert Config.from_yaml(text) == cfg
+
+Every value is checked against its field's type; an unknown key or a badly typed value
+raises `ConfigError` naming the key, the expected type and the nearest valid key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import types
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from typing import Any, Optional
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A user error in a config file or override (exit code 2 at the command line)."""
+
+
+# --------------------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulation: suite, split, control and physics rates, camera."""
+
+    suite: str = "core"  # task suite name (sim.tasks.SUITES): core, libero10, libero90
+    split: str = "standard"  # standard | perturb | distractors
+    control_hz: int = 20  # policy/expert control rate
+    physics_dt: float = 0.005  # physics timestep in seconds (substeps = 1/(hz*dt))
+    image_size: int = 128  # square camera resolution, 64..256
+    settle_steps: int = 10  # no-op steps before the episode starts
+    max_steps: int = 400  # control steps after settling before failure
+    expert_noise: float = 0.05  # std of the expert's action noise (normalised units)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Demonstration dataset: where it lives, how it is generated and loaded."""
+
+    path: Optional[str] = None  # dataset dir; None -> the cached built-in default
+    suite: str = "core"  # suite used when generating the default dataset
+    demos_per_task: int = 4  # demos per task for the built-in default dataset
+    gen_batch: int = 64  # environments per generation batch
+    seed: int = 0
+    chunk: int = 10  # action chunk length (steps)
+    prefetch: int = 2  # batches prepared ahead on a background thread
+    drop_no_reasoning: bool = False  # drop steps that carry no reasoning annotation
+    # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
+    reasoning_generator: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """Text BPE and action tokenizers."""
+
+    text_vocab: int = 2048  # BPE vocabulary (before special/action tokens)
+    text_path: Optional[str] = None  # a user's tokenizer.json to load instead of training
+    action: str = "vq"  # vq (7 tokens per 10-step chunk) | bins (7 tokens per step)
+    bins: int = 256
+    vq_path: Optional[str] = None  # trained VQ dir; None -> fit on the dataset
+    vq_latent: int = 512
+    vq_hidden: int = 128
+    vq_levels: int = 7
+    vq_codes: int = 256
+    vq_ema_decay: float = 0.8
+    vq_commitment: float = 5.0
+    vq_dead_code_restart: bool = True
+    vq_lr: float = 1e-3
+    vq_batch: int = 1024
+    vq_steps: int = 2000
+    vq_holdout: float = 0.1
+    vq_seed: int = 0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """VLA = ViT + projector + Qwen2-style decoder LM."""
+
+    preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
+    patch: int = 16
+    vit_width: int = 64
+    vit_depth: int = 2
+    vit_heads: int = 2
+    vit_mlp: int = 128
+    width: int = 64
+    depth: int = 2
+    heads: int = 4
+    kv_heads: int = 2
+    mlp: int = 128
+    rope_theta: float = 10000.0
+    tied_embeddings: bool = True
+    dtype: str = "bfloat16"  # compute dtype; parameters stay float32
+    param_dtype: str = "float32"
+    remat: str = "none"  # none | full | save_dots | save_attn_out
+    scan_layers: bool = True
+    attention: str = "xla"  # xla | cudnn (jax.nn.dot_product_attention implementation)
+    init_from: Optional[str] = None  # local HF Qwen2 checkpoint dir to load the LM from
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """Which training recipe, and its knobs (PAPER.md)."""
+
+    name: str = "vla"  # vla | ecot | pretrain | cotrain | dropout | scaffold | thinking
+    reasoning_steps: Optional[int] = None  # pretrain stage-1 steps; None -> train.steps // 2
+    cotrain_prob: float = 0.5  # probability that a cotrain sample is reasoning-only
+    think_min: int = 50
+    think_max: int = 350
+    max_len: int = 512  # longest token sequence (after the image); longer is truncated
+    buckets: tuple[int, ...] = (32, 64, 128, 256, 512)  # padded sequence lengths
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Device mesh sizes; -1 means 'all remaining devices'."""
+
+    data: int = -1
+    fsdp: int = 1
+    tensor: int = 1
+    shard_threshold: int = 2**14  # parameters with fewer elements are replicated
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, logging and checkpointing."""
+
+    steps: int = 300
+    batch_size: int = 16
+    learning_rate: float = 1e-3
+    schedule: str = "cosine"  # cosine | constant
+    warmup_steps: int = 30
+    end_lr_fraction: float = 0.1
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    grad_accum: int = 1
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 100
+    keep_checkpoints: int = 3
+    async_checkpoint: bool = True
+    tensorboard: bool = True
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Rollout evaluation (PAPER.md protocol)."""
+
+    seeds: int = 50
+    seed_start: int = 0
+    split: str = "standard"  # standard | perturb | distractors | all
+    mode: str = "direct"  # direct | reason | thinking:N
+    batch: int = 0  # environments per wave; 0 -> all at once
+    tasks: tuple[str, ...] = ()  # empty -> every task of the suite
+    max_new_tokens: int = 400
+    temperature: float = 0.0
+    video: int = 0
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Sweep placement."""
+
+    gpus_per_run: int = 0  # 0 -> all visible devices for each run, sequentially
+    parallel_runs: int = 1
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration of one run."""
+
+    preset: str = "tiny"
+    out: str = "runs/default"
+    sim: SimConfig = field(default_factory=SimConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    recipe: RecipeConfig = field(default_factory=RecipeConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+
+    # -- serialisation ---------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return _to_plain(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Config":
+        return _from_plain(cls, d, prefix="")
+
+    @classmethod
+    def from_yaml(cls, text: str) -> "Config":
+        d = yaml.safe_load(text) or {}
+        if not isinstance(d, dict):
+            raise ConfigError(f"config YAML must be a mapping at the top level, got {type(d).__name__}")
+        return cls.from_dict(d)
+
+    def replace(self, **kw) -> "Config":
+        return replace(self, **kw)
+
+
+# --------------------------------------------------------------------------------------
+# Presets
+# --------------------------------------------------------------------------------------
+
+# Model sizes by name; `model.preset` selects one (and the whole-config presets below).
+MODEL_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(patch=16, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp=128, width=64, depth=2,
+                 heads=4, kv_heads=2, mlp=128, rope_theta=10000.0, tied_embeddings=True),
+    "small": dict(patch=16, vit_width=384, vit_depth=6, vit_heads=6, vit_mlp=1536, width=384, depth=8,
+                  heads=6, kv_heads=2, mlp=1536, rope_theta=10000.0, tied_embeddings=True),
+    "base": dict(patch=16, vit_width=768, vit_depth=8, vit_heads=12, vit_mlp=3072, width=768, depth=12,
+                 heads=12, kv_heads=4, mlp=3072, rope_theta=1e6, tied_embeddings=True),
+    # Qwen2.5-0.5B's LM shape plus a ViT-B/16-sized encoder.
+    "minivla": dict(patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072, width=896, depth=24,
+                    heads=14, kv_heads=2, mlp=4864, rope_theta=1e6, tied_embeddings=True),
+}
+
+# Whole-config presets: section -> field overrides applied to the defaults.
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "tiny": {
+        "model": dict(preset="tiny", **MODEL_PRESETS["tiny"]),
+        "sim": dict(image_size=64),
+        "train": dict(steps=300, batch_size=16, learning_rate=1e-3, warmup_steps=30, log_every=10,
+                      ckpt_every=100),
+        "tokenizer": dict(text_vocab=1024, vq_steps=1500, vq_batch=512),
+        "recipe": dict(max_len=256, buckets=(32, 64, 128, 256), think_min=50, think_max=350),
+    },
+    "small": {
+        "model": dict(preset="small", **MODEL_PRESETS["small"]),
+        "sim": dict(image_size=128),
+        "train": dict(steps=5000, batch_size=64, learning_rate=5e-4, warmup_steps=200, log_every=50,
+                      ckpt_every=1000),
+        "tokenizer": dict(text_vocab=4096, vq_steps=4000),
+        "data": dict(demos_per_task=20),
+    },
+    "base": {
+        "model": dict(preset="base", **MODEL_PRESETS["base"]),
+        "sim": dict(image_size=128),
+        "train": dict(steps=20000, batch_size=128, learning_rate=3e-4, warmup_steps=1000, log_every=100,
+                      ckpt_every=2000),
+        "tokenizer": dict(text_vocab=8192, vq_steps=10000),
+        "data": dict(demos_per_task=50, suite="libero90"),
+    },
+    "minivla": {
+        "model": dict(preset="minivla", **MODEL_PRESETS["minivla"], remat="save_dots"),
+        "sim": dict(image_size=224),
+        "train": dict(steps=200000, batch_size=128, learning_rate=2e-4, warmup_steps=2000, log_every=100,
+                      ckpt_every=5000, mesh=dict(data=1, fsdp=-1)),
+        "tokenizer": dict(text_vocab=16384, vq_steps=20000),
+        "data": dict(demos_per_task=50, suite="libero90"),
+    },
+}
+
+
+def preset_config(name: str) -> Config:
+    """The `Config` of a named preset."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}"
+                          + _nearest_hint(name, PRESETS))
+    d: dict[str, Any] = {"preset": name}
+    for section, vals in PRESETS[name].items():
+        d[section] = dict(vals)
+    return Config.from_dict(d)
+
+
+# --------------------------------------------------------------------------------------
+# Loading and overrides
+# --------------------------------------------------------------------------------------
+
+
+def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
+                overrides: Optional[list[str]] = None) -> Config:
+    """Preset (default: the YAML's `preset` key, else `tiny`), then the YAML file, then overrides.
+
+    A YAML file may be partial: it is applied on top of its preset. Each override is
+    `dotted.key=value`; `model.preset=NAME` also applies that model's sizes.
+    """
+    file_dict: dict = {}
+    if yaml_file is not None:
+        try:
+            with open(yaml_file) as f:
+                file_dict = yaml.safe_load(f) or {}
+        except FileNotFoundError:
+            raise ConfigError(f"config file not found: {yaml_file}") from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"config file {yaml_file} is not valid YAML: {e}") from None
+        if not isinstance(file_dict, dict):
+            raise ConfigError(f"config file {yaml_file} must hold a mapping, got {type(file_dict).__name__}")
+    name = preset or file_dict.get("preset") or "tiny"
+    cfg = preset_config(name)
+    if file_dict:
+        base = cfg.to_dict()
+        model_preset = (file_dict.get("model") or {}).get("preset") if isinstance(file_dict.get("model"), dict) else None
+        if model_preset is not None:
+            if model_preset not in MODEL_PRESETS:
+                raise ConfigError(f"model.preset: unknown model preset {model_preset!r}; valid: "
+                                  f"{', '.join(MODEL_PRESETS)}" + _nearest_hint(str(model_preset), MODEL_PRESETS))
+            base["model"].update(MODEL_PRESETS[model_preset])
+        merged = _deep_merge(base, file_dict)
+        merged["preset"] = name
+        cfg = Config.from_dict(merged)
+    for ov in overrides or []:
+        cfg = apply_override(cfg, ov)
+    return cfg
+
+
+def apply_override(cfg: Config, override: str) -> Config:
+    """Apply one `a.b.c=value` override, checked against the field's type."""
+    if "=" not in override:
+        raise ConfigError(f"override {override!r} must look like key=value, e.g. train.steps=100")
+    key, raw = override.split("=", 1)
+    key = key.strip()
+    path = key.split(".")
+    tp = _field_type(Config, path, key)
+    value = parse_value(raw, tp, key)
+    if key == "model.preset":
+        if value not in MODEL_PRESETS:
+            raise ConfigError(f"model.preset: unknown model preset {value!r}; valid: {', '.join(MODEL_PRESETS)}"
+                              + _nearest_hint(value, MODEL_PRESETS))
+        cfg = replace(cfg, model=replace(cfg.model, preset=value, **MODEL_PRESETS[value]))
+        return cfg
+    if key == "preset":
+        raise ConfigError("preset cannot be changed with --set; use --preset NAME")
+    return _set_path(cfg, path, value)
+
+
+def parse_value(raw: str, tp: Any, key: str) -> Any:
+    """Parse a command-line string into a value of type `tp` (YAML syntax for lists)."""
+    raw = raw.strip()
+    try:
+        obj = yaml.safe_load(raw) if raw != "" else ""
+    except yaml.YAMLError:
+        obj = raw
+    return _coerce(obj, tp, key, raw=raw)
+
+
+# --------------------------------------------------------------------------------------
+# Internals
+# --------------------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        return " or ".join("None" if a is type(None) else _type_name(a) for a in args)
+    if origin in (tuple, list):
+        args = typing.get_args(tp)
+        inner = _type_name(args[0]) if args else "any"
+        return f"list of {inner}"
+    if is_dataclass(tp):
+        return f"section {tp.__name__}"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def _nearest_hint(name: str, options) -> str:
+    m = difflib.get_close_matches(name, list(options), n=1, cutoff=0.0)
+    return f" (nearest: {m[0]})" if m else ""
+
+
+def _all_keys(cls, prefix="") -> list[str]:
+    out = []
+    for f in fields(cls):
+        tp = _hints(cls)[f.name]
+        k = prefix + f.name
+        if is_dataclass(tp):
+            out.extend(_all_keys(tp, k + "."))
+        else:
+            out.append(k)
+    return out
+
+
+def _unknown_key(key: str) -> ConfigError:
+    keys = _all_keys(Config)
+    m = difflib.get_close_matches(key, keys, n=1, cutoff=0.0)
+    near = m[0] if m else keys[0]
+    return ConfigError(f"unknown config key {key!r}; nearest valid key: {near}")
+
+
+def _field_type(cls, path: list[str], full_key: str):
+    tp: Any = cls
+    for part in path:
+        if not is_dataclass(tp):
+            raise _unknown_key(full_key)
+        hints = _hints(tp)
+        if part not in hints:
+            raise _unknown_key(full_key)
+        tp = hints[part]
+    if is_dataclass(tp):
+        raise ConfigError(f"{full_key!r} is a section, not a value; set one of its keys, e.g. "
+                          f"{full_key}.{fields(tp)[0].name}=...")
+    return tp
+
+
+def _set_path(obj, path: list[str], value):
+    if len(path) == 1:
+        return replace(obj, **{path[0]: value})
+    child = getattr(obj, path[0])
+    return replace(obj, **{path[0]: _set_path(child, path[1:], value)})
+
+
+def _bad_type(key: str, tp, value, raw=None) -> ConfigError:
+    shown = raw if raw is not None else repr(value)
+    return ConfigError(f"{key}: expected {_type_name(tp)}, got {shown!r}")
+
+
+def _coerce(obj: Any, tp: Any, key: str, raw: Optional[str] = None) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if obj is None or (isinstance(obj, str) and obj.lower() in ("none", "null") and type(None) in args):
+            if type(None) in args:
+                return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(obj, a, key, raw)
+            except ConfigError as e:
+                errors.append(e)
+        raise _bad_type(key, tp, obj, raw)
+    if origin in (tuple, list):
+        args = typing.get_args(tp)
+        inner = args[0] if args else Any
+        if isinstance(obj, str) and raw is not None and "," in obj:
+            obj = [yaml.safe_load(p.strip()) for p in obj.split(",")]
+        if not isinstance(obj, (list, tuple)):
+            raise _bad_type(key, tp, obj, raw)
+        vals = tuple(_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(obj)) if inner is not Any else tuple(obj)
+        return vals if origin is tuple else list(vals)
+    if tp is Any:
+        return obj
+    if tp is bool:
+        if isinstance(obj, bool):
+            return obj
+        raise _bad_type(key, tp, obj, raw)
+    if tp is int:
+        if isinstance(obj, bool) or not isinstance(obj, int):
+            if isinstance(obj, float) and obj.is_integer() and raw is None:
+                return int(obj)
+            raise _bad_type(key, tp, obj, raw)
+        return obj
+    if tp is float:
+        if isinstance(obj, bool):
+            raise _bad_type(key, tp, obj, raw)
+        if isinstance(obj, (int, float)):
+            return float(obj)
+        if isinstance(obj, str):
+            try:
+                return float(obj)  # yaml reads "1e-3" as a string
+            except ValueError:
+                pass
+        raise _bad_type(key, tp, obj, raw)
+    if tp is str:
+        if obj is None or (raw is not None and raw in ("None", "null", "~")):
+            raise _bad_type(key, tp, obj, raw)
+        if isinstance(obj, str):
+            return obj
+        if raw is not None:  # command line: "--set sim.suite=123" is the string "123"
+            return raw
+        raise _bad_type(key, tp, obj, raw)
+    if is_dataclass(tp):
+        if not isinstance(obj, dict):
+            raise _bad_type(key, tp, obj, raw)
+        return _from_plain(tp, obj, prefix=key + ".")
+    raise ConfigError(f"{key}: unsupported field type {tp}")
+
+
+def _from_plain(cls, d: dict, prefix: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {d!r}")
+    hints = _hints(cls)
+    kwargs = {}
+    for k, v in d.items():
+        if k not in hints:
+            raise _unknown_key(prefix + str(k))
+        kwargs[k] = _coerce(v, hints[k], prefix + k)
+    return cls(**kwargs)
+
+
+def _to_plain(obj):
+    if is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, (tuple, list)):
+        return [_to_plain(v) for v in obj]
+    return obj
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,273 @@
+"""Device mesh, logical-axis sharding rules, multi-host start-up, and host -> global arrays.
+
+The one place that knows how arrays are laid out over devices:
+
+- `make_mesh(mesh_cfg)`: a `Mesh` with axes ("data", "fsdp", "tensor"); sizes may be -1 (auto).
+- `LOGICAL_RULES`: logical axis names used by the model (batch, embed, heads, mlp, vocab, ...)
+  mapped to mesh axes. Models only ever name logical axes.
+- `param_shardings(abstract_tree, mesh, mesh_cfg)`: `NamedSharding`s for a (boxed) abstract
+  parameter tree from `jax.eval_shape`: arrays below `shard_threshold` elements are replicated,
+  and a dimension whose size the mesh axis does not divide falls back to replication (logged).
+- `host_local_to_global(batch, mesh)`: process-local numpy batches -> global `jax.Array`s
+  sharded over ("data", "fsdp") along the leading axis.
+- `maybe_initialize_distributed(...)`: `jax.distributed.initialize` from flags or the usual
+  cluster environment variables (SLURM, OpenMPI, TPU pods are detected by JAX itself).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from typing import Any, Optional, Sequence
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ecot_jax.config import ConfigError, MeshConfig
+
+log = logging.getLogger(__name__)
+
+MESH_AXES = ("data", "fsdp", "tensor")
+BATCH_AXES = ("data", "fsdp")
+
+# logical axis -> mesh axis (or a tuple of mesh axes, or None = replicated).
+LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
+    ("batch", BATCH_AXES),
+    ("embed", "fsdp"),
+    ("vit_embed", "fsdp"),
+    ("mlp", "tensor"),
+    ("heads", "tensor"),
+    ("kv_heads", "tensor"),
+    ("q_heads", "tensor"),
+    ("vocab", "tensor"),
+    ("patches", None),
+    ("length", None),
+    ("kv_length", None),
+    ("head_dim", None),
+    ("layers", None),
+    ("norm", None),
+)
+
+
+def resolve_mesh_shape(mesh_cfg: MeshConfig, num_devices: int) -> tuple[int, int, int]:
+    """Sizes of (data, fsdp, tensor) for `num_devices`; at most one size may be -1."""
+    sizes = [mesh_cfg.data, mesh_cfg.fsdp, mesh_cfg.tensor]
+    for name, s in zip(MESH_AXES, sizes):
+        if s == 0 or s < -1:
+            raise ConfigError(f"train.mesh.{name}={s}: mesh sizes must be positive or -1 (auto)")
+    autos = [i for i, s in enumerate(sizes) if s == -1]
+    if len(autos) > 1:
+        raise ConfigError(f"train.mesh: at most one of data/fsdp/tensor may be -1, got {sizes}")
+    fixed = math.prod(s for s in sizes if s != -1)
+    if autos:
+        if num_devices % fixed:
+            raise ConfigError(
+                f"train.mesh: fixed sizes {dict(zip(MESH_AXES, sizes))} (product {fixed}) do not divide "
+                f"the {num_devices} devices; choose sizes whose product divides {num_devices}")
+        sizes[autos[0]] = num_devices // fixed
+    elif fixed != num_devices:
+        raise ConfigError(
+            f"train.mesh: data*fsdp*tensor = {fixed} but there are {num_devices} devices; "
+            f"set one size to -1 or make the product {num_devices}")
+    return tuple(sizes)  # type: ignore[return-value]
+
+
+def make_mesh(mesh_cfg: MeshConfig, devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
+    """A 3-D mesh ("data", "fsdp", "tensor") over all (or the given) devices."""
+    devices = list(devices) if devices is not None else jax.devices()
+    shape = resolve_mesh_shape(mesh_cfg, len(devices))
+    try:
+        from jax.experimental import mesh_utils
+
+        arr = mesh_utils.create_device_mesh(shape, devices=devices, allow_split_physical_axes=True)
+    except Exception:  # CPU fake devices or unusual topologies
+        arr = np.asarray(devices).reshape(shape)
+    return Mesh(arr, MESH_AXES)
+
+
+def logical_to_spec(names: Sequence[Optional[str]], rules=LOGICAL_RULES) -> P:
+    table = dict(rules)
+    out = []
+    used: set[str] = set()
+    for n in names:
+        axes = table.get(n) if n is not None else None
+        if axes is None:
+            out.append(None)
+            continue
+        axes_t = (axes,) if isinstance(axes, str) else tuple(axes)
+        axes_t = tuple(a for a in axes_t if a not in used)
+        used.update(axes_t)
+        out.append(axes_t if len(axes_t) > 1 else (axes_t[0] if axes_t else None))
+    return P(*out)
+
+
+def _axis_size(mesh: Mesh, axes) -> int:
+    if axes is None:
+        return 1
+    axes_t = (axes,) if isinstance(axes, str) else tuple(axes)
+    return math.prod(mesh.shape[a] for a in axes_t)
+
+
+def _fit_spec(shape: Sequence[int], spec: P, mesh: Mesh, path: str, threshold: int) -> P:
+    """Drop mesh axes that don't divide their dimension; replicate small arrays."""
+    if math.prod(shape) < threshold:
+        return P()
+    parts = list(spec) + [None] * (len(shape) - len(spec))
+    fixed = []
+    for dim, axes in zip(shape, parts):
+        if axes is not None and dim % _axis_size(mesh, axes):
+            log.info("sharding: %s dim %d (size %d) not divisible by mesh axes %s -> replicated on that dim",
+                     path, len(fixed), dim, axes)
+            axes = None
+        fixed.append(axes)
+    return P(*fixed)
+
+
+def _unbox(tree):
+    """Split a flax boxed tree into (plain tree, logical names tree)."""
+    import flax.linen as nn
+
+    def names_of(x):
+        if isinstance(x, nn.Partitioned):
+            return tuple(x.names)
+        if isinstance(x, nn.LogicallyPartitioned):
+            return tuple(x.names)
+        return None
+
+    is_leaf = lambda x: isinstance(x, (nn.Partitioned, nn.LogicallyPartitioned))
+    names = jax.tree_util.tree_map(names_of, tree, is_leaf=is_leaf)
+    plain = nn.meta.unbox(tree)
+    return plain, names
+
+
+def param_specs(abstract_tree, mesh: Mesh, mesh_cfg: Optional[MeshConfig] = None, rules=LOGICAL_RULES):
+    """PartitionSpecs for a (possibly boxed) abstract tree; unboxed leaves are replicated."""
+    threshold = (mesh_cfg or MeshConfig()).shard_threshold
+    plain, names = _unbox(abstract_tree)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(plain)
+    names_flat = treedef.flatten_up_to(names) if names is not None else [None] * len(flat)
+    specs = []
+    for (path, leaf), nm in zip(flat, names_flat):
+        shape = getattr(leaf, "shape", ())
+        pstr = jax.tree_util.keystr(path)
+        spec = logical_to_spec(nm, rules) if nm else P()
+        specs.append(_fit_spec(shape, spec, mesh, pstr, threshold) if shape else P())
+    return jax.tree_util.tree_unflatten(treedef, specs)
+
+
+def param_shardings(abstract_tree, mesh: Mesh, mesh_cfg: Optional[MeshConfig] = None, rules=LOGICAL_RULES):
+    """NamedShardings matching the *unboxed* structure of `abstract_tree`."""
+    specs = param_specs(abstract_tree, mesh, mesh_cfg, rules)
+    return jax.tree_util.tree_map(lambda s: NamedSharding(mesh, s), specs,
+                                  is_leaf=lambda x: isinstance(x, P))
+
+
+def fsdp_specs(abstract_tree, mesh: Mesh, mesh_cfg: Optional[MeshConfig] = None):
+    """Alternative tactic (openpi style): shard each array's largest dim divisible by fsdp size."""
+    threshold = (mesh_cfg or MeshConfig()).shard_threshold
+    n = mesh.shape["fsdp"]
+    plain, _ = _unbox(abstract_tree)
+
+    def one(leaf):
+        shape = getattr(leaf, "shape", ())
+        if n == 1 or not shape or math.prod(shape) < threshold:
+            return P()
+        for i in np.argsort(shape)[::-1]:
+            if shape[i] % n == 0:
+                parts = [None] * len(shape)
+                parts[i] = "fsdp"
+                return P(*parts)
+        return P()
+
+    return jax.tree_util.tree_map(one, plain)
+
+
+def batch_sharding(mesh: Mesh, ndim: int = 1) -> NamedSharding:
+    return NamedSharding(mesh, P(BATCH_AXES, *([None] * (ndim - 1))))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def batch_divisor(mesh: Mesh) -> int:
+    return _axis_size(mesh, BATCH_AXES)
+
+
+def host_local_to_global(batch: dict, mesh: Mesh) -> dict:
+    """Turn this process's slice of the batch (numpy, leading axis = local batch) into global arrays.
+
+    Every process passes its own local slice; the global batch is the concatenation in process
+    order. With one process this is a plain sharded device_put.
+    """
+    out = {}
+    for k, v in batch.items():
+        v = np.asarray(v)
+        sharding = batch_sharding(mesh, v.ndim)
+        if jax.process_count() == 1:
+            if v.shape[0] % batch_divisor(mesh):
+                raise ConfigError(f"batch size {v.shape[0]} is not divisible by the data*fsdp mesh size "
+                                  f"{batch_divisor(mesh)}; choose train.batch_size as a multiple of it")
+            out[k] = jax.device_put(v, sharding)
+        else:
+            out[k] = jax.make_array_from_process_local_data(sharding, v)
+    return out
+
+
+def process_index() -> int:
+    return jax.process_index()
+
+
+def process_count() -> int:
+    return jax.process_count()
+
+
+_CLUSTER_ENV = ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES", "MEGASCALE_COORDINATOR_ADDRESS")
+
+
+def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processes: Optional[int] = None,
+                                 process_id: Optional[int] = None, local_device_ids: Optional[str] = None,
+                                 ) -> bool:
+    """Call `jax.distributed.initialize` when flags or cluster variables ask for several processes.
+
+    Flags win over the environment; the variables ECOT_COORDINATOR, ECOT_NUM_PROCESSES and
+    ECOT_PROCESS_ID (set by tools/launch_local.py) come next; SLURM / Open MPI / TPU pod
+    variables are left to JAX's own cluster detection. Returns True when initialised.
+    """
+    env = os.environ
+    coordinator = coordinator or env.get("ECOT_COORDINATOR") or env.get("JAX_COORDINATOR_ADDRESS")
+    if num_processes is None and env.get("ECOT_NUM_PROCESSES"):
+        num_processes = int(env["ECOT_NUM_PROCESSES"])
+    if process_id is None and env.get("ECOT_PROCESS_ID"):
+        process_id = int(env["ECOT_PROCESS_ID"])
+    explicit = coordinator is not None or (num_processes or 1) > 1
+    cluster = any(k in env for k in _CLUSTER_ENV) and env.get("ECOT_NO_DISTRIBUTED") != "1"
+    if not explicit and not cluster:
+        return False
+    if jax.distributed.is_initialized():
+        return True
+    kwargs: dict[str, Any] = {}
+    if coordinator is not None:
+        kwargs["coordinator_address"] = coordinator
+    if num_processes is not None:
+        kwargs["num_processes"] = num_processes
+    if process_id is not None:
+        kwargs["process_id"] = process_id
+    if local_device_ids:
+        kwargs["local_device_ids"] = [int(x) for x in local_device_ids.split(",")]
+    if explicit and (num_processes is None or process_id is None or coordinator is None):
+        raise ConfigError("multi-process run needs --coordinator, --num-processes and --process-id "
+                          "(or ECOT_COORDINATOR / ECOT_NUM_PROCESSES / ECOT_PROCESS_ID); got "
+                          f"coordinator={coordinator}, num_processes={num_processes}, process_id={process_id}")
+    if (env.get("JAX_PLATFORMS") or "").startswith("cpu") or env.get("ECOT_CPU_COLLECTIVES") == "1":
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kwargs)
+    log.info("jax.distributed: process %d of %d, %d local / %d global devices", jax.process_index(),
+             jax.process_count(), jax.local_device_count(), jax.device_count())
+    return True
+
+
+def describe_mesh(mesh: Mesh) -> str:
+    return " x ".join(f"{a}={mesh.shape[a]}" for a in mesh.axis_names) + f" ({mesh.devices.size} devices)"

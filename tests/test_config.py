@@ -1,0 +1,81 @@
+"""Config: presets, YAML round trip, override parsing and every error message."""
+
+import pytest
+
+from ecot_jax.config import (MODEL_PRESETS, PRESETS, Config, ConfigError, apply_override, load_config,
+                             preset_config)
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_presets_round_trip(name):
+    cfg = preset_config(name)
+    assert Config.from_yaml(cfg.to_yaml()) == cfg
+    assert cfg.preset == name and cfg.model.preset == name
+
+
+def test_round_trip_after_overrides(tmp_path):
+    cfg = load_config(overrides=["train.steps=7", "recipe.buckets=[16, 48]", "data.path=/x/y",
+                                 "eval.tasks=[a, b]", "train.mesh.fsdp=2", "train.learning_rate=3e-4"])
+    p = tmp_path / "c.yaml"
+    p.write_text(cfg.to_yaml())
+    again = load_config(yaml_file=str(p))
+    assert again == cfg
+    assert again.recipe.buckets == (16, 48) and again.eval.tasks == ("a", "b")
+    assert again.train.learning_rate == pytest.approx(3e-4) and isinstance(again.train.learning_rate, float)
+
+
+def test_override_types():
+    c = preset_config("tiny")
+    assert apply_override(c, "train.steps=12").train.steps == 12
+    assert apply_override(c, "train.learning_rate=1").train.learning_rate == 1.0
+    assert apply_override(c, "train.tensorboard=false").train.tensorboard is False
+    assert apply_override(c, "sim.suite=libero90").sim.suite == "libero90"
+    assert apply_override(c, "sim.suite=123").sim.suite == "123"  # strings from the CLI stay strings
+    assert apply_override(c, "data.path=None").data.path is None
+    assert apply_override(c, "data.path=null").data.path is None
+    assert apply_override(c, "recipe.buckets=32,64").recipe.buckets == (32, 64)
+    assert apply_override(c, "eval.tasks=[]").eval.tasks == ()
+    small = apply_override(c, "model.preset=small")
+    assert small.model.width == MODEL_PRESETS["small"]["width"]
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("no.such.key=1", ["no.such.key", "nearest valid key"]),
+    ("train.stepz=3", ["train.stepz", "train.steps"]),
+    ("train.steps=abc", ["train.steps", "expected int", "abc"]),
+    ("train.steps=1.5", ["train.steps", "expected int"]),
+    ("train.tensorboard=maybe", ["train.tensorboard", "expected bool"]),
+    ("train.learning_rate=fast", ["train.learning_rate", "expected float"]),
+    ("sim.split=None", ["sim.split", "expected str"]),
+    ("recipe.buckets=[a, b]", ["recipe.buckets", "expected int"]),
+    ("train=3", ["train", "section"]),
+    ("train.steps", ["key=value"]),
+    ("model.preset=huge", ["model.preset", "tiny"]),
+])
+def test_override_errors(override, needle):
+    with pytest.raises(ConfigError) as e:
+        apply_override(preset_config("tiny"), override)
+    for n in needle:
+        assert n in str(e.value)
+
+
+def test_yaml_errors(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("train:\n  stepz: 3\n")
+    with pytest.raises(ConfigError, match="train.steps"):
+        load_config(yaml_file=str(p))
+    p.write_text("train:\n  steps: many\n")
+    with pytest.raises(ConfigError, match="expected int"):
+        load_config(yaml_file=str(p))
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(yaml_file=str(tmp_path / "missing.yaml"))
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset_config("gigantic")
+
+
+def test_partial_yaml_applies_on_preset(tmp_path):
+    p = tmp_path / "part.yaml"
+    p.write_text("preset: tiny\nmodel:\n  preset: small\ntrain:\n  steps: 5\n")
+    cfg = load_config(yaml_file=str(p))
+    assert cfg.train.steps == 5 and cfg.model.width == MODEL_PRESETS["small"]["width"]
+    assert cfg.train.batch_size == preset_config("tiny").train.batch_size
