@@ -43,6 +43,8 @@ class SimConfig:
     settle_steps: int = 10  # no-op steps before the episode starts
     max_steps: int = 400  # control steps after settling before failure
     expert_noise: float = 0.05  # std of the expert's action noise (normalised units)
+    action_pos_scale: float = 0.05  # m of end-effector target motion per unit action per step
+    action_rot_scale: float = 0.5  # rad of target rotation per unit action per step
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,9 @@ class TokenizerConfig:
     vq_codes: int = 256
     vq_ema_decay: float = 0.8
     vq_commitment: float = 5.0
+    vq_commit_to: str = "each_level"  # each_level (MiniVLA: every level's input) | final (the summed codes)
     vq_dead_code_restart: bool = True
+    vq_dead_threshold: float = 1.0  # restart a code whose EMA count per batch falls below this
     vq_lr: float = 1e-3
     vq_batch: int = 1024
     vq_steps: int = 2000
@@ -107,6 +111,8 @@ class ModelConfig:
     scan_layers: bool = True
     attention: str = "xla"  # xla | cudnn (jax.nn.dot_product_attention implementation)
     init_from: Optional[str] = None  # local HF Qwen2 checkpoint dir to load the LM from
+    norm_eps: float = 1e-6  # RMSNorm epsilon (Qwen2's rms_norm_eps)
+    decode_unroll: bool = True  # unroll the layer scan inside the KV-cache decode step (speed)
 
 
 @dataclass(frozen=True)
@@ -161,7 +167,7 @@ class EvalConfig:
     seeds: int = 50
     seed_start: int = 0
     split: str = "standard"  # standard | perturb | distractors | all
-    mode: str = "direct"  # direct | reason | thinking:N
+    mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
     batch: int = 0  # environments per wave; 0 -> all at once
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
     max_new_tokens: int = 400
@@ -182,7 +188,7 @@ class Config:
     """The whole configuration of one run."""
 
     preset: str = "tiny"
-    out: str = "runs/default"
+    out: Optional[str] = None  # output dir; None -> runs/<recipe> for train, <checkpoint>/eval for rollout
     sim: SimConfig = field(default_factory=SimConfig)
     data: DataConfig = field(default_factory=DataConfig)
     tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
@@ -224,7 +230,7 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
                  heads=4, kv_heads=2, mlp=128, rope_theta=10000.0, tied_embeddings=True),
     "small": dict(patch=16, vit_width=384, vit_depth=6, vit_heads=6, vit_mlp=1536, width=384, depth=8,
                   heads=6, kv_heads=2, mlp=1536, rope_theta=10000.0, tied_embeddings=True),
-    "base": dict(patch=16, vit_width=768, vit_depth=8, vit_heads=12, vit_mlp=3072, width=768, depth=12,
+    "base": dict(patch=16, vit_width=768, vit_depth=6, vit_heads=12, vit_mlp=3072, width=768, depth=12,
                  heads=12, kv_heads=4, mlp=3072, rope_theta=1e6, tied_embeddings=True),
     # Qwen2.5-0.5B's LM shape plus a ViT-B/16-sized encoder.
     "minivla": dict(patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072, width=896, depth=24,
@@ -239,7 +245,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "train": dict(steps=300, batch_size=16, learning_rate=1e-3, warmup_steps=30, log_every=10,
                       ckpt_every=100),
         "tokenizer": dict(text_vocab=1024, vq_steps=1500, vq_batch=512),
-        "recipe": dict(max_len=256, buckets=(32, 64, 128, 256), think_min=50, think_max=350),
+        "recipe": dict(max_len=448, buckets=(32, 64, 128, 256, 448), think_min=50, think_max=350),
     },
     "small": {
         "model": dict(preset="small", **MODEL_PRESETS["small"]),

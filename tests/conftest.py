@@ -23,3 +23,52 @@ def run_py(code: str, devices: int = 8, timeout: float = 600, env_extra: dict | 
     env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
     env.update(env_extra or {})
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def write_synthetic_dataset(path: str, episodes_per_task: int = 3, steps: int = 12, image_size: int = 32,
+                            seed: int = 0) -> str:
+    """A small dataset whose actions are predictable from the image and the instruction.
+
+    Four tasks, each with its own image colour and its own action pattern; every step carries a
+    reasoning record (some steps left without, to exercise the "no reasoning" paths).
+    """
+    import numpy as np
+
+    from ecot_jax.data.schema import ReasoningRecord
+    from ecot_jax.data.store import DatasetWriter
+
+    rng = np.random.default_rng(seed)
+    tasks = [("put the black bowl on the plate", (200, 40, 40), [0.5, 0.0, -0.3]),
+             ("open the top drawer of the cabinet", (40, 200, 40), [-0.5, 0.4, 0.0]),
+             ("turn on the stove", (40, 40, 200), [0.0, -0.6, 0.5]),
+             ("put the ketchup in the basket", (200, 200, 40), [0.3, 0.3, 0.3])]
+    w = DatasetWriter(path, image_size=image_size, overwrite=True)
+    for ti, (instr, colour, direction) in enumerate(tasks):
+        for d in range(episodes_per_task):
+            img = np.zeros((steps, image_size, image_size, 3), np.uint8)
+            img[:] = colour
+            img[:, : image_size // 4] = (255 * (np.arange(steps)[:, None, None] / steps)).astype(np.uint8)[..., None]
+            t = np.arange(steps) / steps
+            act = np.zeros((steps, 7), np.float32)
+            act[:, :3] = np.asarray(direction, np.float32) * (1 - t[:, None])
+            act[:, 3:6] = 0.01 * rng.standard_normal((steps, 3))
+            act[:, 6] = np.where(t < 0.5, -1.0, 1.0)
+            prop = np.zeros((steps, 8), np.float32)
+            prop[:, :3] = np.cumsum(act[:, :3], 0) * 0.05
+            reasoning = []
+            for s in range(steps):
+                if s == steps - 1 and d == 0:
+                    reasoning.append(None)
+                    continue
+                phase = "grasp the object" if t[s] < 0.5 else "move the object to the goal"
+                reasoning.append(ReasoningRecord(
+                    plan=("move to the object", "grasp the object", "move the object to the goal"),
+                    subtask_reason=f"the object is not yet at the goal for {instr}", subtask=phase,
+                    move_reason="the goal is ahead of the gripper, thus the robot should move forward",
+                    move="move forward" if t[s] < 0.5 else "move forward, close gripper",
+                    gripper=(int(5 + s), int(10 + ti)),
+                    bboxes=(("black bowl", (2, 3, 10, 12)), ("plate", (12, 14, 20, 25)))))
+            w.add_episode(img, act, prop, instr, task=f"task{ti}", reasoning=reasoning,
+                          file_path=f"synthetic/task{ti}.hdf5", demo_id=d)
+    w.close()
+    return path

@@ -1,0 +1,535 @@
+"""Batched rollout evaluation of a policy on a suite: `python -m ecot_jax.rollout --seeds 50`.
+
+    python -m ecot_jax.rollout                                   # latest checkpoint under runs/
+    python -m ecot_jax.rollout --checkpoint runs/ecot --mode reason --split all --seeds 50
+    python -m ecot_jax.rollout --policy expert --suite core      # the suite's ceiling
+    python -m ecot_jax.rollout --policy noop                     # its floor
+
+Protocol (PAPER.md): the same initial states for every policy, seeded by (task, seed, split);
+`sim.settle_steps` no-op steps (gripper open); then repeatedly: render, decode (per mode:
+`direct`, `reason`, `thinking:N`), VQ-decode the 7 codes into a 10-step chunk and execute all
+of it; success as soon as the goal predicate holds (checked every control step, and sticky);
+failure after `sim.max_steps` steps. All tasks x seeds of a scene run as one batch of
+environments (in waves of `--batch` when given), with one jitted policy call per query.
+
+Writes OUT/results.json (per split and task: successes and trials; per split: mean and
+standard error; timing), OUT/results.md, and with `--video K` K annotated episodes.
+
+Timing terms: a *decision* is one policy query (for checkpoints, 7 action tokens and, in
+reasoning mode, the reasoning before them); `decision_hz_batch1` is decisions per second for
+one environment; `control_hz_batch1` multiplies it by the actions executed per decision (10).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import logging
+import math
+import os
+import time
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.config import Config
+
+log = logging.getLogger("ecot_jax.rollout")
+
+NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)
+SPLITS = ("standard", "perturb", "distractors")
+
+
+# ----------------------------------------------------------------------------------------
+# Policies: (images u8[B,H,W,3], instructions list[str], rng) -> (actions f32[B,K,7], info)
+# ----------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class PolicyOutput:
+    actions: np.ndarray  # f32[B, K, 7] in [-1, 1]
+    info: dict  # e.g. {"texts": [...], "tokens": int[B]}
+
+
+class NoopPolicy:
+    """Sends the no-op action: the suite's floor."""
+
+    name = "noop"
+    chunk = 10
+    closed_loop_expert = False
+
+    def __call__(self, images, instructions, rng) -> PolicyOutput:
+        b = images.shape[0]
+        return PolicyOutput(np.broadcast_to(NOOP_ACTION, (b, self.chunk, 7)).copy(), {"tokens": np.zeros(b, np.int32)})
+
+
+class CheckpointPolicy:
+    """A trained VLA restored from a self-describing checkpoint directory."""
+
+    name = "checkpoint"
+    closed_loop_expert = False
+
+    def __init__(self, ckpt_dir: str, mode: Optional[str] = None, max_new_tokens: int = 400,
+                 temperature: float = 0.0, step: Optional[int] = None):
+        import jax
+
+        from ecot_jax import recipes
+        from ecot_jax.config import Config as _Config
+        from ecot_jax.model.decode import Decoder
+        from ecot_jax.tokenize.text import TextTokenizer
+        from ecot_jax.train import Trainer, checkpoint_manager, padded_vocab
+        from ecot_jax.parallel import make_mesh
+        from ecot_jax.config import MeshConfig
+
+        run_dir = _run_dir(ckpt_dir)
+        assets = os.path.join(run_dir, "assets")
+        if not os.path.isdir(assets):
+            raise UserError(f"--checkpoint {ckpt_dir}: no assets/ directory (not a checkpoint written by ecot_jax.train)")
+        with open(os.path.join(assets, "config.yaml")) as f:
+            self.cfg = _Config.from_yaml(f.read())
+        with open(os.path.join(assets, "stats.json")) as f:
+            self.stats = json.load(f)
+        self.text = TextTokenizer.load(os.path.join(assets, "text"))
+        if self.cfg.tokenizer.action == "vq":
+            from ecot_jax.tokenize.vq import VQTokenizer
+
+            self.vq = VQTokenizer.load(os.path.join(assets, "vq"))
+            self.chunk = self.vq.chunk_shape[0]
+        else:
+            from ecot_jax.tokenize.bins import BinTokenizer
+
+            self.vq = None
+            self.bins = BinTokenizer(self.stats, n_bins=self.cfg.tokenizer.bins)
+            self.chunk = 1
+        self.recipe = self.cfg.recipe.name
+        self.mode = mode or recipes.default_mode(self.recipe)
+        recipes.parse_mode(self.mode)
+        self.max_new = max_new_tokens
+        self.temperature = temperature
+        # Restore parameters on this machine's devices (any count), replicated for inference.
+        cfg = self.cfg.replace(train=dataclasses.replace(self.cfg.train, mesh=MeshConfig(data=-1, fsdp=1)))
+        mesh = make_mesh(cfg.train.mesh)
+        trainer = Trainer(cfg, self.text.vocab_size, max(cfg.train.steps, 1), mesh)
+        mngr = checkpoint_manager(run_dir, cfg)
+        step = step if step is not None else mngr.latest_step()
+        if step is None:
+            raise UserError(f"--checkpoint {ckpt_dir}: no checkpoint steps in {run_dir}/checkpoints")
+        import orbax.checkpoint as ocp
+
+        abstract = trainer.abstract_state()
+        restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+        self.params = restored["params"]
+        self.step = int(step)
+        self.run_dir = run_dir
+        self.decoder = Decoder(cfg.model, trainer.vocab, cfg.sim.image_size, action_base=int(self.text.action_ids[0]),
+                               num_codes=len(self.text.action_ids), marker_id=self.text.action_marker_id,
+                               eos_id=self.text.eos_id)
+        self.image_size = cfg.sim.image_size
+        self._prefix_cache: dict[str, np.ndarray] = {}
+        self._decode_actions = jax.jit(self._codes_to_actions)
+
+    def _codes_to_actions(self, codes):
+        import jax.numpy as jnp
+
+        from ecot_jax.tokenize.bins import unnormalize
+
+        if self.vq is not None:
+            chunk = unnormalize(self.vq.decode(codes), self.stats)  # [B, 10, 7]
+        else:
+            chunk = self.bins.decode(codes)[:, None, :]  # bins decode to raw actions
+        return jnp.clip(chunk, -1.0, 1.0)
+
+    def prefix(self, instruction: str) -> np.ndarray:
+        from ecot_jax import recipes
+
+        if instruction not in self._prefix_cache:
+            self._prefix_cache[instruction] = np.asarray(recipes.inference_prefix(self.mode, instruction, self.text),
+                                                         np.int32)
+        return self._prefix_cache[instruction]
+
+    def __call__(self, images, instructions, rng) -> PolicyOutput:
+        prefixes = [self.prefix(s) for s in instructions]
+        lengths = np.array([len(p) for p in prefixes], np.int32)
+        # Round the prefix length up so that compilations are shared across calls.
+        plen = int(2 ** math.ceil(math.log2(max(int(lengths.max()), 8))))
+        toks = np.full((len(prefixes), plen), self.text.pad_id, np.int32)
+        for i, p in enumerate(prefixes):
+            toks[i, :len(p)] = p
+        max_new = self.max_new if self.mode == "reason" else 8
+        out = self.decoder(self.params, images, toks, lengths, rng, max_new_tokens=max_new,
+                           temperature=self.temperature)
+        actions = np.asarray(self._decode_actions(out.codes))
+        info = {"tokens": np.asarray(out.num_generated), "generated": out.tokens}
+        return PolicyOutput(actions, info)
+
+    def texts(self, generated, counts) -> list[str]:
+        gen = np.asarray(generated)
+        counts = np.asarray(counts)
+        return [self.text.decode(gen[i, :counts[i]].tolist()) for i in range(gen.shape[0])]
+
+
+def _run_dir(path: str) -> str:
+    path = os.path.abspath(path)
+    if os.path.basename(path) == "checkpoints":
+        return os.path.dirname(path)
+    if os.path.basename(os.path.dirname(path)) == "checkpoints":
+        return os.path.dirname(os.path.dirname(path))
+    return path
+
+
+def latest_run(root: str = "runs") -> Optional[str]:
+    """The most recently written training output under `root` (default `runs/`)."""
+    cands = []
+    for d in glob.glob(os.path.join(root, "*")):
+        ck = os.path.join(d, "checkpoints")
+        if os.path.isdir(os.path.join(d, "assets")) and os.path.isdir(ck):
+            steps = [s for s in os.listdir(ck) if s.isdigit()]
+            if steps:
+                cands.append((max(os.path.getmtime(os.path.join(ck, s)) for s in steps), d))
+    return max(cands)[1] if cands else None
+
+
+# ----------------------------------------------------------------------------------------
+# The harness
+# ----------------------------------------------------------------------------------------
+
+
+class SceneRunner:
+    """Env + renderer + jitted chunk executor for one scene of a suite."""
+
+    def __init__(self, suite: str, scene: str, sim_cfg):
+        import jax
+        import jax.numpy as jnp
+
+        from ecot_jax.sim.env import make_env
+        from ecot_jax.sim.render import Renderer
+
+        self.env = make_env(suite, scene, sim_cfg)
+        self.sim_cfg = sim_cfg
+        self.renderer = Renderer(self.env.mj_model, height=sim_cfg.image_size, width=sim_cfg.image_size,
+                                 camera="agentview")
+        env = self.env
+
+        def run_chunk(state, actions, succeeded):
+            # actions [B, K, 7]; returns the state after K steps and sticky success per env.
+            def body(carry, a):
+                st, ok = carry
+                st = env.step(st, a)
+                ok = ok | env.success(st)
+                return (st, ok), ok
+
+            (state, succeeded), _ = jax.lax.scan(body, (state, succeeded), jnp.swapaxes(actions, 0, 1))
+            return state, succeeded
+
+        self.run_chunk = jax.jit(run_chunk)
+        self.render = jax.jit(lambda st: self.renderer.render_data(env.mjx_data(st))["rgb"])
+
+    def reset(self, task_idx: np.ndarray, seeds: np.ndarray, split: str):
+        import jax.numpy as jnp
+
+        state = self.env.reset(jnp.asarray(task_idx, jnp.int32), jnp.asarray(seeds, jnp.int32), split)
+        return self.env.settle(state, self.sim_cfg.settle_steps)
+
+
+def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,
+                 rng_seed: int = 0, video: int = 0, expert=None) -> dict:
+    """Run one wave of episodes to success or `max_steps`; returns per-episode results."""
+    import jax
+    import jax.numpy as jnp
+
+    env, sim_cfg = runner.env, runner.sim_cfg
+    instructions = [env.tasks[int(t)].instruction for t in task_idx]
+    state = runner.reset(task_idx, seeds, split)
+    b = len(task_idx)
+    succeeded = jnp.zeros((b,), bool)
+    success_step = np.full(b, -1, np.int64)
+    t = 0
+    decisions = 0
+    policy_time = 0.0
+    tokens = []
+    frames: list[np.ndarray] = []
+    overlays: list[list[str]] = []
+    rng = jax.random.PRNGKey(rng_seed)
+    es = expert.init(state) if expert is not None else None
+    while t < sim_cfg.max_steps:
+        if expert is not None:
+            rng, k = jax.random.split(rng)
+            es, action, _ = expert.act(es, state, k)
+            acts = jnp.asarray(action)[:, None, :]
+            info = {}
+        else:
+            images = runner.render(state)
+            rng, k = jax.random.split(rng)
+            t0 = time.perf_counter()
+            out = policy(images, instructions, k)
+            jax.block_until_ready(out.actions)
+            policy_time += time.perf_counter() - t0
+            decisions += 1
+            acts = jnp.asarray(out.actions)
+            info = out.info
+            tokens.append(np.asarray(info.get("tokens", np.zeros(b))))
+            if video:
+                frames.append(np.asarray(images[:video]))
+                if "generated" in info and hasattr(policy, "texts"):
+                    overlays.append(policy.texts(np.asarray(info["generated"])[:video], np.asarray(info["tokens"])[:video]))
+                else:
+                    overlays.append([""] * min(video, b))
+        k_steps = min(acts.shape[1], sim_cfg.max_steps - t)
+        before = np.asarray(succeeded)
+        state, succeeded = runner.run_chunk(state, acts[:, :k_steps], succeeded)
+        now = np.asarray(succeeded)
+        newly = now & ~before
+        success_step[newly] = t + k_steps
+        t += k_steps
+        if now.all():
+            break
+    return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
+            "policy_time": policy_time, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
+            "frames": frames, "overlays": overlays, "steps": t}
+
+
+def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
+             out: Optional[str] = None, progress: bool = True) -> dict:
+    """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`."""
+    import jax
+    from tqdm import tqdm
+
+    from ecot_jax.sim.tasks import get_suite
+
+    ev = cfg.eval
+    splits = SPLITS if ev.split == "all" else (ev.split,)
+    for s in splits:
+        if s not in SPLITS:
+            raise UserError(f"--split {s!r}: valid splits are {', '.join(SPLITS)} or all")
+    policy = None
+    ckpt_info: dict = {}
+    if policy_kind == "checkpoint":
+        ckpt = checkpoint or latest_run()
+        if ckpt is None:
+            raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
+                            "or pass --checkpoint DIR")
+        policy = CheckpointPolicy(ckpt, mode=None if ev.mode == "auto" else ev.mode, max_new_tokens=ev.max_new_tokens,
+                                  temperature=ev.temperature)
+        # Evaluate in the image size and physics the policy was trained with.
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=policy.image_size))
+        ckpt_info = {"checkpoint": policy.run_dir, "step": policy.step, "recipe": policy.recipe, "mode": policy.mode}
+    elif policy_kind == "noop":
+        policy = NoopPolicy()
+    elif policy_kind != "expert":
+        raise UserError(f"--policy {policy_kind!r}: valid policies are checkpoint, expert, noop")
+    suite = get_suite(cfg.sim.suite)
+    names = [t.name for t in suite.tasks]
+    wanted = set(ev.tasks) if ev.tasks else set(names)
+    unknown = wanted - set(names)
+    if unknown:
+        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: {', '.join(names)}")
+    out = out or cfg.out or (os.path.join(ckpt_info["checkpoint"], "eval") if ckpt_info else
+                             os.path.join("runs", f"eval_{policy_kind}"))
+    os.makedirs(out, exist_ok=True)
+    seeds = np.arange(ev.seed_start, ev.seed_start + ev.seeds)
+    t_start = time.perf_counter()
+    results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
+                               "seeds": int(ev.seeds), "seed_start": int(ev.seed_start), "splits": {}}
+    total_decisions, total_policy_time, all_tokens, n_episodes = 0, 0.0, [], 0
+    videos_left = ev.video
+    video_records = []
+    for split in splits:
+        per_task: dict[str, dict] = {}
+        for scene in suite.scenes:
+            tasks = [(i, t) for i, t in enumerate(suite.tasks_in_scene(scene)) if t.name in wanted]
+            if not tasks:
+                continue
+            runner = SceneRunner(suite.name, scene, cfg.sim)
+            expert = None
+            if policy_kind == "expert":
+                from ecot_jax.sim.expert import make_expert
+
+                expert = make_expert(runner.env, noise=0.0)
+            tix = np.repeat([i for i, _ in tasks], len(seeds)).astype(np.int32)
+            sds = np.tile(seeds, len(tasks)).astype(np.int32)
+            wave = ev.batch or len(tix)
+            bar = tqdm(total=len(tix), desc=f"{split}:{scene}", disable=not progress, dynamic_ncols=True)
+            for w0 in range(0, len(tix), wave):
+                sl = slice(w0, w0 + wave)
+                res = run_episodes(runner, policy, tix[sl], sds[sl], split, rng_seed=cfg.train.seed + w0,
+                                   video=min(videos_left, len(tix[sl])) if policy_kind != "expert" else 0,
+                                   expert=expert)
+                for ti, ok in zip(tix[sl], res["success"]):
+                    name = runner.env.tasks[int(ti)].name
+                    rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
+                    rec["successes"] += int(ok)
+                    rec["trials"] += 1
+                total_decisions += res["decisions"] * len(tix[sl])
+                total_policy_time += res["policy_time"]
+                all_tokens.append(res["tokens"])
+                n_episodes += len(tix[sl])
+                if res["frames"] and videos_left > 0:
+                    n = min(videos_left, res["frames"][0].shape[0])
+                    video_records.append((split, scene, tix[sl][:n], sds[sl][:n], res, n, runner))
+                    videos_left -= n
+                bar.update(len(tix[sl]))
+            bar.close()
+        succ = sum(r["successes"] for r in per_task.values())
+        trials = sum(r["trials"] for r in per_task.values())
+        p = succ / max(trials, 1)
+        results["splits"][split] = {"mean": p, "stderr": math.sqrt(p * (1 - p) / max(trials, 1)),
+                                    "episodes": trials, "tasks": dict(sorted(per_task.items()))}
+        log.info("%s: success %.1f%% +/- %.1f (%d episodes)", split, 100 * p,
+                 100 * results["splits"][split]["stderr"], trials)
+    wall = time.perf_counter() - t_start
+    timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9)}
+    if policy_kind == "checkpoint":
+        tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
+        timing.update(policy_timing(policy, cfg))
+        timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
+        timing["control_hz_batched"] = timing["decisions_per_s_batched"] * policy.chunk
+        timing["generated_tokens_per_decision"] = float(tokens.mean()) if tokens.size else 0.0
+    results["timing"] = timing
+    _write_results(out, results)
+    for rec in video_records:
+        _write_videos(out, *rec, policy=policy)
+    log.info("results in %s", out)
+    return results
+
+
+def policy_timing(policy, cfg: Config, repeats: int = 5) -> dict:
+    """Latency of one decision for a single environment (after warm-up)."""
+    import jax
+
+    s = cfg.sim.image_size
+    img = np.zeros((1, s, s, 3), np.uint8)
+    instr = ["pick up the black bowl and place it on the plate"]
+    policy(img, instr, jax.random.PRNGKey(0))  # compile
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        o = policy(img, instr, jax.random.PRNGKey(i))
+        jax.block_until_ready(o.actions)
+        times.append(time.perf_counter() - t0)
+    lat = float(np.median(times))
+    return {"decision_latency_batch1_s": lat, "decision_hz_batch1": 1.0 / lat,
+            "control_hz_batch1": policy.chunk / lat, "actions_per_decision": policy.chunk}
+
+
+def _write_results(out: str, results: dict) -> None:
+    from ecot_jax.train import _atomic_write
+
+    _atomic_write(os.path.join(out, "results.json"), json.dumps(results, indent=1, default=float))
+    lines = [f"# Rollout results: {results.get('policy')} on {results['suite']}", ""]
+    if results.get("checkpoint"):
+        lines += [f"checkpoint `{results['checkpoint']}` (step {results['step']}, recipe {results['recipe']}, "
+                  f"mode {results['mode']}); seeds {results['seed_start']}..{results['seed_start'] + results['seeds'] - 1}", ""]
+    lines += ["| split | success % | s.e. | episodes |", "|---|---|---|---|"]
+    for split, r in results["splits"].items():
+        lines.append(f"| {split} | {100 * r['mean']:.1f} | {100 * r['stderr']:.1f} | {r['episodes']} |")
+    lines += ["", "| task | " + " | ".join(results["splits"]) + " |", "|---|" + "---|" * len(results["splits"])]
+    tasks = sorted({t for r in results["splits"].values() for t in r["tasks"]})
+    for t in tasks:
+        cells = []
+        for r in results["splits"].values():
+            rec = r["tasks"].get(t)
+            cells.append(f"{rec['successes']}/{rec['trials']}" if rec else "-")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines += ["", "## Timing", ""] + [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
+                                      for k, v in results["timing"].items()]
+    _atomic_write(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
+
+
+def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):
+    """One GIF per episode: frames at each decision, reasoning (subtask, move) overlaid, boxes drawn."""
+    import imageio.v2 as imageio
+    from PIL import Image, ImageDraw
+
+    from ecot_jax.data import schema
+
+    vdir = os.path.join(out, "videos")
+    os.makedirs(vdir, exist_ok=True)
+    for e in range(n):
+        frames = []
+        for f_idx, (frame, texts) in enumerate(zip(res["frames"], res["overlays"])):
+            img = Image.fromarray(frame[e]).resize((256, 256), Image.NEAREST)
+            scale = 256 / frame.shape[1]
+            canvas = Image.new("RGB", (256, 256 + 40), (0, 0, 0))
+            canvas.paste(img, (0, 0))
+            draw = ImageDraw.Draw(canvas)
+            text = texts[e] if e < len(texts) else ""
+            lines = []
+            try:
+                rec = schema.parse(text.split(" ACTION:")[0].strip()) if text else None
+            except ValueError:
+                rec = None
+            if rec is not None:
+                for name, (x1, y1, x2, y2) in rec.bboxes:
+                    draw.rectangle([x1 * scale, y1 * scale, x2 * scale, y2 * scale], outline=(255, 255, 0))
+                    draw.text((x1 * scale, max(0, y1 * scale - 10)), name, fill=(255, 255, 0))
+                if rec.gripper:
+                    gx, gy = rec.gripper
+                    draw.ellipse([gx * scale - 3, gy * scale - 3, gx * scale + 3, gy * scale + 3], outline=(255, 0, 0))
+                lines = [f"SUBTASK: {rec.subtask}", f"MOVE: {rec.move}"]
+            elif text:
+                lines = [text[:60]]
+            ok = bool(res["success"][e])
+            lines.append(f"step {f_idx * (policy.chunk if policy else 10)} {'SUCCESS' if ok else ''}")
+            for li, line in enumerate(lines[:3]):
+                draw.text((4, 258 + 12 * li), line[:64], fill=(255, 255, 255))
+            frames.append(np.asarray(canvas))
+        task = runner.env.tasks[int(tix[e])].name
+        path = os.path.join(vdir, f"{split}_{task}_seed{int(seeds[e])}.gif")
+        imageio.mimsave(path, frames, duration=0.5, loop=0)
+
+
+# ----------------------------------------------------------------------------------------
+# CLI
+# ----------------------------------------------------------------------------------------
+
+
+def build_parser():
+    p = make_parser("python -m ecot_jax.rollout", "Evaluate a policy with batched MJX rollouts.")
+    p.add_argument("--checkpoint", default=None, metavar="DIR",
+                   help="training output or checkpoint dir (default: the latest under runs/)")
+    p.add_argument("--suite", default=None, help="task suite (default: the checkpoint's sim.suite, else sim.suite)")
+    p.add_argument("--seeds", type=int, default=None, help="trials per task (default eval.seeds = 50)")
+    p.add_argument("--seed-start", type=int, default=None, help="first seed (default 0)")
+    p.add_argument("--split", default=None, help="standard | perturb | distractors | all")
+    p.add_argument("--tasks", nargs="*", default=None, help="task names (default: all)")
+    p.add_argument("--mode", default=None, help="direct | reason | thinking:N (default: the recipe's own)")
+    p.add_argument("--policy", default="checkpoint", choices=("checkpoint", "expert", "noop"))
+    p.add_argument("--batch", type=int, default=None, help="environments per wave (default: a whole scene)")
+    p.add_argument("--video", type=int, default=None, metavar="K", help="write K annotated episodes as GIFs")
+    return p
+
+
+@main_wrapper
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    extra = []
+    if args.policy == "checkpoint":
+        ckpt = args.checkpoint or latest_run()
+        if ckpt is None:
+            raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
+                            "or pass --checkpoint DIR")
+        args.checkpoint = ckpt
+        cfg_file = os.path.join(_run_dir(ckpt), "assets", "config.yaml")
+        if args.config is None and os.path.exists(cfg_file):
+            args.config = cfg_file
+    for flag, key in ((args.suite, "sim.suite"), (args.seeds, "eval.seeds"), (args.seed_start, "eval.seed_start"),
+                      (args.split, "eval.split"), (args.mode, "eval.mode"), (args.batch, "eval.batch"),
+                      (args.video, "eval.video")):
+        if flag is not None:
+            extra.append(f"{key}={flag}")
+    if args.tasks:
+        extra.append("eval.tasks=[" + ", ".join(json.dumps(t) for t in args.tasks) + "]")
+    cfg = resolve_config(args, extra)
+    out = args.out
+    if out is None:
+        cfg = cfg.replace(out=None)
+    results = evaluate(cfg, policy_kind=args.policy, checkpoint=args.checkpoint, out=out)
+    for split, r in results["splits"].items():
+        print(f"{split:12s} success {100 * r['mean']:5.1f}% +/- {100 * r['stderr']:.1f}  ({r['episodes']} episodes)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,423 @@
+"""Experiments as YAML: train and evaluate a grid of runs, then build the paper's table.
+
+    python -m ecot_jax.sweep experiments/smoke.yaml                 # all runs, then the report
+    python -m ecot_jax.sweep experiments/libero90_gpu.yaml --dry-run
+    python -m ecot_jax.sweep experiments/smoke.yaml --only vla --out runs/sweeps/smoke
+
+An experiment file:
+
+    name: smoke
+    preset: tiny                      # base preset
+    set: {train.steps: 60}            # overrides applied to every run (dotted keys)
+    data: null                        # dataset dir shared by all runs (null: built-in default)
+    eval: {seeds: 2, splits: [standard], suite: core, batch: 0}
+    runs:                             # a list of runs ...
+      - {name: vla, recipe: vla, modes: [direct]}
+      - {name: ecot, recipe: ecot, modes: [reason], set: {train.steps: 80}}
+    grid:                             # ... and/or a grid: the product of the lists
+      recipe: [vla, dropout]
+      train.seed: [0, 1]
+      modes: [[direct]]
+
+Each run trains (`ecot_jax.train.train`) into OUT/runs/NAME and is then evaluated for each of
+its modes and the listed splits into OUT/runs/NAME/eval_MODE. A run whose outputs exist is
+skipped, so an interrupted sweep resumes where it stopped (a half-trained run resumes from
+its checkpoint). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
+given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES.
+
+Reports in OUT: `report.md` and `report.csv` (rows: splits; columns: recipe x mode; mean +/-
+standard error, the paper's LIBERO-90 number beside ours where they correspond, and each
+policy's control rate), and `report.png` (a bar plot).
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import logging
+import math
+import os
+import subprocess
+import sys
+import time
+from typing import Any, Optional
+
+import yaml
+
+from ecot_jax.cli import UserError, main_wrapper
+from ecot_jax.config import Config, ConfigError, load_config
+
+log = logging.getLogger("ecot_jax.sweep")
+
+# PAPER.md, LIBERO-90 success (%): (recipe, mode) -> {split: value}.
+PAPER = {
+    ("ecot", "reason"): {"standard": 90.8, "perturb": 70.8, "distractors": 68.2, "average": 76.6},
+    ("vla", "direct"): {"standard": 82.0, "perturb": 61.4, "distractors": 58.9, "average": 67.4},
+    ("pretrain", "direct"): {"standard": 87.1, "perturb": 67.6, "distractors": 63.9, "average": 72.8},
+    ("cotrain", "direct"): {"standard": 84.2, "perturb": 63.1, "distractors": 60.5, "average": 69.3},
+    ("dropout", "direct"): {"standard": 89.4, "perturb": 70.8, "distractors": 69.1, "average": 76.4},
+    ("scaffold", "direct"): {"standard": 84.1, "perturb": 65.4, "distractors": 61.3, "average": 70.3},
+    ("thinking", "thinking:100"): {"standard": 79.5, "perturb": 58.3, "distractors": 54.0, "average": 63.9},
+    ("thinking", "thinking:200"): {"standard": 79.8, "perturb": 56.8, "distractors": 54.4, "average": 63.7},
+    ("thinking", "thinking:300"): {"standard": 78.9, "perturb": 57.2, "distractors": 54.0, "average": 63.4},
+}
+COLUMN_NAMES = {"ecot": "full ECoT", "vla": "standard VLA", "pretrain": "pre-train", "cotrain": "co-train",
+                "dropout": "dropout", "scaffold": "scaffold", "thinking": "thinking"}
+RUN_KEYS = {"name", "recipe", "modes", "set", "preset"}
+TOP_KEYS = {"name", "preset", "set", "data", "eval", "runs", "grid", "description", "sweep"}
+EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens"}
+
+
+def _check_keys(d: dict, allowed: set, where: str) -> None:
+    import difflib
+
+    for k in d:
+        if k not in allowed:
+            near = difflib.get_close_matches(str(k), sorted(allowed), n=1, cutoff=0.0)
+            raise UserError(f"{where}: unknown key {k!r}; valid keys: {', '.join(sorted(allowed))}"
+                            + (f" (nearest: {near[0]})" if near else ""))
+
+
+def _overrides(d: Optional[dict]) -> list[str]:
+    out = []
+    for k, v in (d or {}).items():
+        if isinstance(v, (list, tuple)):
+            v = "[" + ", ".join(str(x) for x in v) + "]"
+        elif v is None:
+            v = "null"
+        out.append(f"{k}={v}")
+    return out
+
+
+def load_plan(path: str) -> dict:
+    """Parse an experiment file into {name, eval, data, runs: [{name, recipe, modes, cfg}]}."""
+    try:
+        with open(path) as f:
+            spec = yaml.safe_load(f) or {}
+    except FileNotFoundError:
+        raise UserError(f"experiment file not found: {path}") from None
+    if not isinstance(spec, dict):
+        raise UserError(f"{path}: expected a mapping at the top level")
+    _check_keys(spec, TOP_KEYS, path)
+    ev = dict(spec.get("eval") or {})
+    _check_keys(ev, EVAL_KEYS, f"{path}: eval")
+    runs_spec = list(spec.get("runs") or [])
+    grid = spec.get("grid")
+    if grid:
+        keys = list(grid)
+        for combo in itertools.product(*[grid[k] if isinstance(grid[k], list) else [grid[k]] for k in keys]):
+            run: dict[str, Any] = {"set": {}}
+            for k, v in zip(keys, combo):
+                if k in RUN_KEYS:
+                    run[k] = v
+                else:
+                    run["set"][k] = v
+            if "name" not in run:
+                parts = [str(run.get("recipe", "run"))] + [f"{k.split('.')[-1]}{v}" for k, v in run["set"].items()]
+                run["name"] = "_".join(parts)
+            runs_spec.append(run)
+    if not runs_spec:
+        raise UserError(f"{path}: no runs (give 'runs:' and/or 'grid:')")
+    runs = []
+    seen = set()
+    for r in runs_spec:
+        _check_keys(r, RUN_KEYS, f"{path}: run {r.get('name', '?')}")
+        if "recipe" not in r:
+            raise UserError(f"{path}: run {r.get('name', '?')} has no recipe")
+        name = str(r.get("name") or r["recipe"])
+        if name in seen:
+            raise UserError(f"{path}: two runs are named {name!r}; names must be unique")
+        seen.add(name)
+        try:
+            cfg = load_config(preset=r.get("preset") or spec.get("preset") or "tiny",
+                              overrides=_overrides(spec.get("set")) + _overrides(spec.get("sweep") and
+                                                                                 {f"sweep.{k}": v for k, v in spec["sweep"].items()})
+                              + _overrides(r.get("set")) + [f"recipe.name={r['recipe']}"])
+        except ConfigError as e:
+            raise UserError(f"{path}: run {name}: {e}") from None
+        from ecot_jax import recipes
+
+        modes = [str(m) for m in (r.get("modes") or [recipes.default_mode(r["recipe"])])]
+        for m in modes:
+            try:
+                recipes.parse_mode(m)
+            except ValueError as e:
+                raise UserError(f"{path}: run {name}: {e}") from None
+        runs.append({"name": name, "recipe": r["recipe"], "modes": modes, "cfg": cfg})
+    splits = ev.get("splits", ["standard"])
+    for s in splits:
+        if s not in ("standard", "perturb", "distractors"):
+            raise UserError(f"{path}: eval.splits: {s!r} is not one of standard, perturb, distractors")
+    return {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
+            "data": spec.get("data"), "runs": runs, "path": path}
+
+
+def estimate(plan: dict) -> list[dict]:
+    """Rough plan: training samples and evaluation episodes per run."""
+    from ecot_jax import recipes
+    from ecot_jax.sim.tasks import get_suite
+
+    rows = []
+    for r in plan["runs"]:
+        cfg: Config = r["cfg"]
+        stages = recipes.stages(r["recipe"], cfg.train, cfg.recipe)
+        steps = sum(s for _, s in stages)
+        samples = steps * cfg.train.batch_size * recipes.batch_multiplier(r["recipe"])
+        suite = plan["eval"].get("suite", cfg.sim.suite)
+        try:
+            n_tasks = len(plan["eval"].get("tasks") or get_suite(suite).tasks)
+        except Exception:
+            n_tasks = 0
+        episodes = n_tasks * int(plan["eval"].get("seeds", cfg.eval.seeds)) * len(plan["splits"]) * len(r["modes"])
+        rows.append({"name": r["name"], "recipe": r["recipe"], "model": cfg.model.preset, "stages": stages,
+                     "train_steps": steps, "train_samples": samples, "eval_episodes": episodes, "modes": r["modes"]})
+    return rows
+
+
+def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
+    ev = plan["eval"]
+    sets = [f"eval.mode={mode}", "eval.split=all" if len(plan["splits"]) == 3 else f"eval.split={plan['splits'][0]}"]
+    for k in ("seeds", "seed_start", "batch", "video", "max_new_tokens"):
+        if k in ev:
+            sets.append(f"eval.{k}={ev[k]}")
+    if "suite" in ev:
+        sets.append(f"sim.suite={ev['suite']}")
+    if ev.get("tasks"):
+        sets.append("eval.tasks=[" + ", ".join(ev["tasks"]) + "]")
+    from ecot_jax.config import apply_override
+
+    for s in sets:
+        cfg = apply_override(cfg, s)
+    return cfg
+
+
+def run_one(plan: dict, run: dict, out: str) -> dict:
+    """Train (or resume) one run, then evaluate each of its modes; skips finished parts."""
+    from ecot_jax.rollout import evaluate
+    from ecot_jax.train import train
+
+    run_dir = os.path.join(out, "runs", run["name"])
+    cfg: Config = run["cfg"].replace(out=run_dir)
+    summary_file = os.path.join(run_dir, "train_summary.json")
+    t0 = time.time()
+    if os.path.exists(summary_file):
+        log.info("[%s] trained already: skipping training", run["name"])
+        with open(summary_file) as f:
+            summary = json.load(f)
+    else:
+        resume = os.path.isdir(os.path.join(run_dir, "checkpoints"))
+        summary = train(cfg, data_dir=plan.get("data"), resume=resume)
+    train_time = time.time() - t0
+    evals = {}
+    for mode in run["modes"]:
+        eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
+        res_file = os.path.join(eval_dir, "results.json")
+        if os.path.exists(res_file):
+            log.info("[%s] %s evaluated already: skipping", run["name"], mode)
+        else:
+            ecfg = _eval_cfg(cfg, plan, mode)
+            splits = plan["splits"]
+            merged = None
+            for split in (splits if len(splits) not in (1, 3) else [None]):
+                c = ecfg if split is None else ecfg.replace(eval=__import__("dataclasses").replace(ecfg.eval, split=split))
+                res = evaluate(c, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False)
+                if merged is None:
+                    merged = res
+                else:
+                    merged["splits"].update(res["splits"])
+            from ecot_jax.rollout import _write_results
+
+            _write_results(eval_dir, merged)
+        with open(res_file) as f:
+            evals[mode] = json.load(f)
+    record = {"name": run["name"], "recipe": run["recipe"], "train": summary, "evals": evals,
+              "wall_time_s": time.time() - t0, "train_time_s": train_time}
+    with open(os.path.join(run_dir, "sweep_record.json"), "w") as f:
+        json.dump(record, f, indent=1, default=str)
+    return record
+
+
+def _fmt(mean, se):
+    return f"{100 * mean:.1f} ± {100 * se:.1f}"
+
+
+def build_report(plan: dict, records: list[dict], out: str) -> dict:
+    """report.md, report.csv and report.png in the paper's table layout."""
+    splits = plan["splits"]
+    cols = []
+    for rec in records:
+        for mode, res in rec["evals"].items():
+            cols.append((rec, mode, res))
+    header = ["variant"] + [f"{rec['name']} [{mode}]" for rec, mode, _ in cols]
+    rows = []
+    for split in splits + ["average"]:
+        row = [split if split != "distractors" else "perturb + distractors"]
+        for rec, mode, res in cols:
+            if split == "average":
+                ps = [res["splits"][s] for s in splits if s in res["splits"]]
+                n = sum(p["episodes"] for p in ps)
+                mean = sum(p["mean"] * p["episodes"] for p in ps) / max(n, 1)
+                se = math.sqrt(mean * (1 - mean) / max(n, 1))
+            else:
+                p = res["splits"].get(split)
+                if p is None:
+                    row.append("-")
+                    continue
+                mean, se = p["mean"], p["stderr"]
+            paper = PAPER.get((rec["recipe"], mode), {}).get(split)
+            row.append(_fmt(mean, se) + (f" (paper {paper:.1f})" if paper is not None else ""))
+        rows.append(row)
+    speed = ["control Hz (batch 1)"] + [f"{res['timing'].get('control_hz_batch1', float('nan')):.1f}"
+                                        for _, _, res in cols]
+    dec = ["decision Hz (batch 1)"] + [f"{res['timing'].get('decision_hz_batch1', float('nan')):.2f}"
+                                       for _, _, res in cols]
+    toks = ["tokens per decision"] + [f"{res['timing'].get('generated_tokens_per_decision', float('nan')):.0f}"
+                                      for _, _, res in cols]
+    lines = [f"# Sweep report: {plan['name']}", "",
+             f"Success % (mean ± standard error over tasks x seeds); the paper's LIBERO-90 number beside ours "
+             f"where the recipe and test mode correspond. Experiment file: `{plan['path']}`.", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in rows + [dec, speed, toks]:
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "| run | recipe | train steps | final action acc | train wall s | total wall s |",
+              "|---|---|---|---|---|---|"]
+    for rec in records:
+        m = rec["train"].get("metrics", {}) if isinstance(rec["train"], dict) else {}
+        lines.append(f"| {rec['name']} | {rec['recipe']} | {rec['train'].get('final_step', '?')} | "
+                     f"{m.get('action_acc', float('nan')):.3f} | {rec.get('train_time_s', 0):.0f} | "
+                     f"{rec.get('wall_time_s', 0):.0f} |")
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    with open(os.path.join(out, "report.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["run", "recipe", "mode", "split", "mean", "stderr", "episodes", "paper", "control_hz_batch1",
+                    "decision_hz_batch1"])
+        for rec, mode, res in cols:
+            for split in splits:
+                p = res["splits"].get(split)
+                if p is None:
+                    continue
+                w.writerow([rec["name"], rec["recipe"], mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
+                            p["episodes"], PAPER.get((rec["recipe"], mode), {}).get(split, ""),
+                            f"{res['timing'].get('control_hz_batch1', float('nan')):.3f}",
+                            f"{res['timing'].get('decision_hz_batch1', float('nan')):.3f}"])
+    _plot(cols, splits, os.path.join(out, "report.png"))
+    return {"columns": len(cols), "report": os.path.join(out, "report.md")}
+
+
+def _plot(cols, splits, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cols) + 2), 4))
+    width = 0.8 / max(len(splits), 1)
+    x = np.arange(len(cols))
+    for i, split in enumerate(splits):
+        means = [100 * res["splits"].get(split, {}).get("mean", np.nan) for _, _, res in cols]
+        ses = [100 * res["splits"].get(split, {}).get("stderr", 0) for _, _, res in cols]
+        ax.bar(x + (i - (len(splits) - 1) / 2) * width, means, width, yerr=ses, label=split, capsize=2)
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{rec['name']}\n{mode}\n{res['timing'].get('control_hz_batch1', float('nan')):.0f} Hz"
+                        for rec, mode, res in cols], fontsize=7)
+    ax.set_ylabel("success %")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=8)
+    ax.set_title("success by recipe and test mode (control rate at batch 1 below)")
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _spawn_parallel(plan: dict, args, out: str) -> None:
+    """Run each pending run in its own subprocess, `parallel_runs` at a time, on disjoint GPUs."""
+    first_cfg: Config = plan["runs"][0]["cfg"]
+    par = max(1, first_cfg.sweep.parallel_runs)
+    gpr = max(1, first_cfg.sweep.gpus_per_run)
+    pending = list(plan["runs"])
+    active: list[tuple[subprocess.Popen, list[int]]] = []
+    free = list(range(par * gpr))
+    while pending or active:
+        while pending and len(free) >= gpr:
+            run = pending.pop(0)
+            gpus, free = free[:gpr], free[gpr:]
+            env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
+            cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
+                   "--no-report", "--serial"]
+            log.info("launching %s on GPU(s) %s", run["name"], gpus)
+            logf = open(os.path.join(out, f"{run['name']}.log"), "a")
+            active.append((subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT), gpus))
+        time.sleep(2)
+        for p, gpus in list(active):
+            if p.poll() is not None:
+                active.remove((p, gpus))
+                free += gpus
+                if p.returncode != 0:
+                    log.error("a run exited with code %d (see its log in %s)", p.returncode, out)
+
+
+@main_wrapper
+def main(argv=None):
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m ecot_jax.sweep", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("experiment", help="experiment YAML file (see experiments/)")
+    p.add_argument("--only", nargs="*", default=None, help="run only these run names")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and estimated cost, run nothing")
+    p.add_argument("--out", default=None, help="output dir (default runs/sweeps/<name>)")
+    p.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--serial", action="store_true", help="ignore sweep.parallel_runs (run in this process)")
+    args = p.parse_args(argv)
+    plan = load_plan(args.experiment)
+    if args.only:
+        names = {r["name"] for r in plan["runs"]}
+        bad = [n for n in args.only if n not in names]
+        if bad:
+            raise UserError(f"--only {bad}: no such run; runs in {args.experiment}: {', '.join(sorted(names))}")
+        plan["runs"] = [r for r in plan["runs"] if r["name"] in args.only]
+    out = args.out or os.path.join("runs", "sweeps", plan["name"])
+    rows = estimate(plan)
+    print(f"plan {plan['name']}: {len(rows)} runs -> {out}")
+    print(f"{'run':24s} {'recipe':9s} {'model':8s} {'steps':>8s} {'samples':>10s} {'episodes':>9s}  modes")
+    for r in rows:
+        print(f"{r['name']:24s} {r['recipe']:9s} {r['model']:8s} {r['train_steps']:8d} {r['train_samples']:10d} "
+              f"{r['eval_episodes']:9d}  {','.join(r['modes'])}")
+    print(f"total: {sum(r['train_samples'] for r in rows)} training samples, "
+          f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
+    if args.dry_run:
+        return 0
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "experiment.yaml"), "w") as f:
+        with open(args.experiment) as src:
+            f.write(src.read())
+    first_cfg: Config = plan["runs"][0]["cfg"]
+    if first_cfg.sweep.parallel_runs > 1 and not args.serial and len(plan["runs"]) > 1:
+        _spawn_parallel(plan, args, out)
+    else:
+        for run in plan["runs"]:
+            run_one(plan, run, out)
+    if args.no_report:
+        return 0
+    records = []
+    for run in plan["runs"]:
+        rec_file = os.path.join(out, "runs", run["name"], "sweep_record.json")
+        if os.path.exists(rec_file):
+            with open(rec_file) as f:
+                records.append(json.load(f))
+        else:
+            log.warning("run %s has no record (failed?); left out of the report", run["name"])
+    if records:
+        rep = build_report(plan, records, out)
+        print(f"report: {rep['report']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,670 @@
+"""Train a VLA with one of the seven ECoT-Lite recipes: `python -m ecot_jax.train --recipe R`.
+
+    python -m ecot_jax.train --recipe pretrain                 # built-in default: tiny model, core suite
+    python -m ecot_jax.train --recipe ecot --data DIR --out runs/ecot --set train.steps=2000
+    python -m ecot_jax.train --recipe vla --out runs/vla --resume
+
+With no `--data` the trainer generates (once, cached under $ECOT_CACHE or ~/.cache/ecot_jax)
+a small demonstration set of `data.suite`, fits the text BPE and the action tokenizer if
+they are missing, and trains. The flow: dataset -> tokenizers -> recipe layouts -> loader ->
+a pure `train_step(state, batch, rng) -> (state, metrics)` jitted once per bucket length with
+explicit shardings and donated state, on the mesh of `train.mesh` -> orbax checkpoints that
+describe themselves (config, tokenizers, dataset statistics), so `rollout` needs only the path.
+
+Outputs in OUT (default `runs/<recipe>`): `config.yaml`, `assets/` (text tokenizer, VQ,
+stats.json), `checkpoints/<step>/`, `metrics.jsonl`, TensorBoard events in `tb/`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from typing import Any, Optional
+
+import numpy as np
+
+from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.config import Config
+
+log = logging.getLogger("ecot_jax.train")
+
+RECIPES = ("vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking")
+
+# Dense bf16 peak FLOP/s per chip, for the MFU estimate.
+PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12, "TPU v4": 275e12, "TPU v5": 459e12}
+
+
+# ----------------------------------------------------------------------------------------
+# Data and tokenizers
+# ----------------------------------------------------------------------------------------
+
+
+def cache_root() -> str:
+    return os.path.expanduser(os.environ.get("ECOT_CACHE", "~/.cache/ecot_jax"))
+
+
+def default_dataset_dir(cfg: Config) -> str:
+    d = cfg.data
+    name = f"{d.suite}_d{d.demos_per_task}_img{cfg.sim.image_size}_seed{d.seed}_{cfg.sim.split}"
+    return os.path.join(cache_root(), "datasets", name)
+
+
+def ensure_default_dataset(cfg: Config) -> str:
+    """Generate the built-in default dataset once; later runs reuse it."""
+    path = default_dataset_dir(cfg)
+    if os.path.exists(os.path.join(path, "info.json")):  # info.json is written last
+        return path
+    import jax
+
+    if jax.process_index() == 0:
+        from ecot_jax.data.generate import generate_dataset
+
+        log.info("no --data given: generating the default dataset (%s, %d demos per task) into %s",
+                 cfg.data.suite, cfg.data.demos_per_task, path)
+        generate_dataset(cfg.data.suite, cfg.data.demos_per_task, path, cfg, split=cfg.sim.split,
+                         seed=cfg.data.seed, progress=True)
+    _barrier("default-dataset")
+    return path
+
+
+def _barrier(name: str) -> None:
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def _writable_dir(preferred: str, fallback: str) -> str:
+    try:
+        os.makedirs(preferred, exist_ok=True)
+        probe = os.path.join(preferred, f".probe{os.getpid()}")
+        open(probe, "w").close()
+        os.remove(probe)
+        return preferred
+    except OSError:
+        os.makedirs(fallback, exist_ok=True)
+        return fallback
+
+
+def _hash(obj: Any) -> str:
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
+
+
+@dataclasses.dataclass
+class Tokenizers:
+    text: Any  # TextTokenizer
+    action: Any  # VQTokenizer or BinTokenizer
+    action_codes: np.ndarray  # int32[N, 7]: each step's action tokens
+    text_dir: str
+    action_dir: str
+
+
+def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenizers:
+    """Load or fit the text BPE and the action tokenizer; precompute every step's 7 action codes.
+
+    Fitted tokenizers are cached in DATA_DIR/tokenizers (or OUT/tokenizers when the dataset
+    directory is read-only), keyed by their settings, so runs on one dataset share them.
+    """
+    import jax
+
+    from ecot_jax.tokenize.text import TextTokenizer
+
+    tc = cfg.tokenizer
+    cache = _writable_dir(os.path.join(data_dir, "tokenizers"), os.path.join(out_dir, "tokenizers"))
+    first = jax.process_index() == 0
+
+    # -- text ------------------------------------------------------------------------------
+    if tc.text_path:
+        text_dir = tc.text_path
+        text = TextTokenizer.load(text_dir)
+    else:
+        text_dir = os.path.join(cache, f"text-v{tc.text_vocab}-c{tc.vq_codes if tc.action == 'vq' else tc.bins}")
+        if not os.path.exists(os.path.join(text_dir, "tokenizer.json")) and first:
+            log.info("fitting the text BPE (vocab %d) on the dataset's instructions and reasoning", tc.text_vocab)
+            num_codes = tc.vq_codes if tc.action == "vq" else tc.bins
+            tok = TextTokenizer.train(ds.texts(), vocab_size=tc.text_vocab, num_action_codes=num_codes)
+            tmp = text_dir + f".tmp{os.getpid()}"
+            tok.save(tmp)
+            if os.path.exists(text_dir):
+                shutil.rmtree(tmp)
+            else:
+                os.replace(tmp, text_dir)
+        _barrier("text-tokenizer")
+        text = TextTokenizer.load(text_dir)
+
+    # -- actions ---------------------------------------------------------------------------
+    if tc.action == "vq":
+        from ecot_jax.tokenize.bins import normalize
+        from ecot_jax.tokenize.vq import VQTokenizer
+
+        vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
+        action_dir = tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
+        codes_file = os.path.join(action_dir, "action_codes.npy")
+        if not os.path.exists(codes_file) and first:
+            chunks = normalize(ds.action_chunks(chunk=cfg.data.chunk), ds.stats)
+            if os.path.exists(os.path.join(action_dir, "vq.json")) or tc.vq_path:
+                vq = VQTokenizer.load(action_dir)
+            else:
+                log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
+                vq, metrics = VQTokenizer.fit(chunks, tc, progress=True)
+                tmp = action_dir + f".tmp{os.getpid()}"
+                vq.save(tmp)
+                with open(os.path.join(tmp, "metrics.json"), "w") as f:
+                    json.dump(metrics, f, indent=1)
+                os.replace(tmp, action_dir)
+                log.info("VQ held-out l1 %.4f, level-0 codebook usage %.2f, gripper sign accuracy %.4f",
+                         metrics.get("l1", float("nan")), (metrics.get("codebook_usage") or [float("nan")])[0],
+                         metrics.get("gripper_sign_accuracy", float("nan")))
+            codes = np.asarray(vq.encode(chunks), np.int32)
+            _atomic_save_npy(codes_file, codes)
+        _barrier("vq-tokenizer")
+        action = VQTokenizer.load(action_dir)
+        action_codes = np.load(codes_file)
+    elif tc.action == "bins":
+        from ecot_jax.tokenize.bins import BinTokenizer
+
+        action = BinTokenizer(ds.stats, n_bins=tc.bins)
+        action_dir = ""
+        action_codes = np.asarray(action.encode(np.asarray(ds.actions)), np.int32)
+    else:
+        raise UserError(f"tokenizer.action={tc.action!r}: valid values are 'vq' and 'bins'")
+    if len(action_codes) != len(ds):
+        raise UserError(f"action codes ({len(action_codes)}) do not match the dataset ({len(ds)} steps); "
+                        f"delete {action_dir} to refit")
+    return Tokenizers(text=text, action=action, action_codes=action_codes, text_dir=text_dir, action_dir=action_dir)
+
+
+def _atomic_save_npy(path: str, arr: np.ndarray) -> None:
+    tmp = path + f".tmp{os.getpid()}.npy"
+    np.save(tmp, arr)
+    os.replace(tmp, path)
+
+
+def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
+    """Make OUT self-describing: config, text tokenizer, action tokenizer, dataset statistics."""
+    assets = os.path.join(out, "assets")
+    tmp = assets + f".tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    toks.text.save(os.path.join(tmp, "text"))
+    if cfg.tokenizer.action == "vq":
+        toks.action.save(os.path.join(tmp, "vq"))
+    with open(os.path.join(tmp, "stats.json"), "w") as f:
+        json.dump(ds.stats, f, indent=1)
+    with open(os.path.join(tmp, "config.yaml"), "w") as f:
+        f.write(cfg.to_yaml())
+    shutil.rmtree(assets, ignore_errors=True)
+    os.replace(tmp, assets)
+    _atomic_write(os.path.join(out, "config.yaml"), cfg.to_yaml())
+
+
+def _atomic_write(path: str, text: str) -> None:
+    tmp = path + f".tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------
+# Train state and step
+# ----------------------------------------------------------------------------------------
+
+
+def padded_vocab(n: int, multiple: int = 128) -> int:
+    return int(math.ceil(n / multiple) * multiple)
+
+
+def make_optimizer(cfg: Config, steps: int):
+    import optax
+
+    t = cfg.train
+    warmup = min(t.warmup_steps, max(steps - 1, 0))
+    if t.schedule == "cosine":
+        sched = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, max(warmup, 1), max(steps, warmup + 1),
+                                                   end_value=t.learning_rate * t.end_lr_fraction)
+    elif t.schedule == "constant":
+        sched = optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, max(warmup, 1)),
+                                      optax.constant_schedule(t.learning_rate)], [max(warmup, 1)])
+    else:
+        raise UserError(f"train.schedule={t.schedule!r}: valid values are 'cosine' and 'constant'")
+    decay_mask = lambda params: __import__("jax").tree_util.tree_map(lambda p: p.ndim >= 2, params)
+    tx = optax.chain(optax.clip_by_global_norm(t.grad_clip),
+                     optax.adamw(sched, b1=0.9, b2=0.95, eps=1e-8, weight_decay=t.weight_decay, mask=decay_mask))
+    return tx, sched
+
+
+def loss_and_metrics(logits, tokens, loss_mask, kind):
+    """Next-token cross-entropy over loss tokens, plus per-kind losses and teacher-forced accuracies."""
+    import jax
+    import jax.numpy as jnp
+
+    from ecot_jax.recipes import KIND
+
+    logits = logits[:, :-1].astype(jnp.float32)
+    targets = tokens[:, 1:]
+    mask = loss_mask[:, 1:].astype(jnp.float32)
+    kind = kind[:, 1:]
+    logz = jax.nn.logsumexp(logits, axis=-1)
+    tgt_logit = jnp.take_along_axis(logits, targets[..., None], axis=-1)[..., 0]
+    nll = logz - tgt_logit
+    correct = (jnp.argmax(logits, -1) == targets).astype(jnp.float32)
+    n = jnp.maximum(mask.sum(), 1.0)
+    loss = (nll * mask).sum() / n
+    metrics = {"loss": loss, "loss_tokens": mask.sum()}
+    for name, kinds in (("action", (KIND["action"],)), ("reasoning", (KIND["reasoning"],))):
+        m = mask * jnp.isin(kind, jnp.asarray(kinds)).astype(jnp.float32)
+        cnt = m.sum()
+        metrics[f"{name}_loss"] = (nll * m).sum() / jnp.maximum(cnt, 1.0)
+        metrics[f"{name}_acc"] = (correct * m).sum() / jnp.maximum(cnt, 1.0)
+        metrics[f"{name}_tokens"] = cnt
+    return loss, metrics
+
+
+class Trainer:
+    """Owns the model, mesh, optimizer and the jitted step of one training stage."""
+
+    def __init__(self, cfg: Config, vocab_size: int, steps: int, mesh):
+        import jax
+        import jax.numpy as jnp
+
+        from ecot_jax.model.vla import VLA
+        from ecot_jax.parallel import param_shardings
+
+        self.cfg = cfg
+        self.mesh = mesh
+        self.vocab = padded_vocab(vocab_size)
+        self.model = VLA(cfg.model, vocab_size=self.vocab, image_size=cfg.sim.image_size)
+        self.tx, self.schedule = make_optimizer(cfg, steps)
+        s = cfg.sim.image_size
+        dummy_img = jnp.zeros((1, s, s, 3), jnp.uint8)
+        dummy_tok = jnp.zeros((1, 8), jnp.int32)
+        self._init_args = (dummy_img, dummy_tok)
+        abstract = jax.eval_shape(self.model.init, jax.random.PRNGKey(0), *self._init_args)
+        self.param_shardings = param_shardings(abstract["params"], mesh, cfg.train.mesh)
+        self.abstract_params = jax.tree_util.tree_map(
+            lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+            __import__("flax").linen.meta.unbox(abstract["params"]), self.param_shardings)
+        self._step_fns: dict = {}
+
+    # -- state -------------------------------------------------------------------------------
+    def init_params(self, seed: int):
+        import jax
+        import flax.linen as nn
+
+        def init(key):
+            return nn.meta.unbox(self.model.init(key, *self._init_args))["params"]
+
+        return jax.jit(init, out_shardings=self.param_shardings)(jax.random.PRNGKey(seed))
+
+    def init_state(self, params):
+        import jax
+        import jax.numpy as jnp
+
+        opt_state = jax.jit(self.tx.init)(params)
+        step = jax.device_put(jnp.zeros((), jnp.int32), _replicated(self.mesh))
+        return {"params": params, "opt_state": opt_state, "step": step}
+
+    def abstract_state(self):
+        """Shapes and shardings of the whole train state, without materialising it."""
+        import jax
+
+        init = jax.jit(lambda p: self.init_state(p), in_shardings=(self.param_shardings,))
+        compiled = init.lower(self.abstract_params).compile()
+        shapes = jax.eval_shape(lambda p: self.init_state(p), self.abstract_params)
+        shardings = compiled.output_shardings
+        return jax.tree_util.tree_map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
+                                      shapes, shardings)
+
+    # -- step --------------------------------------------------------------------------------
+    def step_fn(self, state_shardings):
+        import jax
+
+        key = "step"
+        if key in self._step_fns:
+            return self._step_fns[key]
+        from ecot_jax.parallel import batch_sharding
+
+        accum = self.cfg.train.grad_accum
+        model, tx = self.model, self.tx
+
+        def loss_fn(params, batch):
+            logits = model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0)
+            loss, metrics = loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
+            return loss, metrics
+
+        def train_step(state, batch, rng):
+            del rng  # the model has no stochastic layers; kept for the contract
+            params = state["params"]
+            if accum == 1:
+                (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+            else:
+                micro = jax.tree_util.tree_map(lambda x: x.reshape(accum, x.shape[0] // accum, *x.shape[1:]), batch)
+
+                def body(carry, mb):
+                    g_acc, m_acc = carry
+                    (l, m), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                    return (jax.tree_util.tree_map(jax.numpy.add, g_acc, g),
+                            jax.tree_util.tree_map(jax.numpy.add, m_acc, m)), None
+
+                zeros_g = jax.tree_util.tree_map(jax.numpy.zeros_like, params)
+                first = jax.tree_util.tree_map(lambda x: x[0], micro)
+                m0 = jax.eval_shape(lambda: loss_fn(params, first)[1])
+                zeros_m = jax.tree_util.tree_map(lambda s: jax.numpy.zeros(s.shape, s.dtype), m0)
+                (grads, metrics), _ = jax.lax.scan(body, (zeros_g, zeros_m), micro)
+                grads = jax.tree_util.tree_map(lambda g: g / accum, grads)
+                metrics = jax.tree_util.tree_map(lambda m: m / accum, metrics)
+            import optax
+
+            updates, opt_state = tx.update(grads, state["opt_state"], params)
+            params = optax.apply_updates(params, updates)
+            metrics["grad_norm"] = optax.tree.norm(grads)
+            metrics["lr"] = self.schedule(state["step"])
+            return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, metrics
+
+        bs = {k: batch_sharding(self.mesh, nd) for k, nd in (("images", 4), ("tokens", 2), ("loss_mask", 2), ("kind", 2))}
+        fn = jax.jit(train_step, in_shardings=(state_shardings, bs, _replicated(self.mesh)),
+                     out_shardings=(state_shardings, _replicated(self.mesh)), donate_argnums=(0,))
+        self._step_fns[key] = fn
+        return fn
+
+
+def _replicated(mesh):
+    from ecot_jax.parallel import replicated
+
+    return replicated(mesh)
+
+
+# ----------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------
+
+
+def checkpoint_manager(out: str, cfg: Config):
+    import orbax.checkpoint as ocp
+
+    opts = ocp.CheckpointManagerOptions(max_to_keep=cfg.train.keep_checkpoints,
+                                        enable_async_checkpointing=cfg.train.async_checkpoint, create=True)
+    return ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")), options=opts)
+
+
+# ----------------------------------------------------------------------------------------
+# Main loop
+# ----------------------------------------------------------------------------------------
+
+
+class MetricsLog:
+    """metrics.jsonl (truncated to the resume step) and TensorBoard, on process 0 only."""
+
+    def __init__(self, out: str, cfg: Config, resume_step: int, enabled: bool):
+        self.enabled = enabled
+        self.path = os.path.join(out, "metrics.jsonl")
+        self.tb = None
+        if not enabled:
+            return
+        if os.path.exists(self.path):
+            keep = []
+            with open(self.path) as f:
+                for line in f:
+                    try:
+                        if json.loads(line).get("step", 0) <= resume_step:
+                            keep.append(line)
+                    except json.JSONDecodeError:
+                        pass
+            _atomic_write(self.path, "".join(keep))
+        if cfg.train.tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+
+                self.tb = SummaryWriter(os.path.join(out, "tb"))
+            except ImportError:
+                log.warning("tensorboardX not installed: no TensorBoard events")
+
+    def write(self, rec: dict) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        if self.tb is not None:
+            for k, v in rec.items():
+                if isinstance(v, (int, float)) and k != "step":
+                    self.tb.add_scalar(f"{rec.get('stage', 'train')}/{k}", v, rec["step"])
+            self.tb.flush()
+
+    def close(self):
+        if self.tb is not None:
+            self.tb.close()
+
+
+def peak_flops() -> Optional[float]:
+    import jax
+
+    kind = jax.devices()[0].device_kind
+    for k, v in PEAK_FLOPS.items():
+        if k.lower() in kind.lower():
+            return v
+    return None
+
+
+def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
+          stop_after: Optional[int] = None) -> dict:
+    """Run every stage of `cfg.recipe.name`; returns a summary (final metrics, paths).
+
+    `stop_after` ends the run after that many global steps (used by tests to simulate an
+    interruption; checkpoints are written as usual).
+    """
+    import jax
+    import jax.numpy as jnp
+    from tqdm import tqdm
+
+    from ecot_jax import recipes
+    from ecot_jax.data.loader import Loader
+    from ecot_jax.data.store import open_dataset
+    from ecot_jax.model.vla import model_flops_per_token
+    from ecot_jax.parallel import batch_divisor, describe_mesh, host_local_to_global, make_mesh
+
+    rname = cfg.recipe.name
+    if rname not in RECIPES:
+        raise UserError(f"recipe {rname!r} is not one of {', '.join(RECIPES)}")
+    out = cfg.out or os.path.join("runs", rname)
+    cfg = cfg.replace(out=out)
+    is_main = jax.process_index() == 0
+    os.makedirs(out, exist_ok=True)
+    check_same_config_everywhere(cfg)
+
+    data_dir = data_dir or cfg.data.path or ensure_default_dataset(cfg)
+    if not os.path.isdir(data_dir):
+        raise UserError(f"--data {data_dir}: no such dataset directory")
+    ds = open_dataset(data_dir)
+    cfg = cfg.replace(data=dataclasses.replace(cfg.data, path=os.path.abspath(data_dir)))
+    img_h, img_w = ds.image_shape[:2]
+    if img_h != img_w:
+        raise UserError(f"dataset {data_dir} has {img_h}x{img_w} images; the model takes square images")
+    if cfg.sim.image_size != img_h:
+        log.info("dataset images are %dx%d: setting sim.image_size=%d", img_h, img_w, img_h)
+        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=img_h))
+    toks = prepare_tokenizers(cfg, ds, data_dir, out)
+    if is_main:
+        write_assets(out, cfg, toks, ds)
+        log.info("dataset %s (%d steps, %d episodes); config saved to %s", data_dir, len(ds), ds.num_episodes,
+                 os.path.join(out, "config.yaml"))
+
+    mesh = make_mesh(cfg.train.mesh)
+    stages = recipes.stages(rname, cfg.train, cfg.recipe)
+    mult = recipes.batch_multiplier(rname)
+    global_batch = cfg.train.batch_size * mult
+    if global_batch % (batch_divisor(mesh) * cfg.train.grad_accum):
+        raise UserError(f"train.batch_size={cfg.train.batch_size} (x{mult} for {rname}) must be divisible by "
+                        f"data*fsdp={batch_divisor(mesh)} times train.grad_accum={cfg.train.grad_accum}")
+    local_batch = global_batch // jax.process_count()
+    total_steps = sum(s for _, s in stages)
+    log.info("recipe %s: stages %s; global batch %d; mesh %s", rname, stages, global_batch, describe_mesh(mesh))
+
+    mngr = checkpoint_manager(out, cfg)
+    start_step = 0
+    latest = mngr.latest_step() if resume else None
+    if resume and latest is None:
+        log.info("--resume: no checkpoint in %s/checkpoints, starting from scratch", out)
+    if latest is not None:
+        start_step = int(latest)
+    elif not resume and mngr.latest_step() is not None:
+        raise UserError(f"{out}/checkpoints already holds step {mngr.latest_step()}; pass --resume to continue "
+                        f"or choose another --out")
+    mlog = MetricsLog(out, cfg, start_step, enabled=is_main)
+    pf = peak_flops()
+    n_img = (cfg.sim.image_size // cfg.model.patch) ** 2
+
+    state = None
+    summary: dict = {"out": out, "recipe": rname, "stages": stages}
+    stage_start = 0
+    last_metrics: dict = {}
+    for stage_idx, (stage_name, stage_steps) in enumerate(stages):
+        stage_end = stage_start + stage_steps
+        if start_step >= stage_end and stage_idx < len(stages) - 1:
+            stage_start = stage_end
+            continue
+        trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh)
+        abstract = trainer.abstract_state()
+        state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
+        if state is None:
+            if start_step > 0:
+                import orbax.checkpoint as ocp
+
+                log.info("resuming from step %d", start_step)
+                state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
+            else:
+                state = trainer.init_state(trainer.init_params(cfg.train.seed))
+        if int(state["step"]) == stage_start and stage_idx > 0:
+            # New stage (pretrain stage 2): parameters carry over, the optimiser starts fresh.
+            log.info("stage %s: fresh optimiser from the previous stage's parameters", stage_name)
+            fresh = trainer.init_state(state["params"])
+            state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
+        state = jax.device_put(state, state_sh)
+        step_fn = trainer.step_fn(state_sh)
+        layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
+        local_start = int(state["step"]) - stage_start
+        loader = Loader(ds, layout_fn, batch_size=global_batch, seed=cfg.train.seed * 1000 + stage_idx,
+                        buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len, action_codes=toks.action_codes,
+                        process_index=jax.process_index(), process_count=jax.process_count(),
+                        prefetch=cfg.data.prefetch, start_step=local_start,
+                        drop_no_reasoning=cfg.data.drop_no_reasoning, pad_id=toks.text.pad_id,
+                        bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
+        remaining = stage_steps - local_start
+        if stop_after is not None:
+            remaining = min(remaining, max(0, stop_after - (stage_start + local_start)))
+        bar = tqdm(total=stage_steps, initial=local_start, desc=f"{rname}:{stage_name}", disable=not is_main,
+                   dynamic_ncols=True, mininterval=2.0)
+        it = iter(loader)
+        t_last, n_last, tok_last = time.perf_counter(), 0, 0
+        pending = None
+        for _ in range(remaining):
+            lstep, batch = next(it)
+            gstep = stage_start + lstep
+            gbatch = host_local_to_global(batch, mesh)
+            rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)
+            state, metrics = step_fn(state, gbatch, rng)
+            n_last += 1
+            tok_last += global_batch * (n_img + batch["tokens"].shape[1])
+            done = gstep + 1
+            if done % cfg.train.log_every == 0 or lstep + 1 == stage_steps:
+                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                dt = (time.perf_counter() - t_last) / max(n_last, 1)
+                rec = {"step": done, "stage": stage_name, **m, "step_time": dt,
+                       "samples_per_s": global_batch / dt, "tokens_per_s": tok_last / n_last / dt,
+                       "padding_fraction": loader.padding_fraction}
+                fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1])
+                if pf:
+                    rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
+                mlog.write(rec)
+                last_metrics = rec
+                bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
+                if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
+                    log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f reasoning acc %.3f "
+                             "| %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"], m["action_loss"],
+                             m["action_acc"], m["reasoning_acc"], rec["samples_per_s"])
+                t_last, n_last, tok_last = time.perf_counter(), 0, 0
+            if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
+                mngr.save(done, args=__import__("orbax.checkpoint").checkpoint.args.StandardSave(state))
+            bar.update(1)
+        bar.close()
+        loader.close()
+        stage_start = stage_end
+        if stop_after is not None and int(state["step"]) >= stop_after:
+            break
+    mngr.wait_until_finished()
+    mlog.close()
+    summary["final_step"] = int(state["step"]) if state is not None else start_step
+    summary["metrics"] = last_metrics
+    summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
+    if is_main:
+        _atomic_write(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
+    return summary
+
+
+def _bucket_sync(local_len: int) -> int:
+    """Multi-process: every process pads its slice of the batch to the longest length of any."""
+    import jax.numpy as jnp
+    from jax.experimental import multihost_utils
+
+    return int(np.max(np.asarray(multihost_utils.process_allgather(jnp.asarray(local_len, jnp.int32)))))
+
+
+def check_same_config_everywhere(cfg: Config) -> None:
+    """Processes that disagree on the config stop with a clear error instead of hanging."""
+    import jax
+
+    if jax.process_count() == 1:
+        return
+    import jax.numpy as jnp
+    from jax.experimental import multihost_utils
+
+    digest = np.frombuffer(hashlib.sha256(cfg.to_yaml().encode()).digest()[:8], np.uint32).astype(np.int64)
+    allv = np.asarray(multihost_utils.process_allgather(jnp.asarray(digest)))
+    if not (allv == allv[0]).all():
+        bad = [i for i in range(len(allv)) if not (allv[i] == allv[0]).all()]
+        raise UserError(f"process(es) {bad} have a different config from process 0 "
+                        f"(check --config/--set on every process)")
+
+
+def build_parser():
+    p = make_parser("python -m ecot_jax.train", "Train a VLA policy with an ECoT-Lite recipe.")
+    p.add_argument("--recipe", default=None, choices=RECIPES, help="training recipe (default: recipe.name)")
+    p.add_argument("--data", default=None, metavar="DIR", help="dataset dir (default: the cached built-in one)")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in OUT")
+    p.add_argument("--coordinator", default=None, help="multi-process: coordinator host:port")
+    p.add_argument("--num-processes", type=int, default=None, help="multi-process: number of processes")
+    p.add_argument("--process-id", type=int, default=None, help="multi-process: this process's id")
+    p.add_argument("--stop-after", type=int, default=None, help=argparse_suppress())
+    return p
+
+
+def argparse_suppress():
+    import argparse
+
+    return argparse.SUPPRESS
+
+
+@main_wrapper
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    from ecot_jax.parallel import maybe_initialize_distributed
+
+    maybe_initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    extra = [f"recipe.name={args.recipe}"] if args.recipe else []
+    cfg = resolve_config(args, extra, echo=True)
+    summary = train(cfg, data_dir=args.data, resume=args.resume, stop_after=args.stop_after)
+    m = summary.get("metrics", {})
+    print(f"done: {summary['final_step']} steps, loss {m.get('loss', float('nan')):.4f}, "
+          f"action acc {m.get('action_acc', float('nan')):.3f}; checkpoints in {summary['checkpoint_dir']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

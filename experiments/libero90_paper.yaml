@@ -1,0 +1,36 @@
+# The paper's full LIBERO-90 grid (ECoT-Lite, PAPER.md): a MiniVLA-sized model (Qwen2.5-0.5B
+# LM shape + ViT), 50 demonstrations per task, 200k steps at batch 128 (co-training 256),
+# reasoning pre-training 100k + 200k steps, 50 trials per task on all three variants.
+# For users with the compute (about 8 H100s for several days):
+#   python -m ecot_jax.data.generate --suite libero90 --demos-per-task 50 --out data/libero90
+#   python -m ecot_jax.sweep experiments/libero90_paper.yaml
+name: libero90_paper
+preset: minivla
+data: data/libero90
+set:
+  sim.suite: libero90
+  sim.image_size: 224
+  train.steps: 200000
+  train.batch_size: 128
+  train.learning_rate: 2.0e-4
+  train.warmup_steps: 2000
+  train.ckpt_every: 10000
+  recipe.reasoning_steps: 100000
+  recipe.think_min: 50
+  recipe.think_max: 350
+  recipe.max_len: 768
+  recipe.buckets: [64, 128, 256, 512, 768]
+  tokenizer.vq_steps: 20000
+eval:
+  suite: libero90
+  seeds: 50
+  splits: [standard, perturb, distractors]
+  max_new_tokens: 400
+runs:
+  - {name: ecot, recipe: ecot, modes: [reason]}
+  - {name: vla, recipe: vla, modes: [direct]}
+  - {name: pretrain, recipe: pretrain, modes: [direct]}
+  - {name: cotrain, recipe: cotrain, modes: [direct]}
+  - {name: dropout, recipe: dropout, modes: [direct, reason]}
+  - {name: scaffold, recipe: scaffold, modes: [direct]}
+  - {name: thinking, recipe: thinking, modes: ["thinking:100", "thinking:200", "thinking:300"]}

@@ -1,0 +1,123 @@
+"""Trainer: every recipe trains, the model can learn, resume is exact, sharded == single device."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import run_py, write_synthetic_dataset
+
+FAST = ["model.preset=tiny", "sim.image_size=32", "model.patch=16", "train.batch_size=8", "train.log_every=1",
+        "train.warmup_steps=5", "tokenizer.text_vocab=300", "tokenizer.vq_codes=32", "tokenizer.vq_latent=32",
+        "tokenizer.vq_hidden=32", "tokenizer.vq_steps=150", "tokenizer.vq_batch=64", "recipe.max_len=128",
+        "recipe.buckets=[32, 64, 128]", "recipe.think_min=4", "recipe.think_max=12", "train.tensorboard=false",
+        "train.async_checkpoint=false", "data.prefetch=1"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return write_synthetic_dataset(str(tmp_path_factory.mktemp("synth") / "ds"))
+
+
+def _cfg(out, extra=()):
+    from ecot_jax.config import load_config
+
+    return load_config(overrides=FAST + list(extra) + [f"out={out}"])
+
+
+def _losses(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [(r["step"], r["loss"]) for r in map(json.loads, f)]
+
+
+@pytest.mark.parametrize("recipe", ["vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking"])
+def test_every_recipe_trains_from_the_cli(recipe, data_dir, tmp_path):
+    from ecot_jax.train import main
+
+    out = str(tmp_path / recipe)
+    args = ["--recipe", recipe, "--data", data_dir, "--out", out, "--set", "train.steps=4",
+            "--set", "recipe.reasoning_steps=2"]
+    for s in FAST:
+        args += ["--set", s]
+    assert main(args) == 0
+    losses = _losses(out)
+    assert losses and all(np.isfinite(l) for _, l in losses)
+    expected_steps = 6 if recipe == "pretrain" else 4
+    assert losses[-1][0] == expected_steps
+    assert os.path.isdir(os.path.join(out, "assets", "text"))
+    assert os.path.exists(os.path.join(out, "assets", "stats.json"))
+    assert os.path.exists(os.path.join(out, "config.yaml"))
+    ck = os.listdir(os.path.join(out, "checkpoints"))
+    assert str(expected_steps) in ck
+
+
+@pytest.mark.parametrize("recipe", ["vla", "ecot"])
+def test_model_learns_actions(recipe, data_dir, tmp_path):
+    from ecot_jax.train import train
+
+    cfg = _cfg(str(tmp_path / recipe), ["train.steps=120", "train.learning_rate=3e-3", f"recipe.name={recipe}",
+                                        "train.ckpt_every=1000", "train.log_every=10"])
+    summary = train(cfg, data_dir=data_dir)
+    with open(os.path.join(cfg.out, "metrics.jsonl")) as f:
+        recs = [json.loads(l) for l in f]
+    best = max(r["action_acc"] for r in recs[-3:])
+    assert best >= 0.85, f"action accuracy only reached {best:.3f}"
+    assert recs[-1]["loss"] < recs[0]["loss"]
+
+
+def test_resume_gives_the_same_losses(data_dir, tmp_path):
+    from ecot_jax.train import train
+
+    extra = ["train.steps=8", "train.ckpt_every=4", "recipe.name=dropout"]
+    full = _cfg(str(tmp_path / "full"), extra)
+    train(full, data_dir=data_dir)
+    part = _cfg(str(tmp_path / "part"), extra)
+    train(part, data_dir=data_dir, stop_after=5)  # "interrupted" after step 5; last checkpoint at 4
+    train(part, data_dir=data_dir, resume=True)
+    a, b = dict(_losses(full.out)), dict(_losses(part.out))
+    assert sorted(a) == sorted(b) == list(range(1, 9))
+    for s in a:
+        assert abs(a[s] - b[s]) < 1e-6, (s, a[s], b[s])
+
+
+def test_bad_inputs_exit_2(tmp_path, capsys):
+    from ecot_jax.train import main
+
+    assert main(["--set", "no.such.key=1"]) == 2
+    assert "no.such.key" in capsys.readouterr().err
+    assert main(["--data", str(tmp_path / "missing"), "--set", "train.steps=1"]) == 2
+    assert "missing" in capsys.readouterr().err
+
+
+SHARDED = r'''
+import json, sys
+sys.path.insert(0, "tests")
+from ecot_jax.config import load_config
+from ecot_jax.train import train
+from test_train import FAST
+data, out, mesh = sys.argv[1], sys.argv[2], sys.argv[3]
+d, f = mesh.split("x")
+cfg = load_config(overrides=FAST + ["train.steps=3", "recipe.name=ecot", f"out={out}", f"train.mesh.data={d}",
+                                    f"train.mesh.fsdp={f}", "train.mesh.shard_threshold=1", "model.dtype=float32"])
+train(cfg, data_dir=data)
+'''
+
+
+def test_sharded_training_matches_single_device(data_dir, tmp_path):
+    import subprocess, sys
+
+    from conftest import ROOT
+
+    results = {}
+    for devices, mesh in ((1, "1x1"), (8, "4x2")):
+        out = str(tmp_path / mesh)
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu",
+                   PYTHONPATH=ROOT)
+        # tokenizers are fitted once into the dataset dir, so both runs share them
+        r = subprocess.run([sys.executable, "-c", SHARDED, data_dir, out, mesh], capture_output=True, text=True,
+                           timeout=900, env=env, cwd=ROOT)
+        assert r.returncode == 0, r.stderr[-4000:]
+        results[mesh] = dict(_losses(out))
+    for s in results["1x1"]:
+        assert abs(results["1x1"][s] - results["4x2"][s]) < 1e-5, (s, results)
