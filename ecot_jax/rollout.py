@@ -125,7 +125,11 @@ class CheckpointPolicy:
         self.run_dir = run_dir
         self.decoder = Decoder(cfg.model, trainer.vocab, cfg.sim.image_size, action_base=int(self.text.action_ids[0]),
                                num_codes=len(self.text.action_ids), marker_id=self.text.action_marker_id,
-                               eos_id=self.text.eos_id)
+                               eos_id=self.text.eos_id,
+                               # never generated: filler, padding, bos, and the vocabulary's padding rows
+                               banned_ids=[self.text.think_id, self.text.pad_id, self.text.bos_id]
+                               + list(range(self.text.vocab_size, trainer.vocab)))
+        self.params = self.decoder.prepare_params(self.params)
         self.image_size = cfg.sim.image_size
         self._prefix_cache: dict[str, np.ndarray] = {}
         self._decode_actions = jax.jit(self._codes_to_actions)
@@ -161,7 +165,7 @@ class CheckpointPolicy:
         out = self.decoder(self.params, images, toks, lengths, rng, max_new_tokens=max_new,
                            temperature=self.temperature)
         actions = np.asarray(self._decode_actions(out.codes))
-        info = {"tokens": np.asarray(out.num_generated), "generated": out.tokens}
+        info = {"tokens": np.asarray(out.num_tokens), "generated": out.tokens}
         return PolicyOutput(actions, info)
 
     def texts(self, generated, counts) -> list[str]:
@@ -224,7 +228,7 @@ class SceneRunner:
             return state, succeeded
 
         self.run_chunk = jax.jit(run_chunk)
-        self.render = jax.jit(lambda st: self.renderer.render_data(env.mjx_data(st))["rgb"])
+        self.render = jax.jit(lambda st: self.renderer.render_data(st.data)["rgb"])
 
     def reset(self, task_idx: np.ndarray, seeds: np.ndarray, split: str):
         import jax.numpy as jnp

@@ -25,12 +25,14 @@ def run_py(code: str, devices: int = 8, timeout: float = 600, env_extra: dict | 
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, env=env)
 
 
-def write_synthetic_dataset(path: str, episodes_per_task: int = 3, steps: int = 12, image_size: int = 32,
+def write_synthetic_dataset(path: str, episodes_per_task: int = 2, steps: int = 40, image_size: int = 32,
                             seed: int = 0) -> str:
     """A small dataset whose actions are predictable from the image and the instruction.
 
-    Four tasks, each with its own image colour and its own action pattern; every step carries a
-    reasoning record (some steps left without, to exercise the "no reasoning" paths).
+    Four tasks, each with its own image colour and its own constant motion (so each task's
+    10-step chunks are the same until the episode's last 9 steps, whose padded chunks the
+    image's step-dependent band tells apart); every step carries a reasoning record (one step
+    per task left without, to exercise the "no reasoning" paths).
     """
     import numpy as np
 
@@ -50,9 +52,9 @@ def write_synthetic_dataset(path: str, episodes_per_task: int = 3, steps: int = 
             img[:, : image_size // 4] = (255 * (np.arange(steps)[:, None, None] / steps)).astype(np.uint8)[..., None]
             t = np.arange(steps) / steps
             act = np.zeros((steps, 7), np.float32)
-            act[:, :3] = np.asarray(direction, np.float32) * (1 - t[:, None])
-            act[:, 3:6] = 0.01 * rng.standard_normal((steps, 3))
-            act[:, 6] = np.where(t < 0.5, -1.0, 1.0)
+            act[:, :3] = np.asarray(direction, np.float32)
+            act[:, 3:6] = 0.1 * np.asarray(direction[::-1], np.float32)
+            act[:, 6] = 1.0 if ti % 2 else -1.0
             prop = np.zeros((steps, 8), np.float32)
             prop[:, :3] = np.cumsum(act[:, :3], 0) * 0.05
             reasoning = []

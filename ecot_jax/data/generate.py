@@ -1,0 +1,465 @@
+"""Demonstration generation: the scripted expert in the batched MJX env, recorded and annotated.
+
+    python -m ecot_jax.data.generate --suite core --demos-per-task 4 --out DIR [--split standard]
+        [--seed 0] [--config FILE] [--set sim.image_size=64 ...]
+
+    info = generate_dataset("core", 4, "DIR", cfg)          # the Python API (the trainer's cache)
+
+For each scene of the suite, all its tasks x demos run as one vmapped batch, in waves of
+`data.gen_batch` environments. One control step (expert act + env step + camera render +
+object boxes + gripper pixel) is a single jitted function, and the episode loop is a
+`lax.scan` over chunks of `SCAN_CHUNK` steps, so the whole rollout stays on the device (the
+accelerator when there is one, else the CPU); only each finished chunk comes to the host.
+
+The episode: `sim.settle_steps` no-op steps (gripper open, not recorded), then the expert
+until the task's goal holds or `sim.max_steps` steps have passed. A successful episode is
+recorded up to and including its success step plus `POST_SUCCESS_STEPS` (8 = 0.4 s at 20 Hz)
+more steps of the expert, so the release and the start of the retreat are visible (the
+goal usually holds while the object is still in the fingers). Only successful episodes are
+kept, as in the paper; `DIR/info.json["generation"]` counts the episodes and steps kept and
+dropped per task.
+
+Each recorded step holds: the camera image (sim.image_size), proprioception (the env's 8
+numbers: end-effector pose and gripper opening), the 7-D action, the instruction, and one
+`ReasoningRecord` made on the host by `ecot_jax.data.annotate` from privileged facts
+(gripper pixel, visible-object boxes, object positions, the expert's phase).
+
+Seeds: demo `d` of a run with `--seed S` resets its environment with
+`DEMO_SEED_OFFSET + S * MAX_DEMOS_PER_TASK + d`. Evaluation uses seeds
+`eval.seed_start + 0..eval.seeds-1` (0..49 by default), so demonstrations never start
+from an evaluation initial state as long as evaluation seeds stay below `DEMO_SEED_OFFSET`.
+
+Resume: each wave is flushed as one atomic shard, so after an interruption the same command
+(same DIR) skips every (task, demo) already on disk (`DatasetWriter.done_keys`) and every
+demo already recorded as dropped, and continues; the dataset is complete once `info.json`
+exists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import time
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.config import Config
+from ecot_jax.data import annotate
+
+log = logging.getLogger(__name__)
+
+DEMO_SEED_OFFSET = 1_000_000  # demo seeds live at and above this; evaluation seeds below it
+MAX_DEMOS_PER_TASK = 100_000  # seed stride between runs with different --seed
+POST_SUCCESS_STEPS = 8  # steps recorded after the success step (release visible)
+SCAN_CHUNK = 40  # control steps per on-device lax.scan chunk
+SPLITS = ("standard", "perturb", "distractors")
+
+
+def demo_seed(seed: int, demo: int) -> int:
+    """The environment seed of demo `demo` of a run with `--seed seed` (see the docstring)."""
+    if not 0 <= demo < MAX_DEMOS_PER_TASK:
+        raise UserError(f"demo index {demo} out of range 0..{MAX_DEMOS_PER_TASK - 1}")
+    s = DEMO_SEED_OFFSET + int(seed) * MAX_DEMOS_PER_TASK + int(demo)
+    if not 0 <= seed or s >= 2**31:
+        raise UserError(f"--seed {seed} is out of range: use 0..{(2**31 - DEMO_SEED_OFFSET) // MAX_DEMOS_PER_TASK - 1}")
+    return s
+
+
+# --------------------------------------------------------------------------------------
+# What the annotator needs to know about a scene: entities and the phases of each task
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneTables:
+    """Host tables of one scene: entities with a position source, boxable bodies, phases."""
+
+    names: tuple[str, ...]  # entity display names (objects, fixtures, parts)
+    body_ids: np.ndarray  # int32[n]: body whose xpos is the entity's position, or -1
+    site_ids: np.ndarray  # int32[n]: site whose xpos is the position (when body_ids is -1)
+    boxed: tuple[int, ...]  # entity indices that get boxes (objects and fixtures)
+    box_geoms: tuple[tuple[int, ...], ...]  # their geom ids (renderer segmentation)
+    phase_kinds: tuple[tuple[str, ...], ...]  # per task: Subtask kind of each phase
+    phase_objects: tuple[tuple[int, ...], ...]  # per task: entity index of each phase's object
+    phase_targets: tuple[tuple[int, ...], ...]  # per task: entity index of each phase's destination
+
+
+def scene_tables(env, renderer) -> SceneTables:
+    """Entities (objects, fixtures, their parts) and per-task phase metadata for annotation."""
+    import mujoco
+
+    m = env.mj_model
+    cs = env.cs
+    names: list[str] = []
+    bodies: list[int] = []
+    sites: list[int] = []
+    index: dict[str, int] = {}
+
+    def add(key: str, display: str, body: int = -1, site: int = -1) -> int:
+        index[key] = len(names)
+        names.append(display)
+        bodies.append(body)
+        sites.append(site)
+        return index[key]
+
+    for body_name, display in zip(env.object_bodies, env.object_names):
+        add(body_name, display, body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body_name))
+    for it in cs.spec.fixtures:
+        add(it.name, cs.assets[it.name].display, body=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, it.name))
+    boxed = tuple(range(len(names)))
+    box_geoms = tuple(tuple(g) for g in renderer.object_geom_ids(list(env.object_bodies) +
+                                                                  [it.name for it in cs.spec.fixtures]))
+    grip_of: dict[str, int] = {}
+    for pname, part in cs.parts.items():
+        site_name = (part.region_site or part.site) if part.kind == "region" else part.site
+        site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site_name)
+        add(pname, part.display, site=site)
+        if part.kind != "region":  # what the fingers hold: "handle of the top drawer", "knob of the stove"
+            word = "knob" if part.kind == "knob" else "handle"
+            grip_of[pname] = add(pname + "/grip", f"{word} of the {part.display}", site=site)
+
+    kinds, objs, tgts = [], [], []
+    for task in env.tasks:
+        k_, o_, t_ = [], [], []
+        for prim in task.program:
+            if prim.kind == "pick_place":
+                o, t = index[prim.obj], index[prim.target]
+                k_ += ["reach", "grasp", "carry", "release"]
+                o_ += [o, o, o, o]
+                t_ += [-1, t, t, t]
+            else:
+                part = index[prim.target]
+                grip = grip_of.get(prim.target, part)
+                k_ += ["reach_handle", "grasp_handle", prim.kind, "release_handle"]
+                o_ += [grip, grip, part, grip]
+                t_ += [part, part, -1, part]
+        if len(k_) != len(task.plan):
+            raise ValueError(f"task {task.name}: {len(task.plan)} plan phrases but {len(k_)} expert phases")
+        kinds.append(tuple(k_))
+        objs.append(tuple(o_))
+        tgts.append(tuple(t_))
+    return SceneTables(tuple(names), np.asarray(bodies, np.int32), np.asarray(sites, np.int32), boxed, box_geoms,
+                       tuple(kinds), tuple(objs), tuple(tgts))
+
+
+# --------------------------------------------------------------------------------------
+# The on-device rollout: one jitted control step, scanned in chunks
+# --------------------------------------------------------------------------------------
+
+
+def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = SCAN_CHUNK):
+    """A jitted fn(state, expert_state, keys, t0) -> ((state, expert_state), record) running
+    `chunk` control steps from step t0; record arrays have a leading [chunk, B] (observation
+    before the action; `success` is the latched goal flag after the step). `keys` [B] are
+    per-episode keys: step t's expert noise is `fold_in(keys[b], t)`, so an episode does not
+    depend on which others share its batch (resume gives the same demonstrations)."""
+    import jax
+    import jax.numpy as jnp
+
+    use_body = jnp.asarray(tables.body_ids >= 0)
+    body_ids = jnp.asarray(np.maximum(tables.body_ids, 0))
+    site_ids = jnp.asarray(np.maximum(tables.site_ids, 0))
+    box_geoms = [list(g) for g in tables.box_geoms]
+    proprio = jax.vmap(env.proprio_single)
+    step = jax.vmap(env.step_single)
+    act = jax.vmap(expert.act_single)
+
+    def control(carry, t, keys):
+        state, es = carry
+        d = state.data
+        obs = renderer.render_data(d)
+        boxes, visible = renderer.boxes(obs["seg"], box_geoms)
+        uv, gvis = renderer.gripper_pixel(obs["seg"])
+        pos = jnp.where(use_body[None, :, None], d.xpos[:, body_ids], d.site_xpos[:, site_ids])
+        rec = {"image": obs["rgb"], "proprio": proprio(state), "boxes": boxes, "visible": visible,
+               "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
+        es, action, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t))
+        state = step(state, action)
+        rec.update(action=action, phase=phase, success=state.success)
+        return (state, es), rec
+
+    @jax.jit
+    def run_chunk(state, es, keys, t0):
+        ts = t0 + jnp.arange(chunk, dtype=jnp.int32)
+        return jax.lax.scan(lambda c, t: control(c, t, keys), (state, es), ts)
+
+    return run_chunk
+
+
+def episode_keys(env, task_idx: np.ndarray, seeds: np.ndarray):
+    """Per-episode expert-noise keys [B], from (task, seed) only."""
+    import jax
+    import jax.numpy as jnp
+
+    ids = np.array([env.tasks[int(t)].stable_id & 0x7FFFFFFF for t in task_idx], np.int64)
+    base = jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) & 0x7FFFFFFF, jnp.uint32))
+    return jax.vmap(jax.random.fold_in)(base, jnp.asarray(ids, jnp.uint32))
+
+
+def rollout_wave(env, expert, run_chunk, task_idx: np.ndarray, seeds: np.ndarray, split: str,
+                 max_steps: int, settle_steps: int) -> tuple[dict, np.ndarray]:
+    """Run one batch of episodes; returns (host records [T, B, ...], success step int[B], -1 = failed).
+
+    Stops as soon as every episode has succeeded and run `POST_SUCCESS_STEPS` more steps, or
+    has failed (`max_steps` steps without success)."""
+    state = env.settle(env.reset(task_idx, seeds, split), settle_steps)
+    es = expert.init(state)
+    keys = episode_keys(env, task_idx, seeds)
+    parts: list[dict] = []
+    B = len(task_idx)
+    succ_step = np.full(B, -1, np.int64)
+    t_total = 0
+    while True:
+        (state, es), rec = run_chunk(state, es, keys, np.int32(t_total))
+        rec = {k: np.asarray(v) for k, v in rec.items()}
+        parts.append(rec)
+        s = rec["success"]  # [chunk, B]
+        first = np.where(s.any(0), s.argmax(0) + t_total, -1)
+        new = (succ_step < 0) & (first >= 0) & (first < max_steps)
+        succ_step[new] = first[new]
+        t_total += s.shape[0]
+        finished = np.where(succ_step >= 0, t_total >= succ_step + 1 + POST_SUCCESS_STEPS, t_total >= max_steps)
+        if finished.all() or t_total >= max_steps + POST_SUCCESS_STEPS:
+            break
+    out = {k: np.concatenate([p[k] for p in parts], 0) for k in parts[0]}
+    return out, succ_step
+
+
+# --------------------------------------------------------------------------------------
+# Host side: records -> annotated episodes
+# --------------------------------------------------------------------------------------
+
+
+def _euler_to_mat(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) [..., 3, 3] (the env's mount order), numpy."""
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def episode_facts(task, tables: SceneTables, task_idx: int, rec: dict, b: int, length: int,
+                  axes: np.ndarray, success_step: Optional[int], finger_open: float) -> annotate.EpisodeFacts:
+    """The annotator's view of episode `b` of a wave (its first `length` steps)."""
+    L = length
+    prop = rec["proprio"][:L, b].astype(np.float64)  # xyz, roll, pitch, yaw, opening, grip cmd
+    n = len(tables.names)
+    k = len(tables.boxed)
+    boxes = np.full((L, n, 4), -1, np.int64)
+    visible = np.zeros((L, n), bool)
+    boxes[:, :k] = rec["boxes"][:L, b]
+    visible[:, :k] = rec["visible"][:L, b]
+    return annotate.EpisodeFacts(
+        instruction=task.instruction, task=task.name, subtasks=tuple(task.plan),
+        phase=rec["phase"][:L, b].astype(np.int64), ee_pos=prop[:, :3],
+        gripper_open=np.clip(prop[:, 6] / (2.0 * finger_open), 0.0, 1.0),
+        object_names=tables.names, object_pos=rec["pos"][:L, b].astype(np.float64), boxes=boxes,
+        visible=visible, gripper_px=rec["gripper"][:L, b].astype(np.int64),
+        ee_rot=_euler_to_mat(prop[:, 5], prop[:, 4], prop[:, 3]), axes=axes,
+        phase_objects=tables.phase_objects[task_idx], phase_targets=tables.phase_targets[task_idx],
+        phase_kinds=tables.phase_kinds[task_idx], success_step=success_step)
+
+
+# --------------------------------------------------------------------------------------
+# The dataset
+# --------------------------------------------------------------------------------------
+
+
+def _read_previous_generation(out_dir: str) -> Optional[dict]:
+    """The "generation" record of an interrupted run (store's shards/info_extra.json), if any."""
+    import json
+
+    p = os.path.join(out_dir, "shards", "info_extra.json")
+    if not os.path.exists(p):
+        return None
+    with open(p) as f:
+        return json.load(f).get("generation")
+
+
+def _summarise(tasks: Sequence[str], kept: dict, dropped: dict) -> dict:
+    per_task = {}
+    for t in tasks:
+        k, d = kept.get(t, {}), dropped.get(t, {})
+        per_task[t] = {"kept": len(k), "dropped": len(d), "kept_steps": int(sum(k.values())),
+                       "dropped_steps": int(sum(d.values()))}
+    tot = {f: int(sum(v[f] for v in per_task.values())) for f in ("kept", "dropped", "kept_steps", "dropped_steps")}
+    return {"per_task": per_task, **tot}
+
+
+def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str = "standard",
+                     seed: int = 0, progress: bool = True, tasks: Optional[Sequence[str]] = None) -> dict:
+    """Generate (or resume) an annotated demonstration dataset; returns info["generation"].
+
+    `tasks` optionally restricts generation to these task names (default: every task of the
+    suite). Uses cfg.sim (image size, settle/max steps, expert noise, rates) and
+    cfg.data (gen_batch, reasoning_generator)."""
+    import jax
+    from tqdm import tqdm
+
+    from ecot_jax.data.store import DatasetWriter
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import make_expert
+    from ecot_jax.sim.render import Renderer
+    from ecot_jax.sim.scenes import FINGER_OPEN
+    from ecot_jax.sim.tasks import get_suite
+
+    try:
+        st = get_suite(suite)
+    except KeyError as e:
+        raise UserError(str(e).strip("'\"")) from None
+    if split not in SPLITS:
+        raise UserError(f"--split {split!r} is not valid; valid splits: {', '.join(SPLITS)}")
+    if not isinstance(demos_per_task, int) or not 1 <= demos_per_task <= MAX_DEMOS_PER_TASK:
+        raise UserError(f"--demos-per-task {demos_per_task!r} must be an integer in 1..{MAX_DEMOS_PER_TASK}")
+    demo_seed(seed, 0)  # validates the seed
+    if cfg.data.gen_batch < 1:
+        raise UserError(f"data.gen_batch={cfg.data.gen_batch} must be >= 1")
+    try:
+        generator = annotate.load_generator(cfg.data.reasoning_generator)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    all_names = [t.name for t in st.tasks]
+    if tasks is not None:
+        unknown = [t for t in tasks if t not in all_names]
+        if unknown:
+            raise UserError(f"unknown task {unknown[0]!r} in suite {suite!r}; valid: {', '.join(all_names)}")
+    selected = [t for t in st.tasks if tasks is None or t.name in tasks]
+    sim = cfg.sim
+    params = {"suite": suite, "split": split, "seed": int(seed), "image_size": int(sim.image_size),
+              "settle_steps": int(sim.settle_steps), "max_steps": int(sim.max_steps),
+              "expert_noise": float(sim.expert_noise), "control_hz": int(sim.control_hz),
+              "physics_dt": float(sim.physics_dt)}
+
+    prev = _read_previous_generation(out_dir)
+    if prev is not None:
+        diff = {k: (prev.get("params", {}).get(k), v) for k, v in params.items()
+                if prev.get("params", {}).get(k) != v}
+        if diff:
+            k, (old, new) = next(iter(diff.items()))
+            raise UserError(f"{out_dir} holds an interrupted run with {k}={old!r}, this run has {k}={new!r}; "
+                            f"use the same settings to resume, or another --out")
+    try:
+        writer = DatasetWriter(out_dir, image_size=sim.image_size, resume=True)
+    except (ValueError, FileExistsError) as e:
+        raise UserError(f"cannot write the dataset to {out_dir}: {e}") from None
+    done = writer.done_keys
+    kept: dict[str, dict[str, int]] = {}
+    dropped: dict[str, dict[str, int]] = {}
+    if prev is not None:  # keep only what is really on disk (a kept entry may precede its shard)
+        for t, dd in prev.get("demos", {}).get("kept", {}).items():
+            kept[t] = {d: n for d, n in dd.items() if (t, int(d)) in done}
+        dropped = {t: dict(dd) for t, dd in prev.get("demos", {}).get("dropped", {}).items()}
+
+    def record_info():
+        gen = {"params": params, "demos_per_task": int(demos_per_task),
+               "demo_seed_offset": DEMO_SEED_OFFSET, "max_demos_per_task": MAX_DEMOS_PER_TASK,
+               "post_success_steps": POST_SUCCESS_STEPS,
+               "seed_rule": "env seed = demo_seed_offset + seed * max_demos_per_task + demo",
+               "reasoning_generator": cfg.data.reasoning_generator or "builtin-templates",
+               "move_rule": dataclasses.asdict(annotate.MOVE_RULE),
+               **_summarise([t.name for t in selected], kept, dropped),
+               "demos": {"kept": kept, "dropped": dropped}}
+        writer.set_info("generation", gen)
+        return gen
+
+    jobs_by_scene: dict[str, list[tuple[int, int]]] = {}
+    for scene in st.scenes:
+        scene_tasks = st.tasks_in_scene(scene)
+        for ti, t in enumerate(scene_tasks):
+            if t not in selected:
+                continue
+            for d in range(demos_per_task):
+                if (t.name, d) in done or str(d) in dropped.get(t.name, {}):
+                    continue
+                jobs_by_scene.setdefault(scene, []).append((ti, d))
+    total = sum(len(j) for j in jobs_by_scene.values())
+    bar = tqdm(total=total, desc=f"generate {suite}", unit="demo", disable=not progress)
+    t_start = time.time()
+    steps_run = 0
+    for scene, jobs in jobs_by_scene.items():
+        env = make_env(suite, scene, sim)
+        expert = make_expert(env, sim.expert_noise)
+        renderer = Renderer(env.mj_model, sim.image_size, sim.image_size, camera="agentview")
+        tables = scene_tables(env, renderer)
+        axes = annotate.camera_axes(renderer.cam_xmat)
+        run_chunk = make_rollout_chunk(env, expert, renderer, tables)
+        B = min(cfg.data.gen_batch, len(jobs))
+        for w0 in range(0, len(jobs), B):
+            wave = jobs[w0:w0 + B]
+            padded = wave + [wave[-1]] * (B - len(wave))  # same batch size: no recompilation
+            tix = np.array([j[0] for j in padded], np.int32)
+            seeds = np.array([demo_seed(seed, j[1]) for j in padded], np.int64)
+            rec, succ = rollout_wave(env, expert, run_chunk, tix, seeds, split, sim.max_steps, sim.settle_steps)
+            steps_run += rec["success"].shape[0] * len(wave)
+            episodes = []
+            for b, (ti, d) in enumerate(wave):
+                task = env.tasks[ti]
+                if succ[b] < 0:
+                    dropped.setdefault(task.name, {})[str(d)] = int(sim.max_steps)
+                    continue
+                L = int(succ[b]) + 1 + POST_SUCCESS_STEPS
+                facts = episode_facts(task, tables, ti, rec, b, L, axes, int(succ[b]), FINGER_OPEN)
+                rng = np.random.default_rng([int(seed), task.stable_id, int(d)])
+                records = annotate.annotate_episode(facts, rng, generator=generator)
+                episodes.append((task, d, L, records, b))
+                kept.setdefault(task.name, {})[str(d)] = L
+            record_info()  # before the shard: a crash in between re-runs these demos on resume
+            for task, d, L, records, b in episodes:
+                writer.add_episode(rec["image"][:L, b], rec["action"][:L, b], rec["proprio"][:L, b],
+                                   task.instruction, task.name, records, file_path=f"{suite}/{task.name}",
+                                   demo_id=int(d), extra={"scene": scene, "split": split,
+                                                          "env_seed": int(seeds[b]), "success_step": int(succ[b])})
+            writer.flush()
+            bar.update(len(wave))
+            s = _summarise([t.name for t in selected], kept, dropped)
+            bar.set_postfix(kept=s["kept"], dropped=s["dropped"])
+        jax.clear_caches()  # one scene's compiled programs at a time
+    bar.close()
+    gen = record_info()
+    if gen["kept"] == 0:
+        raise UserError(f"no successful demonstration was generated ({gen['dropped']} dropped); "
+                        f"check sim.max_steps={sim.max_steps} and sim.expert_noise={sim.expert_noise}")
+    writer.close()
+    elapsed = time.time() - t_start
+    log.info("generated %d demos (%d steps) and dropped %d in %.1f s (%.0f env steps/s simulated)",
+             gen["kept"], gen["kept_steps"], gen["dropped"], elapsed, steps_run / max(elapsed, 1e-9))
+    return gen
+
+
+# --------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------
+
+
+@main_wrapper
+def main(argv: Optional[list[str]] = None) -> int:
+    p = make_parser("python -m ecot_jax.data.generate",
+                    "Generate annotated scripted-expert demonstrations (ECoT reasoning per step).")
+    p.add_argument("--suite", default=None, help="task suite (default: data.suite)")
+    p.add_argument("--demos-per-task", type=int, default=None, help="demos per task (default: data.demos_per_task)")
+    p.add_argument("--split", default="standard", help=f"initial-state split: {', '.join(SPLITS)}")
+    p.add_argument("--seed", type=int, default=None, help="demo seed (default: data.seed)")
+    p.add_argument("--tasks", default=None, help="comma-separated task names (default: all tasks of the suite)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if not args.out:
+        raise UserError("--out DIR is required (the dataset directory)")
+    cfg = resolve_config(args)
+    suite = args.suite or cfg.data.suite
+    n = args.demos_per_task if args.demos_per_task is not None else cfg.data.demos_per_task
+    seed = args.seed if args.seed is not None else cfg.data.seed
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    gen = generate_dataset(suite, n, args.out, cfg, split=args.split, seed=seed, progress=not args.no_progress,
+                           tasks=tasks)
+    print(f"kept {gen['kept']} demos ({gen['kept_steps']} steps), dropped {gen['dropped']}; wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

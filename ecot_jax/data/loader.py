@@ -1,0 +1,316 @@
+"""Deterministic, resumable, process-sharded training batches from a dataset store.
+
+    loader = Loader(ds, layout_fn, batch_size=32, seed=0, buckets=(32, 64, 128), max_len=128,
+                    action_codes=codes)            # codes: int32[N, 7] VQ codes of each step's chunk
+    for step, batch in loader:                     # batch: images u8[B,H,W,3], tokens i32[B,L],
+        ...                                        #        loss_mask bool[B,L], kind i8[B,L]
+    loader.close()
+
+Batch `s` is a pure function of (seed, s): the global batch's step indices come from
+`np.random.default_rng([seed, s])` (uniform over the dataset's steps, without replacement
+inside a batch), and sample `j` of the global batch is laid out with
+`np.random.default_rng([seed, s, j])`. Process `p` of `P` builds rows `[p*B/P, (p+1)*B/P)` of
+the global batch, so processes see disjoint samples and a restart at `start_step=s` yields
+exactly the batches `s, s+1, ...` of an uninterrupted run, whatever the prefetch depth.
+
+`normalized_chunks` defaults to the dataset's 10-step chunks (`ds.action_chunks`) normalised
+with `store.normalize` and `ds.stats["action"]` (q01/q99 on all dims but the gripper).
+
+Each layout is cut to `max_len` (dropping reasoning tokens from the end of the reasoning
+part, then thinking tokens) and the batch is padded (token 0, kind "pad", no loss) to the
+smallest bucket that holds its longest row. Batches are prepared `prefetch` ahead on a
+background thread. Two hooks run on the consumer's thread, in `__next__`:
+`bucket_sync(local_len) -> len` (multi-process: agree on one padded length, e.g. the max over
+processes) and `device_put(batch) -> batch` (e.g. `parallel.host_local_to_global`).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from typing import Any, Callable, Iterator, Optional, Sequence
+
+import numpy as np
+
+from ecot_jax.data.store import Dataset, normalize
+
+log = logging.getLogger(__name__)
+
+KIND_PAD, KIND_THINKING, KIND_REASONING = 0, 2, 3
+BATCH_KEYS = ("images", "tokens", "loss_mask", "kind")
+
+
+def fit_length(tokens: np.ndarray, loss_mask: np.ndarray, kind: np.ndarray, max_len: int):
+    """Cut a layout to at most `max_len` tokens: drop the last reasoning tokens first, then
+    the last thinking tokens. Returns (tokens, loss_mask, kind, n_dropped)."""
+    excess = len(tokens) - max_len
+    if excess <= 0:
+        return tokens, loss_mask, kind, 0
+    droppable = int(np.isin(kind, (KIND_REASONING, KIND_THINKING)).sum())
+    if droppable < excess:
+        raise ValueError(f"a layout of {len(tokens)} tokens cannot fit recipe.max_len={max_len}: only "
+                         f"{droppable} of its tokens are reasoning/thinking (which may be cut); the rest "
+                         f"needs {len(tokens) - droppable} tokens, so raise recipe.max_len")
+    keep = np.ones(len(tokens), bool)
+    for k in (KIND_REASONING, KIND_THINKING):
+        pos = np.flatnonzero(kind == k)
+        cut = pos[len(pos) - min(excess, len(pos)):]
+        keep[cut] = False
+        excess -= len(cut)
+        if excess <= 0:
+            break
+    return tokens[keep], loss_mask[keep], kind[keep], int((~keep).sum())
+
+
+def pick_bucket(length: int, buckets: Sequence[int]) -> int:
+    """Smallest bucket >= length (buckets sorted ascending)."""
+    for b in buckets:
+        if b >= length:
+            return int(b)
+    raise ValueError(f"length {length} exceeds the largest bucket {buckets[-1]}")
+
+
+def pad_to(batch: dict, length: int) -> dict:
+    """Pad the token arrays of a host batch on the right to `length` (no-op if already there)."""
+    cur = batch["tokens"].shape[1]
+    if length == cur:
+        return batch
+    if length < cur:
+        raise ValueError(f"cannot pad a batch of length {cur} down to {length}")
+    out = dict(batch)
+    for k in ("tokens", "loss_mask", "kind"):
+        a = batch[k]
+        out[k] = np.concatenate([a, np.zeros((a.shape[0], length - cur), a.dtype)], axis=1)
+    return out
+
+
+class Loader:
+    """Iterator of `(step, batch)`; see the module docstring."""
+
+    def __init__(self, dataset: Dataset, layout_fn: Callable[[dict, np.random.Generator], Any],
+                 batch_size: int, seed: int, buckets: Sequence[int], max_len: int,
+                 action_codes: np.ndarray, normalized_chunks: Optional[np.ndarray] = None,
+                 process_index: int = 0, process_count: int = 1, prefetch: int = 2, start_step: int = 0,
+                 drop_no_reasoning: bool = False, chunk: int = 10, pad_id: int = 0,
+                 bucket_sync: Optional[Callable[[int], int]] = None,
+                 device_put: Optional[Callable[[dict], dict]] = None, stop_step: Optional[int] = None):
+        n = len(dataset)
+        if batch_size < 1 or process_count < 1 or not 0 <= process_index < process_count:
+            raise ValueError(f"need batch_size >= 1 and 0 <= process_index < process_count, got batch_size="
+                             f"{batch_size}, process_index={process_index}, process_count={process_count}")
+        if seed < 0 or start_step < 0:
+            raise ValueError(f"seed and start_step must be >= 0, got seed={seed}, start_step={start_step}")
+        if batch_size % process_count:
+            raise ValueError(f"the global batch_size {batch_size} must be divisible by the number of "
+                             f"processes {process_count}")
+        action_codes = np.asarray(action_codes)
+        if action_codes.ndim != 2 or len(action_codes) != n:
+            raise ValueError(f"action_codes must be int[N={n}, codes], got shape {list(action_codes.shape)}")
+        if normalized_chunks is None:
+            normalized_chunks = normalize(dataset.action_chunks(chunk), dataset.stats["action"])
+        normalized_chunks = np.asarray(normalized_chunks, np.float32)
+        if normalized_chunks.shape[:2] != (n, chunk):
+            raise ValueError(f"normalized_chunks must be f32[N={n}, {chunk}, 7], got {list(normalized_chunks.shape)}")
+        if max_len < 1:
+            raise ValueError(f"max_len must be >= 1, got {max_len}")
+        bs = sorted({int(b) for b in buckets if 0 < int(b) < max_len})
+        self.buckets = tuple(bs + [int(max_len)])
+        self.dataset = dataset
+        self.layout_fn = layout_fn
+        self.batch_size = int(batch_size)
+        self.local_batch_size = self.batch_size // process_count
+        self.seed = int(seed)
+        self.max_len = int(max_len)
+        self.action_codes = action_codes.astype(np.int32)
+        self.normalized_chunks = normalized_chunks
+        self.process_index, self.process_count = int(process_index), int(process_count)
+        self.pad_id = int(pad_id)
+        self.bucket_sync, self.device_put = bucket_sync, device_put
+        if drop_no_reasoning:
+            self.candidates = np.flatnonzero(dataset.has_reasoning).astype(np.int64)
+            if len(self.candidates) == 0:
+                raise ValueError(f"data.drop_no_reasoning is set but no step of {dataset.path} has reasoning")
+        else:
+            self.candidates = np.arange(n, dtype=np.int64)
+        self._instructions = [ep["instruction"] for ep in dataset.episodes]
+        self.start_step = int(start_step)
+        self.stop_step = stop_step
+        self.prefetch = max(0, int(prefetch))
+        # padding accounting over the batches handed out so far
+        self._pad_tokens = 0
+        self._all_tokens = 0
+        self._truncated = 0
+        self.last_info: dict = {}
+        self._thread: Optional[threading.Thread] = None
+        self._queue: Optional[queue.Queue] = None
+        self._stop = threading.Event()
+        self._next_step = self.start_step
+        self._end: Any = None  # True after the last batch, or the worker's exception
+
+    # -- pure pieces -----------------------------------------------------------------
+    def global_indices(self, step: int) -> np.ndarray:
+        """Dataset step indices of the whole global batch `step` (same on every process)."""
+        rng = np.random.default_rng([self.seed, int(step)])
+        m = len(self.candidates)
+        pick = rng.choice(m, size=self.batch_size, replace=self.batch_size > m)
+        return self.candidates[pick]
+
+    def local_rows(self) -> range:
+        b = self.local_batch_size
+        return range(self.process_index * b, (self.process_index + 1) * b)
+
+    def sample(self, i: int) -> dict:
+        """The recipe sample of dataset step `i` (image, instruction, reasoning, codes, chunk)."""
+        ds = self.dataset
+        return {"image": ds.images[i], "instruction": ds.instruction(i), "reasoning": ds.reasoning(i),
+                "action_codes": self.action_codes[i], "action_chunk": self.normalized_chunks[i],
+                "episode": int(ds.step_episode[i]), "step": int(ds.step_in_episode[i])}
+
+    def make_batch(self, step: int) -> tuple[dict, dict]:
+        """This process's host batch for global step `step`, and its info (lengths, padding)."""
+        idx = self.global_indices(step)
+        rows = self.local_rows()
+        local = idx[rows.start:rows.stop]
+        ds = self.dataset
+        b = len(local)
+        order = np.argsort(local, kind="stable")  # gather images in file order (memmap friendly)
+        images = np.empty((b,) + tuple(ds.images.shape[1:]), np.uint8)
+        images[order] = ds.images[local[order]]
+        codes = self.action_codes[local]
+        chunks = self.normalized_chunks[local]
+        episodes = ds.step_episode[local].tolist()
+        steps_in = ds.step_in_episode[local].tolist()
+        layouts = []
+        truncated = 0
+        for r, i in enumerate(local.tolist()):
+            sample = {"image": images[r], "instruction": self._instructions[episodes[r]],
+                      "reasoning": ds.reasoning(i), "action_codes": codes[r], "action_chunk": chunks[r],
+                      "episode": episodes[r], "step": steps_in[r]}
+            lay = self.layout_fn(sample, np.random.default_rng([self.seed, int(step), rows.start + r]))
+            tok, lm, kd = lay.tokens, lay.loss_mask, lay.kind
+            if not (len(tok) == len(lm) == len(kd)):
+                raise ValueError(f"layout of step {i}: tokens/loss_mask/kind lengths differ "
+                                 f"({len(tok)}, {len(lm)}, {len(kd)})")
+            if len(tok) > self.max_len:
+                tok, lm, kd, cut = fit_length(np.asarray(tok), np.asarray(lm), np.asarray(kd), self.max_len)
+                truncated += cut > 0
+            layouts.append((tok, lm, kd))
+        longest = max(len(t) for t, _, _ in layouts)
+        length = pick_bucket(longest, self.buckets)
+        tokens = np.full((b, length), self.pad_id, np.int32)
+        loss_mask = np.zeros((b, length), bool)
+        kind = np.zeros((b, length), np.int8)
+        real = 0
+        for r, (tok, lm, kd) in enumerate(layouts):
+            n = len(tok)
+            tokens[r, :n] = tok
+            loss_mask[r, :n] = lm
+            kind[r, :n] = kd
+            real += n
+        batch = {"images": images, "tokens": tokens, "loss_mask": loss_mask, "kind": kind}
+        info = {"step": int(step), "length": length, "longest": int(longest), "real_tokens": int(real),
+                "truncated": int(truncated), "indices": local}
+        return batch, info
+
+    # -- iteration -------------------------------------------------------------------
+    def _worker(self) -> None:
+        step = self.start_step
+        try:
+            while not self._stop.is_set() and (self.stop_step is None or step < self.stop_step):
+                item = (step, *self.make_batch(step))
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                step += 1
+            self._queue.put(None)
+        except BaseException as e:  # surface worker errors on the consumer's thread
+            self._queue.put(e)
+
+    def __iter__(self) -> Iterator[tuple[int, dict]]:
+        return self
+
+    def __next__(self) -> tuple[int, dict]:
+        if self.prefetch == 0:
+            if self.stop_step is not None and self._next_step >= self.stop_step:
+                raise StopIteration
+            item = (self._next_step, *self.make_batch(self._next_step))
+        else:
+            if self._end is not None:  # finished or failed earlier: say so again, never block
+                if isinstance(self._end, BaseException):
+                    raise self._end
+                raise StopIteration
+            if self._stop.is_set():
+                raise RuntimeError("the loader was closed")
+            if self._thread is None:
+                self._queue = queue.Queue(maxsize=self.prefetch)
+                self._thread = threading.Thread(target=self._worker, name="ecot-loader", daemon=True)
+                self._thread.start()
+            item = self._queue.get()
+            if item is None:
+                self._end = True
+                raise StopIteration
+            if isinstance(item, BaseException):
+                self._end = item
+                raise item
+        step, batch, info = item
+        self._next_step = step + 1
+        if self.bucket_sync is not None:
+            length = int(self.bucket_sync(info["length"]))
+            batch = pad_to(batch, length)
+            info = dict(info, length=length)
+        total = info["length"] * self.local_batch_size
+        self._pad_tokens += total - info["real_tokens"]
+        self._all_tokens += total
+        self._truncated += info["truncated"]
+        info["padding_fraction"] = 1.0 - info["real_tokens"] / total
+        self.last_info = info
+        if self.device_put is not None:
+            batch = self.device_put(batch)
+        return step, batch
+
+    @property
+    def padding_fraction(self) -> float:
+        """Fraction of pad tokens over all batches handed out so far (0 before the first)."""
+        return self._pad_tokens / self._all_tokens if self._all_tokens else 0.0
+
+    @property
+    def truncated_samples(self) -> int:
+        return self._truncated
+
+    def close(self) -> None:
+        """Stop the background thread (the loader cannot be iterated afterwards)."""
+        self._stop.set()
+        if self._thread is not None:
+            while self._thread.is_alive():
+                try:
+                    self._queue.get_nowait()
+                except queue.Empty:
+                    pass
+                self._thread.join(timeout=0.05)
+
+    def __enter__(self) -> "Loader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self._stop.set()
+        except Exception:
+            pass
+
+
+def make_loader(cfg, dataset: Dataset, layout_fn, action_codes: np.ndarray, batch_size: int,
+                normalized_chunks: Optional[np.ndarray] = None, start_step: int = 0,
+                process_index: int = 0, process_count: int = 1, **kw) -> Loader:
+    """A Loader from a `Config` (data.seed, data.prefetch, data.chunk, data.drop_no_reasoning,
+    recipe.buckets, recipe.max_len); `batch_size` is the global batch (already doubled for cotrain)."""
+    return Loader(dataset, layout_fn, batch_size=batch_size, seed=cfg.data.seed, buckets=cfg.recipe.buckets,
+                  max_len=cfg.recipe.max_len, action_codes=action_codes, normalized_chunks=normalized_chunks,
+                  process_index=process_index, process_count=process_count, prefetch=cfg.data.prefetch,
+                  start_step=start_step, drop_no_reasoning=cfg.data.drop_no_reasoning, chunk=cfg.data.chunk, **kw)

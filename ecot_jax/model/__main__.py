@@ -1,0 +1,45 @@
+"""`python -m ecot_jax.model --presets`: parameter counts of every model preset."""
+
+from __future__ import annotations
+
+import sys
+from typing import Optional
+
+from ecot_jax.cli import UserError, main_wrapper
+
+
+@main_wrapper
+def main(argv: Optional[list[str]] = None) -> int:
+    import argparse
+
+    from ecot_jax.config import MODEL_PRESETS, PRESETS
+    from ecot_jax.model.vla import model_flops_per_token, param_breakdown, preset_model_config
+
+    p = argparse.ArgumentParser(prog="python -m ecot_jax.model", description=__doc__)
+    p.add_argument("--presets", action="store_true", help="print each preset's parameter count")
+    p.add_argument("--vocab", type=int, default=0,
+                   help="vocabulary size (default: the preset's text_vocab + 5 specials + 256 action codes)")
+    p.add_argument("--image-size", type=int, default=0, help="image size (default: the preset's)")
+    args = p.parse_args(argv)
+    if not args.presets:
+        raise UserError("nothing to do; pass --presets")
+    if args.vocab < 0 or args.image_size < 0:
+        raise UserError(f"--vocab and --image-size must be positive, got {args.vocab} and {args.image_size}")
+    print(f"{'preset':<8} {'vocab':>6} {'image':>5} {'vision':>12} {'projector':>10} {'lm':>12} "
+          f"{'embeddings':>11} {'total':>13} {'GFLOP/tok':>9}")
+    for name in MODEL_PRESETS:
+        whole = PRESETS.get(name, {})
+        vocab = args.vocab or whole.get("tokenizer", {}).get("text_vocab", 2048) + 5 + 256
+        image = args.image_size or whole.get("sim", {}).get("image_size", 128)
+        cfg = preset_model_config(name)
+        c = param_breakdown(cfg, vocab, image)
+        total = sum(c.values())
+        seq = (image // cfg.patch) ** 2 + 256
+        gf = model_flops_per_token(cfg, seq, vocab, image) / 1e9
+        print(f"{name:<8} {vocab:>6} {image:>5} {c['vision']:>12,} {c['projector']:>10,} {c['lm']:>12,} "
+              f"{c['embeddings']:>11,} {total:>13,} {gf:>9.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""Shared building blocks of the VLA: partitioned dense layers, norms, rotary positions,
+attention and rematerialisation policies.
+
+Every parameter carries logical axis names (`nn.with_logical_partitioning`); `parallel.py`
+maps them to mesh axes. Parameters are stored in `param_dtype` and cast to the compute
+`dtype` at use; norms, softmax and rotary maths run in float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+from jax.ad_checkpoint import checkpoint_name
+
+from ecot_jax.config import ConfigError, ModelConfig
+
+Dtype = Any
+
+REMAT_POLICIES = ("none", "full", "save_dots", "save_attn_out")
+ATTENTION_IMPLS = ("xla", "cudnn")
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+
+# Axis names used by this package (parallel.LOGICAL_RULES maps them to mesh axes).
+BATCH, LENGTH, EMBED, MLP, HEADS, KV_HEADS, HEAD_DIM, VOCAB = (
+    "batch", "length", "embed", "mlp", "heads", "kv_heads", "head_dim", "vocab")
+
+
+def to_dtype(name: str) -> Dtype:
+    """The jnp dtype of a config dtype name."""
+    if name not in DTYPES:
+        raise ConfigError(f"model dtype {name!r} is not supported; valid: {', '.join(DTYPES)}")
+    return DTYPES[name]
+
+
+def validate_model_config(cfg: ModelConfig) -> None:
+    """Raise `ConfigError` naming the bad field when sizes or names are inconsistent."""
+    to_dtype(cfg.dtype)
+    to_dtype(cfg.param_dtype)
+    if cfg.remat not in REMAT_POLICIES:
+        raise ConfigError(f"model.remat={cfg.remat!r} is not a remat policy; valid: {', '.join(REMAT_POLICIES)}")
+    if cfg.attention not in ATTENTION_IMPLS:
+        raise ConfigError(f"model.attention={cfg.attention!r}; valid: {', '.join(ATTENTION_IMPLS)}")
+    for name in ("patch", "vit_width", "vit_depth", "vit_heads", "vit_mlp", "width", "depth", "heads",
+                 "kv_heads", "mlp"):
+        if getattr(cfg, name) <= 0:
+            raise ConfigError(f"model.{name}={getattr(cfg, name)} must be positive")
+    if cfg.width % cfg.heads:
+        raise ConfigError(f"model.width={cfg.width} is not divisible by model.heads={cfg.heads}")
+    if (cfg.width // cfg.heads) % 2:
+        raise ConfigError(f"head size width/heads={cfg.width // cfg.heads} must be even for rotary positions")
+    if cfg.heads % cfg.kv_heads:
+        raise ConfigError(f"model.heads={cfg.heads} is not divisible by model.kv_heads={cfg.kv_heads}")
+    if cfg.vit_width % cfg.vit_heads:
+        raise ConfigError(f"model.vit_width={cfg.vit_width} is not divisible by model.vit_heads={cfg.vit_heads}")
+    if cfg.attention == "cudnn" and cfg.dtype not in ("bfloat16", "float16"):
+        raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {cfg.dtype}")
+
+
+def remat_policy(name: str) -> Optional[Callable]:
+    """The `jax.checkpoint` policy of a `model.remat` name (None for 'full' = save nothing)."""
+    if name == "full":
+        return None
+    if name == "save_dots":
+        return jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+    if name == "save_attn_out":
+        return jax.checkpoint_policies.save_only_these_names("attn_out")
+    raise ConfigError(f"model.remat={name!r} has no policy; valid: {', '.join(REMAT_POLICIES)}")
+
+
+def constrain(x: jax.Array, names: Sequence[Optional[str]]) -> jax.Array:
+    """Logical sharding constraint (a no-op without a mesh / rules)."""
+    return nn.with_logical_constraint(x, tuple(names))
+
+
+class DenseGeneral(nn.Module):
+    """y = x · W (+ b), contracting the last `in_ndim` axes of x; W has shape in + out."""
+
+    features: tuple[int, ...]
+    kernel_axes: tuple[Optional[str], ...]
+    in_ndim: int = 1
+    use_bias: bool = False
+    bias_axes: tuple[Optional[str], ...] = ()
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+    kernel_init: Callable = nn.initializers.normal(0.02)
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        in_shape = x.shape[x.ndim - self.in_ndim:]
+        kernel = self.param("kernel", nn.with_logical_partitioning(self.kernel_init, self.kernel_axes),
+                            tuple(in_shape) + tuple(self.features), self.param_dtype)
+        y = jnp.tensordot(x.astype(self.dtype), kernel.astype(self.dtype), axes=self.in_ndim)
+        if self.use_bias:
+            bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, self.bias_axes),
+                              tuple(self.features), self.param_dtype)
+            y = y + bias.astype(self.dtype)
+        return y
+
+
+class RMSNorm(nn.Module):
+    """Qwen2/Llama RMSNorm: x / rms(x) * scale, computed in float32."""
+
+    eps: float = 1e-6
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones, (EMBED,)),
+                           (x.shape[-1],), self.param_dtype)
+        xf = x.astype(jnp.float32)
+        xf = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps)
+        # HF casts back to the input dtype before the weight multiply; in float32 both agree.
+        return (xf.astype(self.dtype) * scale.astype(self.dtype)).astype(self.dtype)
+
+
+class LayerNorm(nn.Module):
+    """Standard LayerNorm (ViT), statistics in float32."""
+
+    eps: float = 1e-6
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones, (EMBED,)), (d,),
+                           self.param_dtype)
+        bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, (EMBED,)), (d,),
+                          self.param_dtype)
+        xf = x.astype(jnp.float32)
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+        y = (xf - mean) * jax.lax.rsqrt(var + self.eps) * scale.astype(jnp.float32) + bias.astype(jnp.float32)
+        return y.astype(self.dtype)
+
+
+# ------------------------------------------------------------------------------------------
+# Rotary positions (Hugging Face `rotate_half` convention, as in Qwen2)
+# ------------------------------------------------------------------------------------------
+
+
+def rope_cos_sin(positions: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
+    """cos, sin of shape positions.shape + (head_dim,), float32 (frequencies repeated twice)."""
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+    freqs = positions.astype(jnp.float32)[..., None] * inv_freq
+    emb = jnp.concatenate([freqs, freqs], axis=-1)
+    return jnp.cos(emb), jnp.sin(emb)
+
+
+def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
+    """Rotate x[..., T, N, D] by per-position cos/sin[..., T, D] (HF `rotate_half`)."""
+    xf = x.astype(jnp.float32)
+    half = x.shape[-1] // 2
+    rotated = jnp.concatenate([-xf[..., half:], xf[..., :half]], axis=-1)
+    out = xf * cos[..., None, :] + rotated * sin[..., None, :]
+    return out.astype(x.dtype)
+
+
+# ------------------------------------------------------------------------------------------
+# Attention kernels
+# ------------------------------------------------------------------------------------------
+
+
+def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optional[jax.Array],
+                   causal: bool, implementation: str) -> jax.Array:
+    """Attention over a whole sequence: q[B,T,N,D], k/v[B,T,K,D] (GQA when K < N).
+
+    `kv_lengths[B]` marks keys at index >= length as padding (padding only at the right end).
+    """
+    impl = None if implementation == "xla" else implementation
+    if impl == "cudnn":
+        q, k, v = (t.astype(jnp.bfloat16) if t.dtype == jnp.float32 else t for t in (q, k, v))
+    out = jax.nn.dot_product_attention(
+        q, k, v, is_causal=causal,
+        key_value_seq_lengths=None if kv_lengths is None else kv_lengths.astype(jnp.int32),
+        implementation=impl)
+    return out
+
+
+def cached_attention(q: jax.Array, k_new: jax.Array, v_new: jax.Array, k_cache: jax.Array,
+                     v_cache: jax.Array, valid_len: jax.Array) -> jax.Array:
+    """One query token per row against a KV cache plus the token's own key/value.
+
+    q[B,N,D], k_new/v_new[B,K,D], caches [B,S,K,D]; cache slots s < valid_len[B] are
+    attended, the others ignored. Softmax in float32. Returns [B,N,D].
+    """
+    b, n, d = q.shape
+    kh = k_new.shape[1]
+    g = n // kh
+    scale = 1.0 / math.sqrt(d)
+    qg = q.reshape(b, kh, g, d)
+    s_cache = jnp.einsum("bkgd,bskd->bkgs", qg, k_cache, preferred_element_type=jnp.float32) * scale
+    slots = jnp.arange(k_cache.shape[1])
+    valid = slots[None, :] < valid_len[:, None]  # [B,S]
+    s_cache = jnp.where(valid[:, None, None, :], s_cache, -jnp.inf)
+    s_new = jnp.einsum("bkgd,bkd->bkg", qg, k_new, preferred_element_type=jnp.float32) * scale
+    m = jnp.maximum(jnp.max(s_cache, axis=-1), s_new)
+    p_cache = jnp.exp(s_cache - m[..., None])
+    p_new = jnp.exp(s_new - m)
+    denom = jnp.sum(p_cache, axis=-1) + p_new
+    out = jnp.einsum("bkgs,bskd->bkgd", p_cache.astype(v_cache.dtype), v_cache,
+                     preferred_element_type=jnp.float32)
+    out = out + p_new[..., None] * v_new.astype(jnp.float32)[:, :, None, :]
+    out = out / denom[..., None]
+    return out.reshape(b, n, d).astype(q.dtype)
+
+
+def tag(x: jax.Array, name: str) -> jax.Array:
+    """Name an activation for the rematerialisation policies."""
+    return checkpoint_name(x, name)

@@ -1,0 +1,113 @@
+"""Vision encoder of the VLA: a pre-LN ViT over the uint8 camera image, and the 2-layer MLP
+projector that maps its patch features into the language model's width.
+
+Pixels are normalised to [-1, 1] inside; patches are flattened in (row, col, channel) order
+(the layout of a Conv2d patch embedding's kernel transposed to [ph, pw, c, out]).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from ecot_jax.config import ConfigError, ModelConfig
+from ecot_jax.model.layers import (
+    BATCH, EMBED, HEAD_DIM, HEADS, LENGTH, MLP, DenseGeneral, LayerNorm, constrain, full_attention,
+    remat_policy, tag, to_dtype)
+
+
+def num_patches(cfg: ModelConfig, image_size: int) -> int:
+    """Image tokens per image (raises ConfigError when the size is not a multiple of the patch)."""
+    if image_size <= 0 or image_size % cfg.patch:
+        raise ConfigError(f"image size {image_size} is not a positive multiple of model.patch={cfg.patch}")
+    return (image_size // cfg.patch) ** 2
+
+
+def patchify(images: jax.Array, patch: int) -> jax.Array:
+    """[B,H,W,C] -> [B, (H/p)*(W/p), p*p*C] in (row, col, channel) order."""
+    b, h, w, c = images.shape
+    x = images.reshape(b, h // patch, patch, w // patch, patch, c)
+    x = x.transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, (h // patch) * (w // patch), patch * patch * c)
+
+
+class ViTBlock(nn.Module):
+    """Pre-LN block: x + MHA(LN(x)); x + MLP(LN(x)) (GELU)."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x, _):
+        cfg = self.cfg
+        dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
+        hd = cfg.vit_width // cfg.vit_heads
+        h = LayerNorm(1e-6, dt, pdt, name="ln1")(x)
+        qkv = [DenseGeneral((cfg.vit_heads, hd), (EMBED, HEADS, HEAD_DIM), use_bias=True,
+                            bias_axes=(HEADS, HEAD_DIM), dtype=dt, param_dtype=pdt, name=n)(h)
+               for n in ("q_proj", "k_proj", "v_proj")]
+        a = full_attention(*qkv, kv_lengths=None, causal=False, implementation=cfg.attention)
+        a = tag(a.astype(dt), "attn_out")
+        a = DenseGeneral((cfg.vit_width,), (HEADS, HEAD_DIM, EMBED), in_ndim=2, use_bias=True,
+                         bias_axes=(EMBED,), dtype=dt, param_dtype=pdt, name="o_proj")(a)
+        x = x + a
+        h = LayerNorm(1e-6, dt, pdt, name="ln2")(x)
+        h = DenseGeneral((cfg.vit_mlp,), (EMBED, MLP), use_bias=True, bias_axes=(MLP,), dtype=dt,
+                         param_dtype=pdt, name="fc1")(h)
+        h = tag(nn.gelu(h, approximate=True), "mlp_hidden")
+        h = DenseGeneral((cfg.vit_width,), (MLP, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
+                         param_dtype=pdt, name="fc2")(h)
+        x = constrain((x + h).astype(dt), (BATCH, LENGTH, EMBED))
+        return x, None
+
+
+class ViT(nn.Module):
+    """uint8 images [B,H,W,3] -> patch features [B, N, vit_width]."""
+
+    cfg: ModelConfig
+    image_size: int
+
+    @nn.compact
+    def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
+        cfg = self.cfg
+        dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
+        n = num_patches(cfg, self.image_size)
+        if images.ndim != 4 or images.shape[1:] != (self.image_size, self.image_size, 3):
+            raise ValueError(f"images must be [B,{self.image_size},{self.image_size},3] uint8, got "
+                             f"{images.shape} {images.dtype}")
+        x = images.astype(jnp.float32) / 127.5 - 1.0
+        x = patchify(x, cfg.patch)
+        x = DenseGeneral((cfg.vit_width,), (None, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
+                         param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="patch_embed")(x)
+        pos = self.param("pos_embed", nn.with_logical_partitioning(nn.initializers.normal(0.02),
+                                                                   ("patches", EMBED)),
+                         (n, cfg.vit_width), pdt)
+        x = constrain((x + pos.astype(dt)[None]).astype(dt), (BATCH, LENGTH, EMBED))
+        block = ViTBlock
+        if cfg.remat != "none" and train:
+            block = nn.remat(ViTBlock, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
+        if cfg.scan_layers:
+            x, _ = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
+                           in_axes=nn.broadcast, length=cfg.vit_depth,
+                           metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name="blocks")(x, None)
+        else:
+            for i in range(cfg.vit_depth):
+                x, _ = block(cfg, name=f"blocks_{i}")(x, None)
+        return LayerNorm(1e-6, dt, pdt, name="norm")(x)
+
+
+class Projector(nn.Module):
+    """2-layer GELU MLP from the ViT width to the LM width."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.cfg
+        dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
+        x = DenseGeneral((cfg.width,), (None, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
+                         param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="fc1")(x)
+        x = nn.gelu(x, approximate=True)
+        x = DenseGeneral((cfg.width,), (EMBED, None), use_bias=True, bias_axes=(None,), dtype=dt,
+                         param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="fc2")(x)
+        return constrain(x, (BATCH, LENGTH, EMBED))

@@ -1,0 +1,264 @@
+"""Import of a local Hugging Face Qwen2 checkpoint (config.json + *.safetensors, sharded or
+not) into our LM parameters, with the vocabulary extended for ecot_jax's special and action
+tokens.
+
+    hf = read_hf_config(ckpt_dir)
+    cfg = apply_hf_config(cfg.model, hf)                # LM sizes from the checkpoint
+    lm = load_hf_lm(ckpt_dir, cfg, vocab_size, keep_rows=tokenizer.bpe_vocab_size)
+    params = merge_lm_params(init_params(rng, cfg, vocab_size, image_size), lm)
+
+Rows [0, keep_rows) of the embedding (and untied output head) are copied from the
+checkpoint; rows [keep_rows, vocab_size) are new: the mean checkpoint row plus small
+Gaussian noise. Safetensors are read by a small parser of the format (no framework needed;
+float32, float16 and bfloat16 tensors all load as float32).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import os
+import struct
+from typing import Any, Optional, Union
+
+import numpy as np
+import flax.linen as nn
+
+from ecot_jax.config import ConfigError, ModelConfig
+
+SUPPORTED_TYPES = ("qwen2", "llama")
+
+_ST_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64, "I32": np.int32,
+              "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_}
+
+
+# ------------------------------------------------------------------------------------------
+# Config
+# ------------------------------------------------------------------------------------------
+
+
+def read_hf_config(path_or_dict: Union[str, dict]) -> dict:
+    """config.json of a checkpoint directory (or the path of the file itself, or a dict)."""
+    if isinstance(path_or_dict, dict):
+        return path_or_dict
+    path = path_or_dict
+    if os.path.isdir(path):
+        path = os.path.join(path, "config.json")
+    if not os.path.exists(path):
+        raise ConfigError(f"no Hugging Face config.json at {path_or_dict!r} (expected a local checkpoint "
+                          "directory holding config.json and *.safetensors)")
+    with open(path) as f:
+        return json.load(f)
+
+
+def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
+    """The ModelConfig LM fields of a Qwen2 (or Llama) config.json."""
+    hf = read_hf_config(config)
+    mtype = hf.get("model_type")
+    if mtype not in SUPPORTED_TYPES:
+        raise ConfigError(f"checkpoint model_type {mtype!r} is not supported; supported: {', '.join(SUPPORTED_TYPES)}")
+    if hf.get("rope_scaling"):
+        raise ConfigError(f"checkpoint uses rope_scaling={hf['rope_scaling']}, which is not supported")
+    if hf.get("use_sliding_window"):
+        raise ConfigError("checkpoint uses sliding-window attention (use_sliding_window=true), not supported")
+    width, heads = int(hf["hidden_size"]), int(hf["num_attention_heads"])
+    if "head_dim" in hf and hf["head_dim"] is not None and int(hf["head_dim"]) * heads != width:
+        raise ConfigError(f"checkpoint head_dim={hf['head_dim']} differs from hidden_size/heads={width // heads}")
+    return dict(width=width, depth=int(hf["num_hidden_layers"]), heads=heads,
+                kv_heads=int(hf.get("num_key_value_heads") or heads), mlp=int(hf["intermediate_size"]),
+                rope_theta=float(hf.get("rope_theta", 10000.0)),
+                tied_embeddings=bool(hf.get("tie_word_embeddings", False)),
+                norm_eps=float(hf.get("rms_norm_eps", 1e-6)))
+
+
+def apply_hf_config(cfg: ModelConfig, config: Union[str, dict]) -> ModelConfig:
+    """`cfg` with its LM fields replaced by the checkpoint's."""
+    return dataclasses.replace(cfg, **lm_config_from_hf(config))
+
+
+def check_lm_config(cfg: ModelConfig, config: Union[str, dict]) -> None:
+    """Raise ConfigError naming every LM field where `cfg` and the checkpoint disagree."""
+    want = lm_config_from_hf(config)
+    bad = [f"model.{k}={getattr(cfg, k)!r} but the checkpoint has {v!r}" for k, v in want.items()
+           if (abs(getattr(cfg, k) - v) > 1e-12 * max(1.0, abs(v)) if isinstance(v, float) else getattr(cfg, k) != v)]
+    if bad:
+        raise ConfigError("model config does not match the checkpoint: " + "; ".join(bad)
+                          + " (use weights.apply_hf_config, or --set those fields)")
+
+
+# ------------------------------------------------------------------------------------------
+# Safetensors
+# ------------------------------------------------------------------------------------------
+
+
+def read_safetensors(path: str) -> dict[str, np.ndarray]:
+    """All tensors of one .safetensors file as numpy arrays (bf16/f16 -> float32)."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    if len(raw) < 8:
+        raise ConfigError(f"{path} is not a safetensors file (too short)")
+    (n,) = struct.unpack("<Q", raw[:8])
+    try:
+        header = json.loads(raw[8:8 + n])
+    except ValueError:
+        raise ConfigError(f"{path} is not a safetensors file (bad header)") from None
+    base = 8 + n
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        start, end = info["data_offsets"]
+        buf = raw[base + start:base + end]
+        shape = tuple(info["shape"])
+        if info["dtype"] == "BF16":
+            bits = np.frombuffer(buf, np.uint16).astype(np.uint32) << 16
+            arr = bits.view(np.float32).reshape(shape)
+        elif info["dtype"] in _ST_DTYPES:
+            arr = np.frombuffer(buf, _ST_DTYPES[info["dtype"]]).reshape(shape)
+            if arr.dtype == np.float16 or arr.dtype == np.float64:
+                arr = arr.astype(np.float32)
+        else:
+            raise ConfigError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
+        out[name] = arr
+    return out
+
+
+def load_checkpoint_tensors(ckpt_dir: str) -> dict[str, np.ndarray]:
+    """Every tensor of a checkpoint directory (model.safetensors.index.json or *.safetensors)."""
+    index = os.path.join(ckpt_dir, "model.safetensors.index.json")
+    if os.path.exists(index):
+        with open(index) as f:
+            files = sorted(set(json.load(f)["weight_map"].values()))
+        paths = [os.path.join(ckpt_dir, p) for p in files]
+        missing = [p for p in paths if not os.path.exists(p)]
+        if missing:
+            raise ConfigError(f"checkpoint index lists missing shard(s): {', '.join(missing)}")
+    else:
+        paths = sorted(glob.glob(os.path.join(ckpt_dir, "*.safetensors")))
+    if not paths:
+        raise ConfigError(f"no *.safetensors files in {ckpt_dir!r}")
+    tensors: dict[str, np.ndarray] = {}
+    for p in paths:
+        tensors.update(read_safetensors(p))
+    return tensors
+
+
+# ------------------------------------------------------------------------------------------
+# Mapping
+# ------------------------------------------------------------------------------------------
+
+
+def _extend_rows(table: np.ndarray, vocab_size: int, keep_rows: int, rng: np.random.Generator,
+                 noise_scale: float) -> np.ndarray:
+    kept = table[:keep_rows].astype(np.float32)
+    out = np.empty((vocab_size, table.shape[1]), np.float32)
+    out[:keep_rows] = kept
+    n_new = vocab_size - keep_rows
+    if n_new > 0:
+        mean, std = kept.mean(axis=0), kept.std(axis=0)
+        out[keep_rows:] = mean + noise_scale * std * rng.standard_normal((n_new, table.shape[1]))
+    return out
+
+
+def hf_to_lm_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, vocab_size: int,
+                    keep_rows: Optional[int] = None, seed: int = 0, noise_scale: float = 0.1) -> dict:
+    """Our LM parameter tree (plain numpy float32, the layout of `params['params']['lm']`)."""
+    t = {k[len("model."):] if k.startswith("model.") else k: v for k, v in tensors.items()}
+    w, h, kh = cfg.width, cfg.heads, cfg.kv_heads
+    hd = w // h
+
+    def get(name, shape, optional=False):
+        if name not in t:
+            if optional:
+                return np.zeros(shape, np.float32)
+            raise ConfigError(f"checkpoint has no tensor {name!r} (model.{name}); is it a Qwen2 checkpoint "
+                              f"with {cfg.depth} layers?")
+        a = np.asarray(t[name], np.float32)
+        if a.shape != tuple(shape):
+            raise ConfigError(f"checkpoint tensor {name} has shape {a.shape}, expected {tuple(shape)} "
+                              "from the model config")
+        return a
+
+    emb = t.get("embed_tokens.weight")
+    if emb is None:
+        raise ConfigError("checkpoint has no model.embed_tokens.weight")
+    v_hf = emb.shape[0]
+    emb = get("embed_tokens.weight", (v_hf, w))
+    keep = min(vocab_size, v_hf) if keep_rows is None else int(keep_rows)
+    if not 0 < keep <= min(vocab_size, v_hf):
+        raise ConfigError(f"keep_rows={keep_rows} must be in [1, min(vocab_size={vocab_size}, "
+                          f"checkpoint vocabulary={v_hf})]")
+    rng = np.random.default_rng(seed)
+
+    def layer(i):
+        p = f"layers.{i}."
+        attn = {}
+        for n, heads in (("q_proj", h), ("k_proj", kh), ("v_proj", kh)):
+            wt = get(p + f"self_attn.{n}.weight", (heads * hd, w))
+            b = get(p + f"self_attn.{n}.bias", (heads * hd,), optional=True)
+            attn[n] = {"kernel": wt.T.reshape(w, heads, hd), "bias": b.reshape(heads, hd)}
+        attn["o_proj"] = {"kernel": get(p + "self_attn.o_proj.weight", (w, h * hd)).T.reshape(h, hd, w)}
+        mlp = {n: {"kernel": get(p + f"mlp.{n}.weight", shape).T}
+               for n, shape in (("gate_proj", (cfg.mlp, w)), ("up_proj", (cfg.mlp, w)), ("down_proj", (w, cfg.mlp)))}
+        return {"self_attn": attn, "mlp": mlp,
+                "input_layernorm": {"scale": get(p + "input_layernorm.weight", (w,))},
+                "post_attention_layernorm": {"scale": get(p + "post_attention_layernorm.weight", (w,))}}
+
+    layers = [layer(i) for i in range(cfg.depth)]
+    if f"layers.{cfg.depth}.input_layernorm.weight" in t:
+        raise ConfigError(f"checkpoint has more than model.depth={cfg.depth} layers")
+    out: dict[str, Any] = {"embed_tokens": _extend_rows(emb, vocab_size, keep, rng, noise_scale),
+                           "norm": {"scale": get("norm.weight", (w,))}}
+    if cfg.scan_layers:
+        import jax
+
+        out["layers"] = jax.tree_util.tree_map(lambda *a: np.stack(a), *layers)
+    else:
+        for i, lyr in enumerate(layers):
+            out[f"layers_{i}"] = lyr
+    if not cfg.tied_embeddings:
+        head = t.get("lm_head.weight")
+        if head is None:
+            head = emb  # checkpoint tied, model untied: start the head from the embeddings
+        head = np.asarray(head, np.float32)
+        if head.shape != (v_hf, w):
+            raise ConfigError(f"checkpoint lm_head.weight has shape {head.shape}, expected {(v_hf, w)}")
+        out["lm_head"] = _extend_rows(head, vocab_size, keep, rng, noise_scale).T.copy()
+    return out
+
+
+def load_hf_lm(ckpt_dir: str, cfg: ModelConfig, vocab_size: int, keep_rows: Optional[int] = None,
+               seed: int = 0, noise_scale: float = 0.1) -> dict:
+    """Check `cfg` against the checkpoint's config.json, then map its tensors (see module doc)."""
+    check_lm_config(cfg, read_hf_config(ckpt_dir))
+    return hf_to_lm_params(load_checkpoint_tensors(ckpt_dir), cfg, vocab_size, keep_rows, seed, noise_scale)
+
+
+def merge_lm_params(params, lm_params: dict):
+    """`params` (boxed or plain VLA tree) with its `['params']['lm']` values replaced by `lm_params`,
+    keeping the logical-axis boxes; shapes must match."""
+    import jax
+
+    is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)  # noqa: E731
+    old = params["params"]["lm"]
+    old_flat, treedef = jax.tree_util.tree_flatten_with_path(old, is_leaf=is_box)
+    new_flat = dict(jax.tree_util.tree_flatten_with_path(lm_params)[0])
+    if set(new_flat) != {p for p, _ in old_flat}:
+        have = {jax.tree_util.keystr(p) for p, _ in old_flat}
+        got = {jax.tree_util.keystr(p) for p in new_flat}
+        raise ConfigError(f"imported LM parameters do not match the model: missing {sorted(have - got)[:5]}, "
+                          f"unexpected {sorted(got - have)[:5]}")
+    leaves = []
+    for path, leaf in old_flat:
+        new = new_flat[path]
+        value = leaf.unbox() if is_box(leaf) else leaf
+        if tuple(value.shape) != tuple(new.shape):
+            raise ConfigError(f"imported {jax.tree_util.keystr(path)} has shape {new.shape}, model expects {value.shape}")
+        new = np.asarray(new, value.dtype)
+        leaves.append(leaf.replace_boxed(new) if is_box(leaf) else new)
+    lm = jax.tree_util.tree_unflatten(treedef, leaves)
+    out = dict(params)
+    out["params"] = dict(params["params"])
+    out["params"]["lm"] = lm
+    return out

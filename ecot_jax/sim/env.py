@@ -1,0 +1,302 @@
+"""Batched MJX environment of one scene: reset, step, success, proprio (jit + vmap, CPU/GPU).
+
+    env = make_env("core", "kitchen_table", sim_cfg)      # one compiled model per scene
+    env.mj_model, env.mjx_model, env.tasks, env.task_global_ids, env.object_names
+    state = env.reset(task_idx: int32[B], seeds: int32[B], split)   # EnvState, batched
+    state = env.settle(state, n)            # n no-op steps [0,0,0,0,0,0,-1], then counters reset
+    state = env.step(state, action f32[B,7]) # one 20 Hz control step = `substeps` physics steps
+    env.success(state) -> bool[B]           # goal holds now (state.success latches it)
+    env.proprio(state) -> f32[B,8]          # grip-point xyz, roll, pitch, yaw, opening (m), gripper cmd (+1 closed / -1 open)
+    env.object_positions(state) -> f32[B, n_objects, 3]
+    env.set_observer(fn); env.observe(state) -> dict   # fn(env, state) set by the renderer
+
+Action (LIBERO contract, clipped to [-1, 1]): a[0:3] moves the position target to the current
+grip point + a * sim.action_pos_scale (0.05 m), a[3:6] rotates the orientation target by the
+axis-angle a * sim.action_rot_scale (0.5 rad, world frame), a[6] is the gripper (-1 open,
++1 closed; values between give a partial opening). Position servos track the targets; at
+20 Hz a full action moves ~3-4 cm per step. Orientation in proprio is the mount's Euler
+angles (roll about x, pitch about y, yaw about z; zero = pointing down, closing along x).
+
+Initial states are computed on the host with numpy (float64, then float32) from
+(task.stable_id, seed, split salt), so the same (task, seed, split) gives the same state bit
+for bit on any device. `step_single` / `success_single` are the unbatched functions (for
+lax.scan / vmap in callers); the batched methods are jitted vmaps of them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from ecot_jax.config import SimConfig
+from ecot_jax.sim import predicates
+from ecot_jax.sim.scenes import (FINGER_JOINTS, FINGER_OPEN, ROBOT_JOINTS, ROBOT_RANGE, TABLE_TOP, HOME,
+                                 CompiledScene, build_scene, get_scene)
+from ecot_jax.sim.tasks import SPLIT_SALT, TaskSpec, check_split, get_suite
+
+NOOP = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+
+
+class EnvState(NamedTuple):
+    data: Any  # mjx.Data (batched: leading axis B)
+    step: jax.Array  # int32: control steps since reset/settle
+    task_idx: jax.Array  # int32: index into env.tasks
+    success: jax.Array  # bool: goal held at some step since settle (latched)
+    done: jax.Array  # bool: success or step >= max_steps
+    grip: jax.Array  # float32: last gripper command (+1 closed, -1 open)
+
+
+# ---- rotation helpers (jittable) -------------------------------------------------------
+
+
+def euler_to_mat(yaw, pitch, roll):
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (the mount's hinge order)."""
+    cy, sy, cp, sp, cr, sr = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch), jnp.cos(roll), jnp.sin(roll)
+    return jnp.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])
+
+
+def mat_to_euler(R):
+    """Inverse of euler_to_mat: (yaw, pitch, roll)."""
+    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(R[1, 0], R[0, 0])
+    roll = jnp.arctan2(R[2, 1], R[2, 2])
+    return yaw, pitch, roll
+
+
+def rotvec_to_mat(v):
+    th = jnp.linalg.norm(v)
+    k = v / jnp.maximum(th, 1e-9)
+    K = jnp.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = jnp.eye(3) + jnp.sin(th) * K + (1 - jnp.cos(th)) * K @ K
+    return jnp.where(th < 1e-9, jnp.eye(3), R)
+
+
+def mat_to_rotvec(R):
+    c = jnp.clip((jnp.trace(R) - 1) / 2, -1.0, 1.0)
+    th = jnp.arccos(c)
+    w = jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = jnp.sin(th)
+    v = w * th / jnp.maximum(2 * s, 1e-9)
+    return jnp.where(th < 1e-6, w / 2, v)
+
+
+def wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+# ---- environment -------------------------------------------------------------------------
+
+
+class Env:
+    """One scene of one suite; see the module docstring."""
+
+    def __init__(self, suite: str, scene: str, sim_cfg: SimConfig):
+        st = get_suite(suite)
+        self.suite = suite
+        self.scene = scene
+        self.cfg = sim_cfg
+        if scene not in st.scenes:
+            raise KeyError(f"suite {suite!r} has no scene {scene!r}; its scenes: {', '.join(st.scenes)}")
+        self.tasks: tuple[TaskSpec, ...] = st.tasks_in_scene(scene)
+        self.task_global_ids = tuple(st.tasks.index(t) for t in self.tasks)
+        sub = 1.0 / (sim_cfg.control_hz * sim_cfg.physics_dt)
+        if sim_cfg.control_hz <= 0 or abs(sub - round(sub)) > 1e-6 or round(sub) < 1:
+            raise ValueError(f"sim.physics_dt={sim_cfg.physics_dt} must divide 1/control_hz="
+                             f"{1.0 / max(sim_cfg.control_hz, 1):.4g} s into whole substeps")
+        self.substeps = int(round(sub))
+        rel = []
+        for t in self.tasks:
+            for a in t.goal:
+                if a.pred in ("on", "in"):
+                    rel.append((a.args[0], a.args[1]))
+            for p in t.init:
+                rel.append((p.obj, p.on))
+        self.cs: CompiledScene = build_scene(get_scene(scene), rel, physics_dt=sim_cfg.physics_dt)
+        self.mj_model = self.cs.mj_model
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.index = predicates.SceneIndex(self.cs)
+        self.goals = predicates.GoalTable(self.tasks, self.index)
+        m = self.mj_model
+        self.object_names = self.cs.object_displays
+        self.object_bodies = tuple(self.cs.object_names)
+        self._obj_bid = jnp.asarray([self.index.body(n) for n in self.object_bodies], jnp.int32)
+        self._robot_q = np.array([self.index.qadr(j) for j in ROBOT_JOINTS])
+        self._finger_q = np.array([self.index.qadr(j) for j in FINGER_JOINTS])
+        self._grip_site = self.index.site("grip_site")
+        self._home = np.asarray(HOME)
+        self._observer: Optional[Callable] = None
+        self._ranges = ROBOT_RANGE.astype(np.float32)
+        # static support heights for init placement (fixtures do not move before reset)
+        d0 = mujoco.MjData(m)
+        mujoco.mj_forward(m, d0)
+        self._site_z0 = {n: float(d0.site_xpos[self.index.site(n)][2]) for n in
+                         [p.region_site or p.site for p in self.cs.parts.values()]}
+        self._site_xpos0 = {n: np.array(d0.site_xpos[self.index.site(n)]) for n in
+                            [s for p in self.cs.parts.values() for s in (p.site, p.drop_site, p.region_site) if s]}
+        self._fixture_xy = [(np.array(it.pos), it.build().footprint) for it in self.cs.spec.fixtures]
+        self._make_jit = jax.jit(jax.vmap(self._make_single))
+        self.step = jax.jit(jax.vmap(self.step_single))
+        self._success = jax.jit(jax.vmap(self.success_single))
+        self._proprio = jax.jit(jax.vmap(self.proprio_single))
+
+    # -- reset -----------------------------------------------------------------------------
+    def init_qpos(self, task_idx: int, seed: int, split: str) -> np.ndarray:
+        """Host-side initial qpos (float32) of one world; deterministic in (task, seed, split)."""
+        check_split(split)
+        if not 0 <= task_idx < len(self.tasks):
+            raise ValueError(f"task_idx {task_idx} out of range: scene {self.scene} has {len(self.tasks)} tasks")
+        t = self.tasks[task_idx]
+        m = self.mj_model
+        rng = np.random.default_rng([t.stable_id, int(seed) & 0xFFFFFFFF, SPLIT_SALT[split]])
+        q = np.array(m.qpos0, np.float64)
+        q[self._finger_q] = FINGER_OPEN
+        placed: list[tuple[np.ndarray, float]] = []
+        poses: dict[str, tuple[float, float, float, float]] = {}
+        for p in t.regions(split):
+            a = self.cs.assets[p.obj]
+            x = p.x + rng.uniform(-p.hx, p.hx)
+            y = p.y + rng.uniform(-p.hy, p.hy)
+            yaw = p.yaw + rng.uniform(-p.hyaw, p.hyaw)
+            if p.on == "table":
+                z = TABLE_TOP
+            elif p.on in self.cs.parts:
+                part = self.cs.parts[p.on]
+                sn = part.region_site or part.site
+                z = self._site_z0[sn] - float(m.site_size[self.index.site(sn)][2])
+            elif p.on in poses:
+                z = poses[p.on][2] + self.cs.assets[p.on].support_z
+            else:
+                raise ValueError(f"task {t.name}: {p.obj} is placed on {p.on!r}, which is not placed before it")
+            poses[p.obj] = (x, y, z, yaw)
+            placed.append((np.array([x, y]), a.footprint))
+        if split == "distractors":
+            x0, x1, y0, y1 = self.cs.spec.distractor_area
+            others = [n for n in self.object_bodies if n not in poses]
+            for n in others:
+                fp = self.cs.assets[n].footprint
+                for _ in range(60):
+                    xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+                    ok = all(np.linalg.norm(xy - c) > fp + r + 0.01 for c, r in placed)
+                    ok &= all(np.linalg.norm(xy - c) > fp + r for c, r in self._fixture_xy)
+                    if ok:
+                        yaw = rng.uniform(-math.pi, math.pi) if fp < 0.06 else rng.uniform(-0.3, 0.3)
+                        poses[n] = (xy[0], xy[1], TABLE_TOP, yaw)
+                        placed.append((xy, fp))
+                        break
+        for n in self.object_bodies:
+            x, y, z, yaw = poses.get(n, self.cs.park[n] + (0.0,))
+            adr = self.index.qadr(f"{n}_joint")
+            q[adr:adr + 7] = [x, y, z + 0.0005, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+        for j, lo, hi in t.joint_ranges(split):
+            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+            if jid < 0:
+                raise KeyError(f"task {t.name}: no joint {j!r} in scene {self.scene}")
+            r0, r1 = m.jnt_range[jid]
+            q[m.jnt_qposadr[jid]] = np.clip(rng.uniform(lo, hi), r0, r1)
+        return q.astype(np.float32)
+
+    def _make_single(self, qpos, task_idx):
+        m = self.mjx_model
+        ctrl = jnp.zeros(self.mj_model.nu, jnp.float32).at[6:8].set(FINGER_OPEN)
+        d = mjx.make_data(m).replace(qpos=qpos, ctrl=ctrl)
+        d = mjx.forward(m, d)
+        z = jnp.zeros((), jnp.int32)
+        return EnvState(d, z, jnp.asarray(task_idx, jnp.int32), jnp.array(False), jnp.array(False),
+                        jnp.array(-1.0, jnp.float32))
+
+    def reset(self, task_idx, seeds, split: str) -> EnvState:
+        """Batched reset: task_idx int[B] (into env.tasks), seeds int[B]."""
+        check_split(split)
+        task_idx = np.asarray(task_idx, np.int32).reshape(-1)
+        seeds = np.asarray(seeds, np.int64).reshape(-1)
+        if task_idx.shape != seeds.shape:
+            raise ValueError(f"task_idx {task_idx.shape} and seeds {seeds.shape} must have the same length")
+        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
+        return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
+
+    # -- step ------------------------------------------------------------------------------
+    def step_single(self, state: EnvState, action) -> EnvState:
+        """One control step of one world (unbatched)."""
+        m = self.mjx_model
+        cfg = self.cfg
+        d = state.data
+        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        q = d.qpos
+        rq = q[self._robot_q]
+        rng_ = jnp.asarray(self._ranges)
+        tpos = jnp.clip(rq[:3] + a[:3] * cfg.action_pos_scale, rng_[:3, 0], rng_[:3, 1])
+        R = euler_to_mat(rq[3], rq[4], rq[5])
+        Rn = rotvec_to_mat(a[3:6] * cfg.action_rot_scale) @ R
+        yaw, pitch, roll = mat_to_euler(Rn)
+        yaw = rq[3] + wrap(yaw - rq[3])
+        ang = jnp.clip(jnp.stack([yaw, pitch, roll]), rng_[3:, 0], rng_[3:, 1])
+        finger = FINGER_OPEN * (1.0 - a[6]) / 2.0
+        ctrl = jnp.concatenate([tpos, ang, jnp.stack([finger, finger])]).astype(d.ctrl.dtype)
+        d = d.replace(ctrl=ctrl)
+
+        def body(dd, _):
+            return mjx.step(m, dd), None
+
+        d, _ = jax.lax.scan(body, d, None, length=self.substeps)
+        succ = self.goals.success(d, state.task_idx)
+        step = state.step + 1
+        success = state.success | succ
+        done = success | (step >= cfg.max_steps)
+        return EnvState(d, step, state.task_idx, success, done, jnp.where(a[6] > 0, 1.0, -1.0))
+
+    def settle(self, state: EnvState, n: Optional[int] = None) -> EnvState:
+        """Run n (default sim.settle_steps) no-op steps, then reset step/success/done."""
+        n = self.cfg.settle_steps if n is None else int(n)
+        if n <= 0:
+            return state
+        # a host loop over the jitted batched step: no second compilation of the physics
+        act = jnp.broadcast_to(jnp.asarray(NOOP, jnp.float32), (state.step.shape[0], 7))
+        for _ in range(n):
+            state = self.step(state, act)
+        z = jnp.zeros_like(state.step)
+        f = jnp.zeros_like(state.success)
+        return state._replace(step=z, success=f, done=f)
+
+    # -- queries ---------------------------------------------------------------------------
+    def success_single(self, state: EnvState):
+        return self.goals.success(state.data, state.task_idx)
+
+    def success(self, state: EnvState) -> jax.Array:
+        return self._success(state)
+
+    def proprio_single(self, state: EnvState):
+        d = state.data
+        rq = d.qpos[self._robot_q]
+        eef = d.site_xpos[self._grip_site]
+        opening = jnp.sum(d.qpos[self._finger_q])[None]
+        return jnp.concatenate([eef, rq[5:6], rq[4:5], rq[3:4], opening, state.grip[None]]).astype(jnp.float32)
+
+    def proprio(self, state: EnvState) -> jax.Array:
+        return self._proprio(state)
+
+    def object_positions(self, state: EnvState) -> jax.Array:
+        return state.data.xpos[..., self._obj_bid, :]
+
+    def set_observer(self, fn: Callable) -> None:
+        """Install the observation function fn(env, state) -> dict (the renderer does this)."""
+        self._observer = fn
+
+    def observe(self, state: EnvState) -> dict:
+        if self._observer is None:
+            raise RuntimeError("no observer set: call env.set_observer(fn) first (e.g. from ecot_jax.sim.render)")
+        return self._observer(self, state)
+
+
+def make_env(suite: str, scene: str, sim_cfg: Optional[SimConfig] = None) -> Env:
+    """Build the batched env of one scene of a suite (compiles the scene's model)."""
+    return Env(suite, scene, sim_cfg or SimConfig())

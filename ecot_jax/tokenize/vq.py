@@ -1,0 +1,587 @@
+"""Residual VQ-VAE action tokenizer (MiniVLA-style): a 10 x 7 chunk of normalised actions <-> 7 codes.
+
+An MLP encoder maps the flattened chunk to a latent vector; a residual quantiser with
+`vq_levels` codebooks of `vq_codes` entries quantises it level by level (each level
+quantises what the previous levels left); an MLP decoder maps the summed code vectors back
+to the chunk. Loss: L1 reconstruction + `vq_commitment` x commitment; the codebooks are
+exponential moving averages (decay `vq_ema_decay`) of the residuals assigned to them, with
+optional restarts of codes that fell out of use (`vq_dead_code_restart`; MiniVLA has none).
+
+    vq, metrics = VQTokenizer.fit(chunks, cfg.tokenizer)   # chunks: float[N, 10, 7], normalised
+    codes = vq.encode(chunks)                              # int32[N, 7], one jitted call
+    chunks_back = vq.decode(codes)                         # float32[N, 10, 7]
+    vq.save("out/vq"); vq = VQTokenizer.load("out/vq")
+
+Command line: `python -m ecot_jax.tokenize.vq --data DIR_OR_NPY --out DIR [--set tokenizer.vq_steps=...]`
+writes the VQ, `metrics.json` (held-out errors, codebook usage) and `action_stats.json`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from functools import partial
+from typing import Any, Mapping, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ecot_jax.config import Config, TokenizerConfig
+
+CONFIG_FILE = "vq_config.json"
+PARAMS_DIR = "params"
+FORMAT_VERSION = 1
+_STEPS_PER_CALL = 50  # optimiser steps fused into one jitted lax.scan call
+_EVAL_BATCH = 8192  # chunks per jitted call when computing metrics
+
+Params = dict  # {"encoder": [{"w","b"}...], "decoder": [...], "codebooks": f32[L, K, D]}
+
+
+# --------------------------------------------------------------------------------------
+# Model: pure functions of (params, inputs)
+# --------------------------------------------------------------------------------------
+
+
+def _dense_init(key, n_in: int, n_out: int) -> dict:
+    # Orthogonal weights, zero biases (VQ-BeT's / MiniVLA's `weights_init_encoder`).
+    return {"w": jax.nn.initializers.orthogonal()(key, (n_in, n_out), jnp.float32),
+            "b": jnp.zeros((n_out,), jnp.float32)}
+
+
+def _mlp_init(key, sizes: list[int]) -> list[dict]:
+    keys = jax.random.split(key, len(sizes) - 1)
+    return [_dense_init(k, a, b) for k, a, b in zip(keys, sizes[:-1], sizes[1:])]
+
+
+def _mlp(layers: list[dict], x: jax.Array) -> jax.Array:
+    for i, layer in enumerate(layers):
+        x = x @ layer["w"] + layer["b"]
+        if i < len(layers) - 1:
+            x = jax.nn.relu(x)
+    return x
+
+
+def init_params(key: jax.Array, cfg: TokenizerConfig, chunk_len: int = 10, action_dim: int = 7) -> Params:
+    """Random parameters: encoder/decoder MLPs (two hidden layers of `vq_hidden`) and codebooks."""
+    k_enc, k_dec, k_cb = jax.random.split(key, 3)
+    n_in, h, d = chunk_len * action_dim, cfg.vq_hidden, cfg.vq_latent
+    return {"encoder": _mlp_init(k_enc, [n_in, h, h, d]),
+            "decoder": _mlp_init(k_dec, [d, h, h, n_in]),
+            "codebooks": jax.random.normal(k_cb, (cfg.vq_levels, cfg.vq_codes, d), jnp.float32)}
+
+
+def _nearest(codebook: jax.Array, x: jax.Array) -> jax.Array:
+    """Index of the nearest codebook row for each row of x (squared L2)."""
+    d2 = (jnp.sum(codebook * codebook, -1)[None, :] - 2.0 * (x @ codebook.T))
+    return jnp.argmin(d2, axis=-1).astype(jnp.int32)
+
+
+def quantize(codebooks: jax.Array, z: jax.Array):
+    """Residual quantisation of latents z[N, D] -> (quantized[N, D], codes int32[N, L], residuals[N, L, D]).
+
+    `residuals[:, l]` is the input of level l (what levels < l left unexplained).
+    """
+    residual, quantized = z, jnp.zeros_like(z)
+    codes, residuals = [], []
+    for level in range(codebooks.shape[0]):
+        idx = _nearest(codebooks[level], residual)
+        q = codebooks[level][idx]
+        residuals.append(residual)
+        codes.append(idx)
+        quantized = quantized + q
+        residual = residual - q
+    return quantized, jnp.stack(codes, 1), jnp.stack(residuals, 1)
+
+
+def _check_chunks(chunks, shape: tuple[int, int]) -> jax.Array:
+    chunks = jnp.asarray(chunks, jnp.float32)
+    if chunks.ndim != 3 or tuple(chunks.shape[1:]) != tuple(shape):
+        raise ValueError(f"expected action chunks of shape [N, {shape[0]}, {shape[1]}], got {tuple(chunks.shape)}")
+    return chunks
+
+
+@jax.jit
+def encode_chunks(params: Params, chunks: jax.Array) -> jax.Array:
+    """Normalised chunks [N, T, A] -> codes int32[N, L] (pure; usable inside other jitted code)."""
+    z = _mlp(params["encoder"], chunks.reshape(chunks.shape[0], -1))
+    return quantize(params["codebooks"], z)[1]
+
+
+def _decode_latent(params: Params, quantized: jax.Array, chunk_shape) -> jax.Array:
+    return _mlp(params["decoder"], quantized).reshape((quantized.shape[0],) + tuple(chunk_shape))
+
+
+@partial(jax.jit, static_argnames="chunk_shape")
+def decode_codes(params: Params, codes: jax.Array, chunk_shape: tuple[int, int] = (10, 7)) -> jax.Array:
+    """Codes int32[N, L] -> normalised chunks float32[N, T, A] (codes are clipped to the codebook)."""
+    cb = params["codebooks"]
+    codes = jnp.clip(jnp.asarray(codes, jnp.int32), 0, cb.shape[1] - 1)
+    quantized = jnp.sum(cb[jnp.arange(cb.shape[0])[None, :], codes], axis=1)
+    return _decode_latent(params, quantized, chunk_shape)
+
+
+@partial(jax.jit, static_argnames="chunk_shape")
+def reconstruct(params: Params, chunks: jax.Array, chunk_shape: tuple[int, int] = (10, 7)):
+    """(codes, reconstruction) of chunks in one pass."""
+    z = _mlp(params["encoder"], chunks.reshape(chunks.shape[0], -1))
+    quantized, codes, _ = quantize(params["codebooks"], z)
+    return codes, _decode_latent(params, quantized, chunk_shape)
+
+
+# --------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------
+
+
+def _optimizer(cfg: TokenizerConfig) -> optax.GradientTransformation:
+    return optax.adam(cfg.vq_lr)
+
+
+def _trainable(params: Params) -> dict:
+    return {"encoder": params["encoder"], "decoder": params["decoder"]}
+
+
+def _loss_fn(trainable: dict, codebooks: jax.Array, x: jax.Array, commitment: float, commit_to: str):
+    """L1 reconstruction + commitment * commitment error.
+
+    commit_to="each_level" (MiniVLA / ResidualVQ): sum over levels of mean (level input - its
+    code)^2; "final": mean (latent - summed codes)^2 (no pull towards any single level's codes).
+
+    Returns (loss, (metrics, codes, residuals)); codes/residuals feed the EMA update.
+    """
+    n = x.shape[0]
+    z = _mlp(trainable["encoder"], x.reshape(n, -1))
+    cb = jax.lax.stop_gradient(codebooks)
+    quantized, codes, residuals = quantize(cb, jax.lax.stop_gradient(z))
+    # Straight-through: the decoder sees the codes, gradients flow to the encoder as if z.
+    zq = z + jax.lax.stop_gradient(quantized - z)
+    x_hat = _mlp(trainable["decoder"], zq).reshape(x.shape)
+    recon = jnp.mean(jnp.abs(x - x_hat))
+    # Level l's input is z minus the codes of levels < l; its commitment error is z minus levels <= l.
+    if commit_to == "final":
+        commit = jnp.mean((z - quantized) ** 2)
+    else:
+        picked = cb[jnp.arange(cb.shape[0])[None, :], codes]  # [N, L, D]
+        commit = jnp.sum(jnp.mean((z[:, None, :] - jnp.cumsum(picked, axis=1)) ** 2, axis=(0, 2)))
+    loss = recon + commitment * commit
+    return loss, ({"loss": loss, "l1": recon, "commit": commit}, codes, residuals)
+
+
+def _ema_update(state: dict, codes: jax.Array, residuals: jax.Array, key: jax.Array, cfg: TokenizerConfig):
+    """EMA codebook update from the batch's level inputs, then (optionally) dead-code restarts.
+
+    Returns (state, number of dead codes per level).
+    """
+    levels, k, _ = state["params"]["codebooks"].shape
+    decay = cfg.vq_ema_decay
+    counts = jax.vmap(lambda c: jnp.bincount(c, length=k))(codes.T).astype(jnp.float32)  # [L, K]
+    sums = jax.vmap(lambda c, r: jax.ops.segment_sum(r, c, num_segments=k))(codes.T, residuals.transpose(1, 0, 2))
+    cluster = decay * state["ema_count"] + (1.0 - decay) * counts
+    embed_sum = decay * state["ema_sum"] + (1.0 - decay) * sums
+    total = jnp.sum(cluster, -1, keepdims=True)
+    eps = 1e-5
+    smoothed = (cluster + eps) / (total + k * eps) * total  # Laplace smoothing (VQ-VAE-2)
+    codebooks = embed_sum / smoothed[..., None]
+    if cfg.vq_dead_code_restart:
+        thr = cfg.vq_dead_threshold
+        dead = cluster < thr  # [L, K]
+        pick = jax.random.randint(key, (levels, k), 0, residuals.shape[0])
+        samples = residuals[pick, jnp.arange(levels)[:, None]]  # [L, K, D]: inputs of level l
+        codebooks = jnp.where(dead[..., None], samples, codebooks)
+        embed_sum = jnp.where(dead[..., None], samples * thr, embed_sum)
+        cluster = jnp.where(dead, thr, cluster)
+    else:
+        dead = cluster < 1e-3
+    params = dict(state["params"], codebooks=codebooks)
+    return dict(state, params=params, ema_count=cluster, ema_sum=embed_sum), jnp.sum(dead, -1)
+
+
+def init_codebooks_from_data(params: Params, x: jax.Array, key: jax.Array) -> Params:
+    """Set each level's codebook to random level inputs of the batch x (data-dependent init)."""
+    z = _mlp(params["encoder"], x.reshape(x.shape[0], -1))
+    codebooks = params["codebooks"]
+    levels, k, _ = codebooks.shape
+    residual, new = z, []
+    for level, lk in enumerate(jax.random.split(key, levels)):
+        pick = jax.random.choice(lk, z.shape[0], (k,), replace=z.shape[0] < k)
+        cb = residual[pick]
+        new.append(cb)
+        residual = residual - cb[_nearest(cb, residual)]
+    return dict(params, codebooks=jnp.stack(new))
+
+
+def init_train_state(key: jax.Array, cfg: TokenizerConfig, train_chunks: jax.Array) -> dict:
+    """params (codebooks initialised from data), Adam state, EMA counts/sums, step."""
+    k_init, k_cb, k_batch = jax.random.split(key, 3)
+    chunk_len, action_dim = train_chunks.shape[1:]
+    params = init_params(k_init, cfg, chunk_len, action_dim)
+    idx = jax.random.randint(k_batch, (max(cfg.vq_batch, cfg.vq_codes),), 0, train_chunks.shape[0])
+    params = init_codebooks_from_data(params, train_chunks[idx], k_cb)
+    return dict(params=params, opt_state=_optimizer(cfg).init(_trainable(params)),
+                ema_count=jnp.ones(params["codebooks"].shape[:2], jnp.float32),
+                ema_sum=jnp.copy(params["codebooks"]), step=jnp.zeros((), jnp.int32))
+
+
+def _train_step(state: dict, key: jax.Array, data: jax.Array, cfg: TokenizerConfig):
+    k_batch, k_restart = jax.random.split(key)
+    x = data[jax.random.randint(k_batch, (cfg.vq_batch,), 0, data.shape[0])]
+    params = state["params"]
+    trainable = _trainable(params)
+    grads, (metrics, codes, residuals) = jax.grad(_loss_fn, has_aux=True)(
+        trainable, params["codebooks"], x, cfg.vq_commitment, cfg.vq_commit_to)
+    updates, opt_state = _optimizer(cfg).update(grads, state["opt_state"], trainable)
+    trainable = optax.apply_updates(trainable, updates)
+    state = dict(state, params=dict(params, **trainable), opt_state=opt_state, step=state["step"] + 1)
+    # The codebooks are not learned by SGD: EMA of the residuals assigned to each code.
+    state, dead = _ema_update(state, codes, residuals, k_restart, cfg)
+    metrics["dead_codes"] = dead
+    return state, metrics
+
+
+@partial(jax.jit, static_argnames=("cfg", "n_steps"), donate_argnums=(0,))
+def train_steps(state: dict, key: jax.Array, data: jax.Array, cfg: TokenizerConfig, n_steps: int):
+    """`n_steps` optimiser steps in one call (lax.scan); returns (state, metrics of the last step)."""
+    keys = jax.random.split(key, n_steps)
+    state, metrics = jax.lax.scan(lambda s, k: _train_step(s, k, data, cfg), state, keys)
+    return state, jax.tree.map(lambda m: m[-1], metrics)
+
+
+def split_holdout(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train_idx, heldout_idx): a seeded random split; at least one of each when fraction > 0."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"vq_holdout must be in [0, 1), got {fraction}")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_hold = 0 if fraction == 0 else min(n - 1, max(1, int(round(fraction * n))))
+    return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+
+
+def _check_cfg(cfg: TokenizerConfig) -> None:
+    """Raise ValueError naming every invalid VQ setting and what is valid."""
+    checks = [("vq_latent", cfg.vq_latent >= 1, ">= 1"), ("vq_hidden", cfg.vq_hidden >= 1, ">= 1"),
+              ("vq_levels", cfg.vq_levels >= 1, ">= 1"), ("vq_codes", cfg.vq_codes >= 2, ">= 2"),
+              ("vq_batch", cfg.vq_batch >= 1, ">= 1"), ("vq_steps", cfg.vq_steps >= 0, ">= 0"),
+              ("vq_lr", cfg.vq_lr > 0, "> 0"), ("vq_ema_decay", 0.0 <= cfg.vq_ema_decay < 1.0, "in [0, 1)"),
+              ("vq_commitment", cfg.vq_commitment >= 0, ">= 0"),
+              ("vq_dead_threshold", cfg.vq_dead_threshold >= 0, ">= 0"),
+              ("vq_commit_to", cfg.vq_commit_to in ("each_level", "final"), "each_level or final")]
+    bad = [f"tokenizer.{name}={getattr(cfg, name)!r} (must be {want})" for name, ok, want in checks if not ok]
+    if bad:
+        raise ValueError("invalid VQ config: " + "; ".join(bad))
+
+
+# --------------------------------------------------------------------------------------
+# The tokenizer value
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class VQTokenizer:
+    """Trained residual VQ: `params` pytree + the config and chunk shape it was built with."""
+
+    params: Params
+    config: TokenizerConfig
+    chunk_len: int = 10
+    action_dim: int = 7
+    stats: Optional[Mapping[str, Any]] = None  # action stats of the data it was trained on, if known
+
+    @property
+    def chunk_shape(self) -> tuple[int, int]:
+        return (self.chunk_len, self.action_dim)
+
+    @property
+    def num_tokens(self) -> int:
+        """Tokens per chunk (= vq_levels)."""
+        return int(self.params["codebooks"].shape[0])
+
+    @property
+    def num_codes(self) -> int:
+        return int(self.params["codebooks"].shape[1])
+
+    @classmethod
+    def init(cls, key: jax.Array, cfg: TokenizerConfig, chunk_len: int = 10, action_dim: int = 7) -> "VQTokenizer":
+        """An untrained VQ (random weights and codebooks)."""
+        _check_cfg(cfg)
+        return cls(init_params(key, cfg, chunk_len, action_dim), cfg, chunk_len, action_dim)
+
+    def encode(self, chunks) -> jax.Array:
+        """Normalised chunks [N, T, A] -> codes int32[N, L] (one jitted call)."""
+        return encode_chunks(self.params, _check_chunks(chunks, self.chunk_shape))
+
+    def decode(self, codes) -> jax.Array:
+        """Codes int32[N, L] -> normalised chunks float32[N, T, A] (one jitted call)."""
+        codes = jnp.asarray(codes)
+        if codes.ndim != 2 or codes.shape[1] != self.num_tokens:
+            raise ValueError(f"expected codes of shape [N, {self.num_tokens}], got {tuple(codes.shape)}")
+        return decode_codes(self.params, codes, self.chunk_shape)
+
+    # -- training ----------------------------------------------------------------------
+    @classmethod
+    def fit(cls, chunks, cfg: TokenizerConfig, progress: bool = True,
+            stats: Optional[Mapping[str, Any]] = None, gripper_dim: int = -1) -> tuple["VQTokenizer", dict]:
+        """Train on normalised chunks [N, T, A]; returns (VQ, held-out metrics + training summary)."""
+        _check_cfg(cfg)
+        chunks = np.asarray(chunks, np.float32)
+        if chunks.ndim != 3:
+            raise ValueError(f"expected action chunks of shape [N, T, A], got {chunks.shape}")
+        if not np.all(np.isfinite(chunks)):
+            raise ValueError("action chunks contain NaN or inf")
+        if chunks.shape[0] < 2:
+            raise ValueError(f"need at least 2 chunks to train a VQ, got {chunks.shape[0]}")
+        train_idx, held_idx = split_holdout(chunks.shape[0], cfg.vq_holdout, cfg.vq_seed)
+        train = jax.device_put(chunks[train_idx])
+        key = jax.random.PRNGKey(cfg.vq_seed)
+        k_init, k_train = jax.random.split(key)
+        state = init_train_state(k_init, cfg, train)
+        t0 = time.perf_counter()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=cfg.vq_steps, desc="vq", unit="step", dynamic_ncols=True)
+        done, metrics, call = 0, {}, 0
+        while done < cfg.vq_steps:
+            n = min(_STEPS_PER_CALL, cfg.vq_steps - done)
+            state, metrics = train_steps(state, jax.random.fold_in(k_train, call), train, cfg, n)
+            done += n
+            call += 1
+            if bar is not None:
+                m = jax.device_get(metrics)
+                bar.update(n)
+                bar.set_postfix(l1=f"{float(m['l1']):.4f}", commit=f"{float(m['commit']):.4f}",
+                                dead=int(np.sum(m["dead_codes"])))
+        jax.block_until_ready(state["params"])
+        train_s = time.perf_counter() - t0
+        if bar is not None:
+            bar.close()
+        vq = cls(state["params"], cfg, int(chunks.shape[1]), int(chunks.shape[2]), stats)
+        eval_chunks = chunks[held_idx] if len(held_idx) else chunks[train_idx]
+        out = compute_metrics(vq, eval_chunks, gripper_dim=gripper_dim)
+        out["split"] = "heldout" if len(held_idx) else "train"
+        m = jax.device_get(metrics) if metrics else {}
+        out["train"] = {"steps": cfg.vq_steps, "seconds": train_s,
+                        "steps_per_s": cfg.vq_steps / train_s if train_s > 0 else None,
+                        "n_train": int(len(train_idx)), "n_heldout": int(len(held_idx)),
+                        "final_l1": float(m["l1"]) if m else None,
+                        "final_commit": float(m["commit"]) if m else None,
+                        "final_dead_codes": [int(v) for v in m["dead_codes"]] if m else None,
+                        "dead_code_restart": cfg.vq_dead_code_restart}
+        return vq, out
+
+    # -- persistence -------------------------------------------------------------------
+    def save(self, directory: str) -> None:
+        """orbax params in `directory/params`, then `vq_config.json` (written last, atomically)."""
+        import orbax.checkpoint as ocp
+
+        directory = os.path.abspath(directory)
+        os.makedirs(directory, exist_ok=True)
+        ckptr = ocp.StandardCheckpointer()
+        ckptr.save(os.path.join(directory, PARAMS_DIR), self.params, force=True)
+        ckptr.wait_until_finished()
+        ckptr.close()
+        meta = {"format_version": FORMAT_VERSION, "chunk_len": self.chunk_len, "action_dim": self.action_dim,
+                "tokenizer": dataclasses.asdict(self.config),
+                "stats": _plain(self.stats) if self.stats is not None else None}
+        _write_json_atomic(os.path.join(directory, CONFIG_FILE), meta)
+
+    @classmethod
+    def load(cls, directory: str) -> "VQTokenizer":
+        """Load a directory written by `save` (or by the VQ command)."""
+        import orbax.checkpoint as ocp
+
+        directory = os.path.abspath(os.fspath(directory))
+        cfg_path = os.path.join(directory, CONFIG_FILE)
+        if not os.path.isfile(cfg_path):
+            raise FileNotFoundError(f"no VQ tokenizer at {directory!r}: {CONFIG_FILE} is missing (train one with "
+                                    f"`python -m ecot_jax.tokenize.vq --data DIR --out {directory}`)")
+        with open(cfg_path) as f:
+            meta = json.load(f)
+        cfg = Config.from_dict({"tokenizer": meta["tokenizer"]}).tokenizer
+        chunk_len, action_dim = int(meta["chunk_len"]), int(meta["action_dim"])
+        abstract = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg, chunk_len, action_dim))
+        ckptr = ocp.StandardCheckpointer()
+        params = ckptr.restore(os.path.join(directory, PARAMS_DIR), abstract)
+        ckptr.close()
+        return cls(params, cfg, chunk_len, action_dim, meta.get("stats"))
+
+
+def _plain(x):
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)) or hasattr(x, "tolist"):
+        return np.asarray(x).tolist()
+    return x
+
+
+def _write_json_atomic(path: str, obj) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+# --------------------------------------------------------------------------------------
+# Metrics
+# --------------------------------------------------------------------------------------
+
+
+def _reconstruct_all(vq: VQTokenizer, chunks: np.ndarray):
+    """(codes, reconstruction) of all chunks, in fixed-size padded jitted calls."""
+    n = chunks.shape[0]
+    bs = min(_EVAL_BATCH, n)
+    codes, recs = [], []
+    for start in range(0, n, bs):
+        part = chunks[start:start + bs]
+        pad = bs - part.shape[0]
+        if pad:
+            part = np.concatenate([part, np.zeros((pad,) + part.shape[1:], part.dtype)])
+        c, r = jax.device_get(reconstruct(vq.params, jnp.asarray(part), vq.chunk_shape))
+        codes.append(c[: bs - pad])
+        recs.append(r[: bs - pad])
+    return np.concatenate(codes), np.concatenate(recs)
+
+
+def compute_metrics(vq: VQTokenizer, heldout_chunks, gripper_dim: int = -1) -> dict:
+    """Reconstruction and codebook metrics on normalised chunks [N, T, A].
+
+    l1/mse: mean absolute/squared error in normalised units (overall, per dimension);
+    codebook_usage: fraction of each level's codes used; perplexity: exp(entropy) of each
+    level's code histogram; gripper_sign_accuracy: fraction of steps whose gripper sign
+    (> 0 = close) is reproduced.
+    """
+    x = np.asarray(_check_chunks(heldout_chunks, vq.chunk_shape))
+    if x.shape[0] == 0:
+        raise ValueError("compute_metrics needs at least one chunk")
+    codes, rec = _reconstruct_all(vq, x)
+    err = rec.astype(np.float64) - x
+    k = vq.num_codes
+    usage, perplexity = [], []
+    for level in range(codes.shape[1]):
+        hist = np.bincount(codes[:, level], minlength=k).astype(np.float64)
+        p = hist / hist.sum()
+        usage.append(float(np.mean(hist > 0)))
+        nz = p[p > 0]
+        perplexity.append(float(np.exp(-np.sum(nz * np.log(nz)))))
+    g = gripper_dim % x.shape[2]
+    return {"n": int(x.shape[0]),
+            "l1": float(np.mean(np.abs(err))), "mse": float(np.mean(err ** 2)),
+            "l1_per_dim": np.mean(np.abs(err), axis=(0, 1)).tolist(),
+            "mse_per_dim": np.mean(err ** 2, axis=(0, 1)).tolist(),
+            "codebook_usage": usage, "perplexity": perplexity,
+            "gripper_dim": int(g),
+            "gripper_sign_accuracy": float(np.mean((rec[..., g] > 0) == (x[..., g] > 0)))}
+
+
+def synthetic_chunks(n: int, seed: int = 0, chunk_len: int = 10, action_dim: int = 7,
+                     switch_prob: float = 0.5) -> np.ndarray:
+    """Normalised test chunks [n, T, A]: smooth random curves plus a gripper that may switch sign.
+
+    Dims 0..A-2: level + slope * s + curvature * s^2 over s in [-1, 1] (level U(-0.6, 0.6),
+    slope N(0, 0.2), curvature N(0, 0.1)), clipped to [-1, 1]. Last dim: +/-1, flipping sign
+    at a random step 1..T-1 with probability `switch_prob`.
+    """
+    rng = np.random.default_rng(seed)
+    s = np.linspace(-1.0, 1.0, chunk_len)[None, :, None]
+    shape = (n, 1, action_dim - 1)
+    smooth = (rng.uniform(-0.6, 0.6, shape) + rng.normal(0.0, 0.2, shape) * s
+              + rng.normal(0.0, 0.1, shape) * (s * s - 1.0 / 3.0))
+    smooth = np.clip(smooth, -1.0, 1.0)
+    sign = rng.choice([-1.0, 1.0], (n, 1))
+    switch_at = np.where(rng.uniform(size=(n, 1)) < switch_prob, rng.integers(1, chunk_len, (n, 1)), chunk_len)
+    gripper = np.where(np.arange(chunk_len)[None, :] < switch_at, sign, -sign)
+    return np.concatenate([smooth, gripper[..., None]], -1).astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------
+
+
+def _gripper_dim(stats: Mapping[str, Any]) -> int:
+    mask = np.asarray((stats["action"] if "action" in stats else stats).get("mask", []), bool)
+    off = np.flatnonzero(~mask)
+    return int(off[-1]) if off.size else -1
+
+
+def load_training_chunks(data: str, chunk: int):
+    """Raw chunks and their stats from a dataset dir (data.store) or a `.npy` of raw chunks [N, T, A].
+
+    Returns (normalised chunks float32[N, T, A], stats, where the stats came from).
+    """
+    from ecot_jax.cli import UserError
+    from ecot_jax.tokenize.bins import compute_action_stats, normalize
+
+    if data.endswith(".npy"):
+        if not os.path.isfile(data):
+            raise UserError(f"--data {data}: file not found")
+        raw = np.load(data)
+        if raw.ndim != 3:
+            raise UserError(f"--data {data}: expected raw action chunks [N, T, A], got shape {raw.shape}")
+        if not np.all(np.isfinite(raw)):
+            raise UserError(f"--data {data}: contains NaN or inf")
+        stats = compute_action_stats(raw)
+        source = "computed from the .npy"
+    elif os.path.isdir(data):
+        raw, stats = _dataset_chunks(data, chunk)
+        source = "dataset"
+    else:
+        raise UserError(f"--data {data}: not a dataset directory or a .npy file of raw chunks [N, T, A]")
+    return np.asarray(normalize(raw, stats), np.float32), stats, source
+
+
+def _dataset_chunks(path: str, chunk: int):
+    """Raw action chunks [N, chunk, 7] and stats of a dataset dir, via ecot_jax.data.store."""
+    from ecot_jax.cli import UserError
+
+    try:
+        from ecot_jax.data.store import open_dataset
+    except ImportError as e:
+        raise UserError(f"--data {path}: reading dataset directories needs ecot_jax.data.store ({e}); "
+                        f"pass a .npy of raw chunks [N, T, A] instead") from None
+    ds = open_dataset(path)
+    return np.asarray(ds.action_chunks(chunk=chunk), np.float32), ds.stats
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    from ecot_jax.cli import UserError, make_parser, resolve_config
+
+    p = make_parser("python -m ecot_jax.tokenize.vq", "Train the residual VQ-VAE action tokenizer and write "
+                    "it, metrics.json and action_stats.json to --out.")
+    p.add_argument("--data", metavar="DIR_OR_NPY", default=None,
+                   help="dataset directory, or .npy of raw action chunks [N, T, A] (default: data.path)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    cfg = resolve_config(args)
+    data = args.data or cfg.data.path
+    if not data:
+        raise UserError("no data: pass --data DIR_OR_NPY or --set data.path=DIR")
+    if not args.out:
+        raise UserError("--out DIR is required (where the VQ and metrics.json are written)")
+    try:
+        _check_cfg(cfg.tokenizer)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    chunks, stats, source = load_training_chunks(data, cfg.data.chunk)
+    if chunks.shape[0] < 2:
+        raise UserError(f"--data {data}: only {chunks.shape[0]} chunks; need at least 2")
+    g = _gripper_dim(stats)
+    vq, metrics = VQTokenizer.fit(chunks, cfg.tokenizer, progress=not args.no_progress, stats=stats,
+                                  gripper_dim=g)
+    metrics["data"] = {"path": os.path.abspath(data), "n_chunks": int(chunks.shape[0]),
+                       "chunk_shape": list(chunks.shape[1:]), "stats_source": source}
+    vq.save(args.out)
+    _write_json_atomic(os.path.join(args.out, "action_stats.json"), _plain(stats))
+    _write_json_atomic(os.path.join(args.out, "metrics.json"), metrics)
+    print(f"held-out l1 {metrics['l1']:.4f} mse {metrics['mse']:.5f} "
+          f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {metrics['gripper_sign_accuracy']:.4f} "
+          f"-> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    from ecot_jax.cli import main_wrapper
+
+    raise SystemExit(main_wrapper(main)())

@@ -1,0 +1,224 @@
+"""Tests of the libero90 suite: instructions, scenes, spatial references, and one scene's expert rollout."""
+
+from __future__ import annotations
+
+import collections
+import os
+
+import numpy as np
+import pytest
+
+from ecot_jax.sim import libero90
+from ecot_jax.sim.scenes import build_scene, get_scene
+from ecot_jax.sim.tasks import SPLITS, get_suite
+
+REF = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference", "libero90_instructions.txt")
+
+
+@pytest.fixture(scope="module")
+def suite():
+    return get_suite("libero90")
+
+
+def _lines(path):
+    with open(path) as f:
+        return [ln.strip() for ln in f if ln.strip()]
+
+
+def test_instructions_match_the_file(suite):
+    got = collections.Counter(t.instruction for t in suite.tasks)
+    packaged = _lines(libero90.INSTRUCTIONS_FILE)
+    assert len(packaged) == 90 and len(suite.tasks) == 90
+    assert got == collections.Counter(packaged)
+    assert [t.instruction for t in suite.tasks] == packaged  # same order too
+    if os.path.exists(REF):
+        assert got == collections.Counter(_lines(REF))
+
+
+def test_scene_grouping(suite):
+    # LIBERO-90's 20 scenes: 10 kitchen (46 tasks), 6 living room (27), 4 study (17)
+    assert len(suite.scenes) == 20
+    n = collections.Counter(s.split("_scene")[0] for s in (t.scene for t in suite.tasks))
+    assert n == {"kitchen": 46, "living_room": 27, "study": 17}
+    # consecutive lines share a scene: each scene is one contiguous block of lines
+    seq = [t.scene for t in suite.tasks]
+    blocks = [s for i, s in enumerate(seq) if i == 0 or seq[i - 1] != s]
+    assert len(blocks) == len(set(blocks)) == 20
+    assert libero90.SCENE_OF_LINE[1] == "kitchen_scene10" and libero90.SCENE_OF_LINE[90] == "study_scene4"
+
+
+def test_goal_objects_are_named_in_the_instruction(suite):
+    """Each object a goal names carries a display name the instruction uses ("the bowl" for the
+    only black bowl of kitchen_scene1 and the bowls of living_room_scene4)."""
+    for t in suite.tasks:
+        spec = get_scene(t.scene)
+        disp = {it.name: it.display for it in spec.objects + spec.fixtures}
+        for a in t.goal:
+            for x in a.args:
+                if x in disp and x in {it.name for it in spec.objects}:
+                    d = disp[x]
+                    ok = d in t.instruction or (d == "black bowl" and " bowl" in t.instruction)
+                    ok |= d == "cream cheese" and "cream cheese" in t.instruction
+                    assert ok, f"{t.name}: goal object {x} ({d!r}) is not named in the instruction"
+
+
+def test_layouts_are_separated(suite):
+    problems = [p for t in suite.tasks for p in libero90.layout_problems(t)]
+    assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize("scene", ["kitchen_scene10", "kitchen_scene9", "living_room_scene4", "study_scene1",
+                                   "kitchen_scene6"])
+def test_scenes_compile_small(suite, scene):
+    tasks = suite.tasks_in_scene(scene)
+    rel = [(a.args[0], a.args[1]) for t in tasks for a in t.goal if a.pred in ("on", "in")]
+    cs = build_scene(get_scene(scene), rel)
+    assert len(cs.object_names) <= 8
+    assert cs.n_collision_geoms <= 60
+    # every part a goal or a program names exists in the compiled scene
+    for t in tasks:
+        for p in t.program:
+            assert p.target in cs.parts or p.target in cs.assets, (t.name, p.target)
+
+
+def test_display_names_are_numbered(suite):
+    from ecot_jax.sim.tasks import entity_displays
+
+    d = entity_displays(get_scene("kitchen_scene2"))
+    assert [d[f"black_bowl_{i}"] for i in (1, 2, 3)] == ["black bowl 1", "black bowl 2", "black bowl 3"]
+    assert entity_displays(get_scene("kitchen_scene1"))["black_bowl_1"] == "black bowl"
+    t = [t for t in suite.tasks if t.instruction == "put the black bowl at the front on the plate"][0]
+    assert t.plan[0] == "move to the black bowl 3"
+
+
+# Spatial references: instruction -> [(atom index, arg index, word)]; the named object must be
+# the extreme one (along x for front/back, y for left/right; middle: the median along the row)
+# among the same-named objects.
+SPATIAL = {
+    "put the butter at the back in the top drawer of the cabinet and close it": [(0, 0, "back")],
+    "put the butter at the front in the top drawer of the cabinet and close it": [(0, 0, "front")],
+    "put the black bowl at the back on the plate": [(0, 0, "back")],
+    "put the black bowl at the front on the plate": [(0, 0, "front")],
+    "put the middle black bowl on the plate": [(0, 0, "middle")],
+    "put the middle black bowl on top of the cabinet": [(0, 0, "middle")],
+    "stack the black bowl at the front on the black bowl in the middle": [(0, 0, "front"), (0, 1, "middle")],
+    "stack the middle black bowl on the back black bowl": [(0, 0, "middle"), (0, 1, "back")],
+    "put the right moka pot on the stove": [(0, 0, "right")],
+    "pick up the black bowl on the left and put it in the tray": [(0, 0, "left")],
+    "stack the left bowl on the right bowl and place them in the tray": [(0, 0, "left"), (0, 1, "right")],
+    "stack the right bowl on the left bowl and place them in the tray": [(0, 0, "right"), (0, 1, "left")],
+    "put the red mug on the left plate": [(0, 1, "left")],
+    "put the red mug on the right plate": [(0, 1, "right")],
+    "put the white mug on the left plate": [(0, 1, "left")],
+    "put the yellow and white mug on the right plate": [(0, 1, "right")],
+    "pick up the book in the middle and place it on the cabinet shelf": [(0, 0, "middle")],
+    "pick up the book on the left and place it on top of the shelf": [(0, 0, "left")],
+    "pick up the book on the right and place it on the cabinet shelf": [(0, 0, "right")],
+    "pick up the book on the right and place it under the cabinet shelf": [(0, 0, "right")],
+}
+
+
+@pytest.fixture(scope="module")
+def spatial_envs(suite):
+    """Host-only envs (init_qpos needs no MJX compile of step) for the scenes with spatial references."""
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import Env
+
+    scenes = sorted({t.scene for t in suite.tasks if t.instruction in SPATIAL})
+    return {s: Env("libero90", s, SimConfig()) for s in scenes}
+
+
+def test_spatial_references_pick_the_intended_object(suite, spatial_envs):
+    covered = set()
+    for t in suite.tasks:
+        if t.instruction not in SPATIAL:
+            continue
+        env = spatial_envs[t.scene]
+        ti = env.tasks.index(t)
+        assets = env.cs.assets
+        for split in SPLITS:
+            for seed in range(6):
+                q = env.init_qpos(ti, seed, split)
+                pos = {}
+                for n in env.object_bodies:
+                    adr = env.index.qadr(f"{n}_joint")
+                    pos[n] = q[adr:adr + 3]
+                for ai, gi, word in SPATIAL[t.instruction]:
+                    obj = t.goal[ai].args[gi]
+                    same = [n for n in t.objects if assets[n].display == assets[obj].display]
+                    assert len(same) >= 2, (t.name, obj)
+                    axis = 1 if word in ("left", "right") else 0
+                    if word == "middle":  # the row's direction: the axis the objects spread along
+                        spread = np.ptp(np.array([pos[n][:2] for n in same]), axis=0)
+                        axis = int(np.argmax(spread))
+                    vals = sorted(same, key=lambda n: pos[n][axis])
+                    want = {"back": vals[0], "left": vals[0], "front": vals[-1], "right": vals[-1],
+                            "middle": vals[len(vals) // 2]}[word]
+                    assert obj == want, f"{t.name} [{split}, seed {seed}]: '{word}' names {obj}, expected {want}"
+                    if word == "middle":
+                        assert len(vals) == 3
+                    covered.add(t.instruction)
+    assert covered == set(SPATIAL)
+
+
+def test_relative_goals_are_false_at_init(suite):
+    """left_of / right_of / front_of goals never hold at the initial state (host positions, all splits)."""
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import Env
+
+    rel = [t for t in suite.tasks if any(a.pred in ("left_of", "right_of", "front_of") for a in t.goal)]
+    assert len(rel) == 7
+    envs = {}
+    for t in rel:
+        env = envs.setdefault(t.scene, Env("libero90", t.scene, SimConfig()))
+        ti = env.tasks.index(t)
+        bodies = {}
+        for it in get_scene(t.scene).fixtures:
+            bodies[it.name] = np.array([it.pos[0], it.pos[1], 0.9])
+        for split in SPLITS:
+            for seed in range(8):
+                q = env.init_qpos(ti, seed, split)
+                for n in env.object_bodies:
+                    adr = env.index.qadr(f"{n}_joint")
+                    bodies[n] = q[adr:adr + 3]
+                (a,) = t.goal
+                pa, pb = bodies[a.args[0]], bodies[a.args[1]]
+                holds = {"left_of": pa[1] < pb[1] - 0.02, "right_of": pa[1] > pb[1] + 0.02,
+                         "front_of": pa[0] > pb[0] + 0.02}[a.pred]
+                assert not holds, f"{t.name} [{split}, seed {seed}] starts solved"
+
+
+@pytest.fixture(scope="module")
+def rollout_kitchen_scene1():
+    """One short batched expert rollout of kitchen_scene1 (5 tasks x 1 seed, standard split)."""
+    import jax
+
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import make_expert
+
+    env = make_env("libero90", "kitchen_scene1", SimConfig(max_steps=260))
+    ex = make_expert(env, noise=0.0)
+    n = len(env.tasks)
+    state = env.settle(env.reset(np.arange(n), np.zeros(n, np.int32), "standard"), 5)
+    at_reset = np.asarray(env.success(state))
+    es = ex.init(state)
+
+    @jax.jit
+    def run(state, es, key):
+        def body(c, k):
+            st, e = c
+            e, a, _ = ex.act(e, st, k)
+            return (env.step(st, a), e), None
+
+        (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, 260))
+        return state, es
+
+    state, es = run(state, es, jax.random.PRNGKey(0))
+    return env, at_reset, np.asarray(state.success)
+
+
+def test_expert_solves_a_scene(rollout_kitchen_scene1):
+    env, at_reset, success = rollout_kitchen_scene1
+    assert not at_reset.any(), [t.instruction for t, s in zip(env.tasks, at_reset) if s]
+    assert success.all(), [t.instruction for t, s in zip(env.tasks, success) if not s]

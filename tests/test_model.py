@@ -1,0 +1,171 @@
+"""VLA forward pass: causality, padding, image conditioning, loss, remat/scan equivalence, sizes."""
+
+import io
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import flax.linen as nn
+
+from ecot_jax.config import ConfigError
+from ecot_jax.model import (
+    VLA, count_params, init_params, model_flops_per_token, param_breakdown, preset_model_config, token_loss)
+
+VOCAB, IMAGE, B, L = 48, 32, 2, 10
+
+
+@pytest.fixture(scope="module")
+def f32():
+    cfg = preset_model_config("tiny", dtype="float32")
+    params = init_params(jax.random.PRNGKey(0), cfg, VOCAB, IMAGE)
+    model = VLA(cfg, VOCAB, IMAGE)
+    fwd = jax.jit(lambda p, im, t, m: model.apply(p, im, t, m))
+    images = np.asarray(jax.random.randint(jax.random.PRNGKey(1), (B, IMAGE, IMAGE, 3), 0, 256), np.uint8)
+    tokens = np.asarray(jax.random.randint(jax.random.PRNGKey(2), (B, L), 0, VOCAB), np.int32)
+    mask = np.ones((B, L), bool)
+    return dict(cfg=cfg, params=params, fwd=fwd, images=images, tokens=tokens, mask=mask,
+                logits=np.asarray(fwd(params, images, tokens, mask)))
+
+
+def test_shapes_and_dtype(f32):
+    assert f32["logits"].shape == (B, L, VOCAB) and f32["logits"].dtype == np.float32
+    assert np.all(np.isfinite(f32["logits"]))
+
+
+def test_later_tokens_never_change_earlier_logits(f32):
+    t = f32["tokens"].copy()
+    t[:, 6] = (t[:, 6] + 1) % VOCAB
+    out = np.asarray(f32["fwd"](f32["params"], f32["images"], t, f32["mask"]))
+    np.testing.assert_allclose(out[:, :6], f32["logits"][:, :6], atol=1e-6)
+    assert np.abs(out[:, 6:] - f32["logits"][:, 6:]).max() > 1e-4
+
+
+def test_padding_does_not_change_results(f32):
+    t, m = f32["tokens"].copy(), f32["mask"].copy()
+    t[0, 7:] = 0  # row 0 has 7 valid tokens, then padding
+    m[0, 7:] = False
+    out = np.asarray(f32["fwd"](f32["params"], f32["images"], t, m))
+    np.testing.assert_allclose(out[0, :7], f32["logits"][0, :7], atol=1e-5)
+    np.testing.assert_allclose(out[1], f32["logits"][1], atol=1e-6)
+    t2 = t.copy()
+    t2[0, 7:] = 5  # the padding's content is irrelevant too
+    out2 = np.asarray(f32["fwd"](f32["params"], f32["images"], t2, m))
+    np.testing.assert_allclose(out2[0, :7], out[0, :7], atol=1e-6)
+
+
+def test_images_condition_the_logits(f32):
+    out = np.asarray(f32["fwd"](f32["params"], f32["images"][::-1], f32["tokens"], f32["mask"]))
+    assert np.abs(out[0] - f32["logits"][0]).max() > 1e-4
+
+
+def test_token_loss_matches_numpy(f32):
+    logits = f32["logits"]
+    loss_mask = np.zeros((B, L), bool)
+    loss_mask[:, 4:] = True
+    loss_mask[1, 8:] = False
+    loss, metrics = token_loss(jnp.asarray(logits), jnp.asarray(f32["tokens"]), jnp.asarray(loss_mask))
+    lg = logits.astype(np.float64)
+    nll, hits = [], []
+    for b in range(B):
+        for t in range(1, L):
+            if loss_mask[b, t]:
+                row = lg[b, t - 1]
+                lse = np.log(np.sum(np.exp(row - row.max()))) + row.max()
+                nll.append(lse - row[f32["tokens"][b, t]])
+                hits.append(np.argmax(row) == f32["tokens"][b, t])
+    np.testing.assert_allclose(float(loss), np.mean(nll), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics["accuracy"]), np.mean(hits), rtol=1e-6)
+    assert int(metrics["tokens"]) == len(nll)
+
+
+def _loss_and_grads(cfg, params, images, tokens):
+    model = VLA(cfg, VOCAB, IMAGE)
+
+    def loss_fn(p):
+        return token_loss(model.apply(p, images, tokens), tokens, jnp.ones(tokens.shape, bool))[0]
+
+    return jax.jit(jax.value_and_grad(loss_fn))(params)
+
+
+def test_remat_policies_give_identical_gradients(f32):
+    args = (nn.meta.unbox(f32["params"]), f32["images"], f32["tokens"])
+    base_loss, base_g = _loss_and_grads(f32["cfg"], *args)
+    for policy in ("save_dots", "save_attn_out"):  # "full" is jax.checkpoint's default (saves nothing)
+        cfg = preset_model_config("tiny", dtype="float32", remat=policy)
+        loss, g = _loss_and_grads(cfg, *args)
+        np.testing.assert_allclose(float(loss), float(base_loss), rtol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(base_g)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_unscanned_layers_equal_scanned(f32):
+    cfg = preset_model_config("tiny", dtype="float32", scan_layers=False)
+    p = nn.meta.unbox(f32["params"])["params"]
+    unstack = lambda tree, n, prefix: {f"{prefix}_{i}": jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa
+                                       for i in range(n)}
+    lm = {k: v for k, v in p["lm"].items() if k != "layers"} | unstack(p["lm"]["layers"], cfg.depth, "layers")
+    vis = {k: v for k, v in p["vision"].items() if k != "blocks"} | unstack(p["vision"]["blocks"], cfg.vit_depth,
+                                                                            "blocks")
+    converted = {"params": {"lm": lm, "vision": vis, "projector": p["projector"]}}
+    fresh = jax.eval_shape(lambda: nn.meta.unbox(init_params(jax.random.PRNGKey(0), cfg, VOCAB, IMAGE)))
+    assert jax.tree_util.tree_structure(fresh) == jax.tree_util.tree_structure(converted)
+    out = VLA(cfg, VOCAB, IMAGE).apply(converted, f32["images"], f32["tokens"], f32["mask"])
+    np.testing.assert_allclose(np.asarray(out), f32["logits"], atol=1e-5)
+
+
+def test_bfloat16_compute_is_close_to_float32(f32):
+    cfg = preset_model_config("tiny")  # dtype bfloat16, params float32
+    out = VLA(cfg, VOCAB, IMAGE).apply(f32["params"], f32["images"], f32["tokens"], f32["mask"])
+    assert out.dtype == jnp.float32
+    assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(nn.meta.unbox(f32["params"])))
+    np.testing.assert_allclose(np.asarray(out), f32["logits"], atol=0.05)
+
+
+def test_every_parameter_has_logical_names(f32):
+    boxes = jax.tree_util.tree_leaves(f32["params"], is_leaf=lambda x: isinstance(x, nn.Partitioned))
+    assert boxes and all(isinstance(b, nn.Partitioned) and len(b.names) == b.value.ndim for b in boxes)
+    layer_boxes = [b for b in boxes if b.value.ndim >= 2 and b.names[0] == "layers"]
+    assert len(layer_boxes) > 10
+
+
+def test_counts_and_flops(f32):
+    small = preset_model_config("small")
+    c = param_breakdown(small, 4096, 128)
+    total = sum(c.values())
+    assert 25e6 < total < 35e6, c
+    base = sum(param_breakdown(preset_model_config("base"), 4096, 128).values())
+    assert 130e6 < base < 170e6
+    mini = preset_model_config("minivla")
+    lm = param_breakdown(mini, 151936, 224)["lm"]
+    assert abs(lm - 357_898_112) < 1  # Qwen2.5-0.5B: 24 x (q/k/v with biases, o, SwiGLU, 2 norms) + norm
+    cfg = preset_model_config("tiny")
+    f = model_flops_per_token(cfg, 100)
+    hd = cfg.width // cfg.heads
+    n = cfg.depth * (2 * cfg.width * cfg.heads * hd + 2 * cfg.width * cfg.kv_heads * hd + 3 * cfg.width * cfg.mlp)
+    assert f == 6 * n + 12 * cfg.depth * cfg.width * 100
+    assert model_flops_per_token(cfg, 100, VOCAB, IMAGE) > f
+    assert count_params(f32["params"]) == sum(param_breakdown(cfg, VOCAB, IMAGE).values())
+
+
+def test_bad_config_and_inputs_raise_clear_errors(f32):
+    with pytest.raises(ConfigError, match="kv_heads"):
+        init_params(jax.random.PRNGKey(0), preset_model_config("tiny", kv_heads=3), VOCAB, IMAGE)
+    with pytest.raises(ConfigError, match="remat"):
+        init_params(jax.random.PRNGKey(0), preset_model_config("tiny", remat="most"), VOCAB, IMAGE)
+    with pytest.raises(ConfigError, match="patch"):
+        init_params(jax.random.PRNGKey(0), preset_model_config("tiny"), VOCAB, 40)
+    with pytest.raises(ValueError, match="images"):
+        VLA(f32["cfg"], VOCAB, IMAGE).apply(f32["params"], f32["images"][:, :16, :16], f32["tokens"])
+
+
+def test_presets_cli_prints_counts():
+    from ecot_jax.model.__main__ import main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["--presets", "--vocab", "4096", "--image-size", "128"]) == 0
+    lines = buf.getvalue().strip().splitlines()
+    assert [ln.split()[0] for ln in lines[1:]] == ["tiny", "small", "base", "minivla"]
+    assert main([]) == 2  # nothing to do -> user error

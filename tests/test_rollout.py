@@ -1,0 +1,125 @@
+"""Rollout harness: expert through the harness = expert alone, noop = 0, determinism, reasoning parses."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import write_synthetic_dataset
+from test_train import FAST
+
+SCENE_TASKS = ["kitchen_stove/turn_on_the_stove", "kitchen_stove/put_the_moka_pot_on_the_stove"]
+
+
+def _cfg(extra=()):
+    from ecot_jax.config import load_config
+
+    return load_config(overrides=["sim.suite=core", "sim.image_size=32", "eval.seeds=2", "eval.split=standard",
+                                  "eval.tasks=[" + ", ".join(SCENE_TASKS) + "]"] + list(extra))
+
+
+def _direct_expert_successes(cfg):
+    """An independent loop: reset, settle, expert every step, latched success."""
+    import jax
+
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import make_expert
+    from ecot_jax.sim.tasks import get_suite
+
+    suite = get_suite("core")
+    scene = SCENE_TASKS[0].split("/")[0]
+    env = make_env("core", scene, cfg.sim)
+    names = [t.name for t in env.tasks]
+    tix = np.repeat([names.index(t) for t in SCENE_TASKS], cfg.eval.seeds).astype(np.int32)
+    seeds = np.tile(np.arange(cfg.eval.seeds), len(SCENE_TASKS)).astype(np.int32)
+    state = env.settle(env.reset(tix, seeds, "standard"))
+    expert = make_expert(env, noise=0.0)
+    es = expert.init(state)
+    ok = np.zeros(len(tix), bool)
+    key = jax.random.PRNGKey(0)
+    for _ in range(cfg.sim.max_steps):
+        key, k = jax.random.split(key)
+        es, a, _ = expert.act(es, state, k)
+        state = env.step(state, a)
+        ok |= np.asarray(env.success(state))
+        if ok.all():
+            break
+    out = {}
+    for t, s in zip(tix, ok):
+        out.setdefault(names[t], 0)
+        out[names[t]] += int(s)
+    return out
+
+
+def test_expert_through_harness_matches_expert_alone(tmp_path):
+    from ecot_jax.rollout import evaluate
+
+    cfg = _cfg()
+    res = evaluate(cfg, policy_kind="expert", out=str(tmp_path), progress=False)
+    direct = _direct_expert_successes(cfg)
+    got = {t: r["successes"] for t, r in res["splits"]["standard"]["tasks"].items()}
+    assert got == direct
+    assert sum(got.values()) > 0  # the expert solves these tasks
+    assert os.path.exists(tmp_path / "results.json") and os.path.exists(tmp_path / "results.md")
+
+
+def test_noop_scores_zero(tmp_path):
+    from ecot_jax.rollout import evaluate
+
+    res = evaluate(_cfg(["sim.max_steps=30"]), policy_kind="noop", out=str(tmp_path), progress=False)
+    s = res["splits"]["standard"]
+    assert s["mean"] == 0.0 and s["episodes"] == 2 * len(SCENE_TASKS)
+    with open(tmp_path / "results.json") as f:
+        on_disk = json.load(f)
+    assert on_disk["splits"]["standard"]["tasks"][SCENE_TASKS[0]] == {"successes": 0, "trials": 2}
+
+
+@pytest.fixture(scope="module")
+def ecot_ckpt(tmp_path_factory):
+    from ecot_jax.config import load_config
+    from ecot_jax.train import train
+
+    root = tmp_path_factory.mktemp("ro")
+    data = write_synthetic_dataset(str(root / "ds"))
+    cfg = load_config(overrides=FAST + ["train.steps=150", "train.learning_rate=3e-3", "recipe.name=ecot",
+                                        "train.log_every=50", "train.ckpt_every=150", f"out={root / 'run'}"])
+    train(cfg, data_dir=data)
+    return str(root / "run"), data
+
+
+def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
+    import jax
+
+    from ecot_jax.data import schema
+    from ecot_jax.data.store import open_dataset
+    from ecot_jax.rollout import CheckpointPolicy
+
+    run, data = ecot_ckpt
+    ds = open_dataset(data)
+    pol = CheckpointPolicy(run, mode="reason", max_new_tokens=160)
+    idx = [0, 40, 80, 120]
+    imgs = np.stack([ds.step(i)["image"] for i in idx])
+    out = pol(imgs, [ds.step(i)["instruction"] for i in idx], jax.random.PRNGKey(0))
+    assert out.actions.shape == (4, 10, 7) and np.all(np.abs(out.actions) <= 1)
+    texts = pol.texts(out.info["generated"], out.info["tokens"])
+    parsed = 0
+    for t in texts:
+        reasoning = t.split("ACTION:")[0].strip()
+        try:
+            schema.parse(reasoning)
+            parsed += 1
+        except ValueError:
+            pass
+    assert parsed >= 3, texts
+
+
+def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
+    from ecot_jax.rollout import evaluate
+
+    run, _ = ecot_ckpt
+    cfg = _cfg(["sim.max_steps=20", "eval.mode=direct"])
+    a = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "a"), progress=False)
+    b = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "b"), progress=False)
+    assert a["splits"] == b["splits"]
+    assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7

@@ -1,0 +1,98 @@
+"""Batched MJX env + scripted expert on the smallest core scene (one compile shared by all tests)."""
+
+import numpy as np
+import pytest
+
+import jax
+import jax.numpy as jnp
+
+from ecot_jax.config import SimConfig
+from ecot_jax.sim.env import NOOP, make_env
+from ecot_jax.sim.expert import make_expert
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("core", "kitchen_stove", SimConfig())
+
+
+@pytest.fixture(scope="module")
+def batch(env):
+    """All tasks of the scene plus a distractors-split world, reset and settled."""
+    nt = len(env.tasks)
+    ti = np.arange(nt)
+    s0 = env.reset(ti, np.arange(nt), "standard")
+    s1 = env.settle(s0, 10)
+    return ti, s0, s1
+
+
+def test_reset_is_deterministic(env, batch):
+    ti, s0, _ = batch
+    again = env.reset(ti, np.arange(len(ti)), "standard")
+    assert np.array_equal(np.asarray(s0.data.qpos), np.asarray(again.data.qpos))
+    other = env.reset(ti, np.arange(len(ti)) + 7, "standard")
+    assert not np.array_equal(np.asarray(s0.data.qpos), np.asarray(other.data.qpos))
+    # host init and device state agree bit for bit
+    assert np.array_equal(np.asarray(s0.data.qpos[0]), env.init_qpos(int(ti[0]), 0, "standard"))
+
+
+def test_settle_objects_rest(env, batch):
+    ti, s0, s1 = batch
+    p0 = np.asarray(env.object_positions(s0))
+    p1 = np.asarray(env.object_positions(s1))
+    assert np.isfinite(p1).all()
+    drift = np.linalg.norm(p1 - p0, axis=-1)
+    assert drift.max() < 0.004, drift  # nothing falls, slides or sinks more than 4 mm
+    # objects on the table stay on it (z of the bottom within 3 mm of the top)
+    on_table = np.abs(p0[..., 2] - 0.9) < 0.002
+    assert on_table.any() and (np.abs(p1[..., 2] - 0.9)[on_table] < 0.003).all()
+    assert not np.asarray(s1.done).any() and (np.asarray(s1.step) == 0).all()
+
+
+def test_queries(env, batch):
+    ti, _, s1 = batch
+    pr = np.asarray(env.proprio(s1))
+    assert pr.shape == (len(ti), 8) and pr.dtype == np.float32
+    assert np.allclose(pr[:, :3], [-0.25, 0.0, 1.15], atol=0.01)  # home grip point
+    assert np.allclose(pr[:, 3:6], 0.0, atol=0.02) and (pr[:, 7] == -1).all() and (pr[:, 6] > 0.15).all()
+    assert env.object_positions(s1).shape == (len(ti), len(env.object_names), 3)
+    assert env.object_names == ("moka pot", "red mug", "plate")
+    assert env.success(s1).shape == (len(ti),)
+    with pytest.raises(RuntimeError, match="set_observer"):
+        env.observe(s1)
+    env.set_observer(lambda e, s: {"n": s.step.shape[0]})
+    assert env.observe(s1) == {"n": len(ti)}
+    env.set_observer(None)
+
+
+def test_step_moves_gripper(env, batch):
+    ti, _, s1 = batch
+    a = np.tile(np.array(NOOP, np.float32), (len(ti), 1))
+    a[:, 2] = 1.0  # up
+    a[:, 5] = 0.4  # roll about world z (yaw)
+    s2 = env.step(s1, jnp.asarray(a))
+    d = np.asarray(env.proprio(s2)) - np.asarray(env.proprio(s1))
+    assert (d[:, 2] > 0.02).all() and (d[:, 2] < 0.05).all()
+    assert (d[:, 5] > 0.1).all()
+    assert (np.asarray(s2.step) == 1).all()
+
+
+def test_expert_solves_scene(env, batch):
+    ti, _, s1 = batch
+    ex = make_expert(env, noise=0.05)
+    es = ex.init(s1)
+    st = s1
+    key = jax.random.PRNGKey(0)
+    phases = []
+    for _ in range(90):
+        key, k = jax.random.split(key)
+        es, a, ph = ex.act(es, st, k)
+        assert a.shape == (len(ti), 7) and float(jnp.abs(a).max()) <= 1.0
+        st = env.step(st, a)
+        phases.append(np.asarray(ph))
+        if bool(np.asarray(st.success).all()):
+            break
+    assert np.asarray(st.success).all(), [t.instruction for t, s in zip(env.tasks, np.asarray(st.success)) if not s]
+    phases = np.stack(phases)
+    assert (np.diff(phases, axis=0) >= 0).all() and phases.max() == 3
+    assert ex.phases(0) == list(env.tasks[0].plan) and len(ex.phases(0)) == 4

@@ -1,0 +1,159 @@
+"""Decode-latency benchmark of the VLA policy for each model preset (random weights).
+
+For each preset: batch-1 latency and control rate (Hz) in direct mode (prompt + ACTION: ->
+7 action tokens), full-reasoning mode (N reasoning tokens forced with `min_new_tokens`, then
+ACTION: and 7 actions) and thinking mode (prompt + N thinking tokens + ACTION: in the
+prefix); then decisions per second at larger batches. Beside each figure: the memory-bandwidth
+floor = (all parameter bytes once for the prefill + LM parameter bytes per decode step) /
+bandwidth.
+
+    python tools/bench_decode.py --presets minivla --bandwidth 3.35e12 --out bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from typing import Optional
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ecot_jax.cli import UserError, main_wrapper  # noqa: E402
+from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
+from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402
+
+
+def _ints(text: str, name: str) -> list[int]:
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--{name} must be comma-separated integers, got {text!r}") from None
+    if any(v <= 0 for v in vals):
+        raise UserError(f"--{name} values must be positive, got {text!r}")
+    return vals
+
+
+def _time(fn, repeats: int) -> float:
+    """Median seconds of `repeats` calls (after the compiling call)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_preset(name: str, args) -> list[dict]:
+    whole = PRESETS.get(name, {})
+    vocab = args.vocab or whole.get("tokenizer", {}).get("text_vocab", 2048) + 5 + 256
+    image = args.image_size or whole.get("sim", {}).get("image_size", 128)
+    cfg = preset_model_config(name, attention=args.attention)
+    action_base, num_codes = vocab - 256, 256
+    marker, eos, think = action_base - 2, action_base - 4, action_base - 1
+    counts = param_breakdown(cfg, vocab, image)
+    bytes_per = jnp.dtype(cfg.dtype).itemsize
+    all_bytes = sum(counts.values()) * bytes_per
+    lm_bytes = (counts["lm"] + counts["embeddings"]) * bytes_per
+    dec = Decoder(cfg, vocab, image, action_base, num_codes, marker, eos)
+    params = dec.prepare_params(jax.jit(lambda r: init_params(r, cfg, vocab, image))(jax.random.PRNGKey(0)))
+    rng = np.random.default_rng(0)
+    rows = []
+
+    def run(mode: str, batch: int, n: int):
+        prompt = rng.integers(0, action_base - 8, (batch, args.prompt_len)).astype(np.int32)
+        if mode == "direct":
+            prefix, max_new, min_new = np.concatenate([prompt, np.full((batch, 1), marker, np.int32)], 1), 8, 0
+        elif mode == "reason":
+            prefix, max_new, min_new = prompt, n + 8, n
+        else:  # thinking:N
+            prefix = np.concatenate([prompt, np.full((batch, n), think, np.int32),
+                                     np.full((batch, 1), marker, np.int32)], 1)
+            max_new, min_new = 8, 0
+        lengths = np.full((batch,), prefix.shape[1], np.int32)
+        images = jnp.asarray(rng.integers(0, 256, (batch, image, image, 3)).astype(np.uint8))
+        prefix, lengths = jnp.asarray(prefix), jnp.asarray(lengths)
+        key = jax.random.PRNGKey(1)
+        fn = lambda: dec(params, images, prefix, lengths, key, max_new, 0.0, min_new)  # noqa: E731
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        first = time.perf_counter() - t0
+        generated = int(np.asarray(out.num_tokens).max())
+        sec = _time(fn, args.repeats)
+        steps = generated - 1  # decode-loop forward passes after the prefill
+        floor = (all_bytes + steps * lm_bytes) / args.bandwidth
+        row = dict(preset=name, mode=mode if mode != "think" else f"thinking:{n}", batch=batch,
+                   prefix_len=int(prefix.shape[1]), generated=generated, latency_ms=sec * 1e3,
+                   control_hz=1.0 / sec, decisions_per_s=batch / sec,
+                   ms_per_token=(sec * 1e3 / generated), floor_ms=floor * 1e3, compile_s=first - sec,
+                   params=sum(counts.values()))
+        rows.append(row)
+        print(f"{name:<8} {row['mode']:<13} B={batch:<5} prefix={row['prefix_len']:<4} gen={generated:<4} "
+              f"{row['latency_ms']:9.2f} ms ({row['control_hz']:8.1f} Hz, {row['decisions_per_s']:9.1f} dec/s, "
+              f"{row['ms_per_token']:.3f} ms/tok) floor {row['floor_ms']:.2f} ms  [compile {row['compile_s']:.1f}s]",
+              flush=True)
+
+    run("direct", 1, 0)
+    run("reason", 1, args.reasoning_tokens)
+    for n in args.thinking:
+        run("think", 1, n)
+    for b in args.batches:
+        run("direct", b, 0)
+        if args.batched_reasoning:
+            run("reason", b, args.reasoning_tokens)
+    return rows
+
+
+def write_atomic(path: str, text: str) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+@main_wrapper
+def main(argv: Optional[list[str]] = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--presets", default=",".join(MODEL_PRESETS), help="comma-separated model presets")
+    p.add_argument("--bandwidth", type=float, default=3.35e12, help="memory bandwidth, bytes/s (H100 SXM)")
+    p.add_argument("--reasoning-tokens", type=int, default=300, help="forced reasoning length (paper: ~300)")
+    p.add_argument("--thinking", default="100,200,300", help="thinking-token counts N")
+    p.add_argument("--batches", default="64,256,1024", help="batch sizes for decisions per second")
+    p.add_argument("--batched-reasoning", action="store_true", help="also time reasoning mode at each batch")
+    p.add_argument("--prompt-len", type=int, default=32, help="prompt tokens (instruction) per row")
+    p.add_argument("--vocab", type=int, default=0, help="vocabulary (default: the preset's)")
+    p.add_argument("--image-size", type=int, default=0, help="image size (default: the preset's)")
+    p.add_argument("--attention", default="xla", choices=["xla", "cudnn"], help="prefill attention kernel")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--out", default=None, help="JSON file for the rows")
+    args = p.parse_args(argv)
+    presets = [x for x in args.presets.split(",") if x]
+    for name in presets:
+        if name not in MODEL_PRESETS:
+            raise UserError(f"unknown preset {name!r}; valid: {', '.join(MODEL_PRESETS)}")
+    args.thinking = _ints(args.thinking, "thinking")
+    args.batches = _ints(args.batches, "batches") if args.batches else []
+    if args.reasoning_tokens <= 0 or args.prompt_len <= 0 or args.repeats <= 0 or args.bandwidth <= 0:
+        raise UserError("--reasoning-tokens, --prompt-len, --repeats and --bandwidth must be positive")
+    print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
+    rows = []
+    for name in presets:
+        rows.extend(bench_preset(name, args))
+    if args.out:
+        write_atomic(args.out, json.dumps(dict(device=str(jax.devices()[0].device_kind), jax=jax.__version__,
+                                               bandwidth=args.bandwidth, rows=rows), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
