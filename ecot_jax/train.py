@@ -148,23 +148,31 @@ def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenize
         vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
         action_dir = tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
         codes_file = os.path.join(action_dir, "action_codes.npy")
-        if not os.path.exists(codes_file) and first:
+        if not os.path.exists(codes_file):
+            # Every process takes part: orbax saves are collective in multi-process runs, and the
+            # fit is deterministic, so all processes hold the same VQ.
             chunks = normalize(ds.action_chunks(chunk=cfg.data.chunk), ds.stats)
-            if os.path.exists(os.path.join(action_dir, "vq.json")) or tc.vq_path:
+            if os.path.exists(os.path.join(action_dir, "vq_config.json")) or tc.vq_path:
                 vq = VQTokenizer.load(action_dir)
             else:
                 log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
-                vq, metrics = VQTokenizer.fit(chunks, tc, progress=True)
-                tmp = action_dir + f".tmp{os.getpid()}"
+                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first)
+                tmp = action_dir + ".tmp"
+                if first:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                _barrier("vq-tmp")
                 vq.save(tmp)
-                with open(os.path.join(tmp, "metrics.json"), "w") as f:
-                    json.dump(metrics, f, indent=1)
-                os.replace(tmp, action_dir)
+                if first:
+                    with open(os.path.join(tmp, "metrics.json"), "w") as f:
+                        json.dump(metrics, f, indent=1)
+                    os.replace(tmp, action_dir)
                 log.info("VQ held-out l1 %.4f, level-0 codebook usage %.2f, gripper sign accuracy %.4f",
                          metrics.get("l1", float("nan")), (metrics.get("codebook_usage") or [float("nan")])[0],
                          metrics.get("gripper_sign_accuracy", float("nan")))
+                _barrier("vq-saved")
             codes = np.asarray(vq.encode(chunks), np.int32)
-            _atomic_save_npy(codes_file, codes)
+            if first:
+                _atomic_save_npy(codes_file, codes)
         _barrier("vq-tokenizer")
         action = VQTokenizer.load(action_dir)
         action_codes = np.load(codes_file)
@@ -195,8 +203,8 @@ def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     toks.text.save(os.path.join(tmp, "text"))
-    if cfg.tokenizer.action == "vq":
-        toks.action.save(os.path.join(tmp, "vq"))
+    if cfg.tokenizer.action == "vq":  # a plain copy: no orbax save (collective) on one process
+        shutil.copytree(toks.action_dir, os.path.join(tmp, "vq"))
     with open(os.path.join(tmp, "stats.json"), "w") as f:
         json.dump(ds.stats, f, indent=1)
     with open(os.path.join(tmp, "config.yaml"), "w") as f:

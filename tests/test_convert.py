@@ -211,6 +211,11 @@ def test_cli(rlds, tmp_path, capsys):
     assert convert.main(["--from-rlds", str(root / "libero"), "--out", out, "--max-episodes", "2"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["episodes"] == 2
     assert open_dataset(out).num_episodes == 2
+    assert convert.main(["--to-rlds", out, "--out", str(tmp_path / "rlds")]) == 0
+    final = capsys.readouterr().out.strip().splitlines()[-1]
+    assert os.path.exists(os.path.join(final, "dataset_info.json"))
+    assert convert.main(["--to-rlds", out, "--out", str(tmp_path / "rlds")]) == 2  # exists
+    assert "not empty" in capsys.readouterr().err
     assert convert.main(["--from-rlds", str(root / "libero"), "--out", out]) == 2  # not empty
     assert "not empty" in capsys.readouterr().err
     assert convert.main(["--from-rlds", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2

@@ -122,6 +122,12 @@ def test_load_user_tokenizer_json_adds_tokens(corpus, tmp_path):
     assert tok.action_base == n_user + 5 and tok.action_ids[-1] == tok.vocab_size - 1
     assert tok.encode(corpus[0]) == user.encode(corpus[0]).ids  # the user's ids are unchanged
     assert tok.decode(tok.encode(corpus[0])) == corpus[0]
+    # The user's own special tokens: plain text by default, their ids on request (chat templates).
+    im_start = tok.token_to_id("<|im_start|>")
+    assert im_start == user.token_to_id("<|im_start|>")
+    assert im_start not in tok.encode("<|im_start|>user")
+    assert tok.encode("<|im_start|>user", allow_special=True)[0] == im_start
+    assert tok.encode_batch(["<|ecot_think|>"], allow_special=True) == [[tok.think_id]]
     tok.save(str(tmp_path / "saved"))
     assert TextTokenizer.load(str(tmp_path / "saved")).action_base == tok.action_base
 

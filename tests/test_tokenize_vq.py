@@ -158,3 +158,21 @@ def test_cli_bad_input(tmp_path, capsys):
     assert run(["--data", str(tmp_path / "flat.npy"), "--out", str(tmp_path / "o"),
                 "--set", "tokenizer.vq_codes=1"]) == 2
     assert "vq_codes" in capsys.readouterr().err
+
+
+def test_cli_on_dataset_dir(tmp_path, chunks, fitted):
+    store = pytest.importorskip("ecot_jax.data.store")
+    rng = np.random.default_rng(0)
+    with store.DatasetWriter(str(tmp_path / "ds"), image_size=8) as w:
+        for e in range(20):  # 20 x 100 steps = as many chunks as the fixture: the compiled step is reused
+            acts = np.concatenate([rng.normal(0, 0.02, (100, 6)), np.where(np.arange(100) < 50, -1.0, 1.0)[:, None]],
+                                  -1).astype(np.float32)
+            w.add_episode(np.zeros((100, 8, 8, 3), np.uint8), acts, np.zeros((100, 8), np.float32),
+                          instruction="pick up the bowl", task="t0", file_path="f", demo_id=e)
+    argv = ["--data", str(tmp_path / "ds"), "--out", str(tmp_path / "out"), "--no-progress"]
+    argv += sum((["--set", s] for s in TINY), [])
+    assert main_wrapper(vqlib.main)(argv) == 0
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert m["data"]["n_chunks"] == 2000 and m["data"]["stats_source"] == "dataset" and m["gripper_dim"] == 6
+    ds = store.open_dataset(str(tmp_path / "ds"))
+    assert VQTokenizer.load(str(tmp_path / "out")).stats == ds.stats

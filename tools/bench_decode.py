@@ -141,7 +141,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     for name in presets:
         if name not in MODEL_PRESETS:
             raise UserError(f"unknown preset {name!r}; valid: {', '.join(MODEL_PRESETS)}")
-    args.thinking = _ints(args.thinking, "thinking")
+    args.thinking = _ints(args.thinking, "thinking") if args.thinking else []
     args.batches = _ints(args.batches, "batches") if args.batches else []
     if args.reasoning_tokens <= 0 or args.prompt_len <= 0 or args.repeats <= 0 or args.bandwidth <= 0:
         raise UserError("--reasoning-tokens, --prompt-len, --repeats and --bandwidth must be positive")

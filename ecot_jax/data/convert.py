@@ -45,6 +45,7 @@ def _tf():
     """(tensorflow, tensorflow_datasets), imported lazily; a UserError when missing."""
     try:
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+        os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # only decoding here; silences its banner
         import tensorflow as tf
         import tensorflow_datasets as tfds
     except ImportError as e:
@@ -211,8 +212,8 @@ def _pick(d: dict, keys, what: str, where: str):
 
 def iter_rlds_episodes(tfds_dir: str, split: Optional[str] = None) -> Iterator[dict]:
     """Yield each RLDS episode as numpy: steps (nested dict of [T, ...] arrays) and metadata."""
-    tf, tfds = _tf()
     d = find_tfds_dir(tfds_dir)
+    tf, tfds = _tf()
     try:
         builder = tfds.builder_from_directory(d)
     except Exception as e:  # noqa: BLE001 - TFDS raises many types for a bad folder
@@ -372,11 +373,11 @@ def _rlds_examples(ds) -> Iterator[tuple[str, dict]]:
 def export_rlds(store_dir: str, out: str, name: str = EXPORT_NAME, overwrite: bool = False) -> str:
     """Write the store at `store_dir` as a TFDS/RLDS dataset under `out`; returns the folder that
     `tfds.builder_from_directory` opens (`out/NAME/1.0.0`). Written to a temporary folder first."""
-    _, tfds = _tf()
     try:
         ds = open_dataset(store_dir)
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from None
+    _, tfds = _tf()
     out = os.path.abspath(out)
     if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
         if not overwrite:

@@ -10,6 +10,9 @@ For each scene of the suite, all its tasks x demos run as one vmapped batch, in 
 object boxes + gripper pixel) is a single jitted function, and the episode loop is a
 `lax.scan` over chunks of `SCAN_CHUNK` steps, so the whole rollout stays on the device (the
 accelerator when there is one, else the CPU); only each finished chunk comes to the host.
+The settling steps run inside the same scanned program and the initial states are built on
+the host (`initial_state`), so one scene costs one XLA compilation (about 1.5 min on a
+small shared CPU; the rollout itself is a few ms per environment step).
 
 The episode: `sim.settle_steps` no-op steps (gripper open, not recorded), then the expert
 until the task's goal holds or `sim.max_steps` steps have passed. A successful episode is
@@ -39,10 +42,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import os
 import time
-from typing import Any, Optional, Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -151,14 +153,64 @@ def scene_tables(env, renderer) -> SceneTables:
 # --------------------------------------------------------------------------------------
 
 
-def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = SCAN_CHUNK):
+def initial_state(env, task_idx: np.ndarray, seeds: np.ndarray, split: str):
+    """The batched reset state, built on the host: `env.init_qpos` -> `mujoco.mj_forward` ->
+    `mjx.put_data`, stacked into an `EnvState`.
+
+    Same values as `env.reset` up to MuJoCo C vs MJX forward-kinematics rounding, but with no
+    compilation (env.reset's jitted vmap(make_data + forward) costs minutes of XLA compile
+    on a small CPU, more than the whole rollout). The pytree must match env.reset's exactly
+    (checked with `jax.eval_shape`, no compile); if it does not, env.reset is used."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+
+    from ecot_jax.sim.env import EnvState
+    from ecot_jax.sim.scenes import FINGER_OPEN
+
+    m = env.mj_model
+    datas = []
+    for t, sd in zip(task_idx, seeds):
+        d = mujoco.MjData(m)
+        d.qpos[:] = env.init_qpos(int(t), int(sd), split)
+        d.ctrl[:] = 0.0
+        d.ctrl[6:8] = FINGER_OPEN  # fingers open, as env.reset
+        mujoco.mj_forward(m, d)
+        datas.append(mjx.put_data(m, d, impl="jax"))
+    data = jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
+    B = len(task_idx)
+    state = EnvState(data, jnp.zeros(B, jnp.int32), jnp.asarray(task_idx, jnp.int32), jnp.zeros(B, bool),
+                     jnp.zeros(B, bool), jnp.full(B, -1.0, jnp.float32))
+    try:
+        ref = jax.eval_shape(jax.vmap(env._make_single),
+                             jnp.zeros((B, m.nq), jnp.float32), jnp.zeros(B, jnp.int32))
+        same = jax.tree.structure(ref) == jax.tree.structure(state) and all(
+            a.shape == b.shape and a.dtype == b.dtype for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(state)))
+    except Exception:  # noqa: BLE001 - any doubt: use the env's own reset
+        same = False
+    if not same:
+        log.warning("host-built reset state does not match env.reset's layout; using env.reset (slow compile)")
+        return env.reset(task_idx, seeds, split)
+    return state
+
+
+def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = SCAN_CHUNK,
+                       settle_steps: int = 0):
     """A jitted fn(state, expert_state, keys, t0) -> ((state, expert_state), record) running
     `chunk` control steps from step t0; record arrays have a leading [chunk, B] (observation
-    before the action; `success` is the latched goal flag after the step). `keys` [B] are
-    per-episode keys: step t's expert noise is `fold_in(keys[b], t)`, so an episode does not
+    before the action; `success` is the latched goal flag after the step).
+
+    Steps t < settle_steps are the settling no-ops (`env.settle`'s semantics: action
+    [0,0,0,0,0,0,-1], the expert does not advance, and after the last one the step counter
+    and success flags are reset); their records are discarded by the caller. Doing the
+    settle inside the same program avoids compiling a second physics program. `keys` [B] are
+    per-episode keys: expert step k's noise is `fold_in(keys[b], k)`, so an episode does not
     depend on which others share its batch (resume gives the same demonstrations)."""
     import jax
     import jax.numpy as jnp
+
+    from ecot_jax.sim.env import NOOP
 
     use_body = jnp.asarray(tables.body_ids >= 0)
     body_ids = jnp.asarray(np.maximum(tables.body_ids, 0))
@@ -167,6 +219,8 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
     proprio = jax.vmap(env.proprio_single)
     step = jax.vmap(env.step_single)
     act = jax.vmap(expert.act_single)
+    noop = jnp.asarray(NOOP, jnp.float32)
+    S = int(settle_steps)
 
     def control(carry, t, keys):
         state, es = carry
@@ -177,8 +231,15 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
         pos = jnp.where(use_body[None, :, None], d.xpos[:, body_ids], d.site_xpos[:, site_ids])
         rec = {"image": obs["rgb"], "proprio": proprio(state), "boxes": boxes, "visible": visible,
                "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
-        es, action, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, t))
+        k = jnp.maximum(t - S, 0)
+        es2, action, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
+        settling = t < S
+        action = jnp.where(settling, noop[None], action)
+        es = jax.tree.map(lambda a, b: jnp.where(settling, a, b), es, es2)
         state = step(state, action)
+        last = t == S - 1
+        state = state._replace(step=jnp.where(last, 0, state.step), success=state.success & ~last,
+                               done=state.done & ~last)
         rec.update(action=action, phase=phase, success=state.success)
         return (state, es), rec
 
@@ -202,26 +263,35 @@ def episode_keys(env, task_idx: np.ndarray, seeds: np.ndarray):
 
 def rollout_wave(env, expert, run_chunk, task_idx: np.ndarray, seeds: np.ndarray, split: str,
                  max_steps: int, settle_steps: int) -> tuple[dict, np.ndarray]:
-    """Run one batch of episodes; returns (host records [T, B, ...], success step int[B], -1 = failed).
+    """Run one batch of episodes; returns (host records [T, B, ...] without the settling
+    steps, success step int[B] with -1 = failed).
 
     Stops as soon as every episode has succeeded and run `POST_SUCCESS_STEPS` more steps, or
-    has failed (`max_steps` steps without success)."""
-    state = env.settle(env.reset(task_idx, seeds, split), settle_steps)
+    has failed (`max_steps` steps without success). `run_chunk` must have been made with the
+    same `settle_steps`."""
+    state = initial_state(env, task_idx, seeds, split)
     es = expert.init(state)
     keys = episode_keys(env, task_idx, seeds)
     parts: list[dict] = []
     B = len(task_idx)
     succ_step = np.full(B, -1, np.int64)
-    t_total = 0
+    t_abs = 0  # absolute scan step (settling included)
     while True:
-        (state, es), rec = run_chunk(state, es, keys, np.int32(t_total))
+        (state, es), rec = run_chunk(state, es, keys, np.int32(t_abs))
         rec = {k: np.asarray(v) for k, v in rec.items()}
+        n = rec["success"].shape[0]
+        drop = max(0, settle_steps - t_abs)  # settling records of this chunk
+        t_abs += n
+        if drop >= n:
+            continue
+        rec = {k: v[drop:] for k, v in rec.items()}
+        t0 = sum(p["success"].shape[0] for p in parts)  # episode step of this chunk's first record
         parts.append(rec)
-        s = rec["success"]  # [chunk, B]
-        first = np.where(s.any(0), s.argmax(0) + t_total, -1)
+        s = rec["success"]  # [n, B]
+        first = np.where(s.any(0), s.argmax(0) + t0, -1)
         new = (succ_step < 0) & (first >= 0) & (first < max_steps)
         succ_step[new] = first[new]
-        t_total += s.shape[0]
+        t_total = t0 + s.shape[0]
         finished = np.where(succ_step >= 0, t_total >= succ_step + 1 + POST_SUCCESS_STEPS, t_total >= max_steps)
         if finished.all() or t_total >= max_steps + POST_SUCCESS_STEPS:
             break
@@ -292,6 +362,28 @@ def _summarise(tasks: Sequence[str], kept: dict, dropped: dict) -> dict:
     return {"per_task": per_task, **tot}
 
 
+_PROGRAMS: dict = {}  # the last scene's (env, expert, renderer, tables, run_chunk): reused, not recompiled
+
+
+def _scene_programs(suite: str, scene: str, sim):
+    """Env, expert, renderer, tables and the jitted rollout chunk of one scene (cached: a
+    second run in the same process, e.g. a resume, does not compile again)."""
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import make_expert
+    from ecot_jax.sim.render import Renderer
+
+    key = (suite, scene, sim)
+    if key not in _PROGRAMS:
+        _PROGRAMS.clear()  # one scene at a time: its compiled programs are large
+        env = make_env(suite, scene, sim)
+        expert = make_expert(env, sim.expert_noise)
+        renderer = Renderer(env.mj_model, sim.image_size, sim.image_size, camera="agentview")
+        tables = scene_tables(env, renderer)
+        run_chunk = make_rollout_chunk(env, expert, renderer, tables, settle_steps=sim.settle_steps)
+        _PROGRAMS[key] = (env, expert, renderer, tables, run_chunk)
+    return _PROGRAMS[key]
+
+
 def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str = "standard",
                      seed: int = 0, progress: bool = True, tasks: Optional[Sequence[str]] = None) -> dict:
     """Generate (or resume) an annotated demonstration dataset; returns info["generation"].
@@ -299,13 +391,9 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     `tasks` optionally restricts generation to these task names (default: every task of the
     suite). Uses cfg.sim (image size, settle/max steps, expert noise, rates) and
     cfg.data (gen_batch, reasoning_generator)."""
-    import jax
     from tqdm import tqdm
 
     from ecot_jax.data.store import DatasetWriter
-    from ecot_jax.sim.env import make_env
-    from ecot_jax.sim.expert import make_expert
-    from ecot_jax.sim.render import Renderer
     from ecot_jax.sim.scenes import FINGER_OPEN
     from ecot_jax.sim.tasks import get_suite
 
@@ -383,12 +471,8 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     t_start = time.time()
     steps_run = 0
     for scene, jobs in jobs_by_scene.items():
-        env = make_env(suite, scene, sim)
-        expert = make_expert(env, sim.expert_noise)
-        renderer = Renderer(env.mj_model, sim.image_size, sim.image_size, camera="agentview")
-        tables = scene_tables(env, renderer)
+        env, expert, renderer, tables, run_chunk = _scene_programs(suite, scene, sim)
         axes = annotate.camera_axes(renderer.cam_xmat)
-        run_chunk = make_rollout_chunk(env, expert, renderer, tables)
         B = min(cfg.data.gen_batch, len(jobs))
         for w0 in range(0, len(jobs), B):
             wave = jobs[w0:w0 + B]
@@ -419,7 +503,6 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
             bar.update(len(wave))
             s = _summarise([t.name for t in selected], kept, dropped)
             bar.set_postfix(kept=s["kept"], dropped=s["dropped"])
-        jax.clear_caches()  # one scene's compiled programs at a time
     bar.close()
     gen = record_info()
     if gen["kept"] == 0:

@@ -458,7 +458,9 @@ class ShardedArray:
 class Dataset:
     """A finalised dataset opened read-only (see the module docstring for the format).
 
-    Attributes: `images` (u8[N,H,W,3], memory map), `actions` (f32[N,7] raw), `proprio` (f32[N,8]),
+    Attributes: `images` (u8[N,H,W,3]: a read-only `np.memmap` when the dataset has one shard,
+    else a `ShardedArray` over the shards' memory maps, indexed the same way; no copy either way),
+    `actions` (f32[N,7] raw), `proprio` (f32[N,8]),
     `episode_bounds` (int64[E,2] start/end step), `step_episode` (int32[N]), `step_in_episode`
     (int32[N]), `has_reasoning` (bool[N]), `episodes` (per-episode metadata dicts), `stats`, `info`.
     """

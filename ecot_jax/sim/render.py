@@ -19,6 +19,8 @@ the per-step work is one jitted, vmapped function of the geom poses.
     r.object_geom_ids(["bowl", ...])         # object/body name -> geom ids
     boxes, visible = r.boxes(seg, object_geom_ids)   # int32 [B,N,4] (x1,y1,x2,y2), bool [B,N]
     uv, visible = r.gripper_pixel(seg)       # float32 [B,2] (x=column, y=row), bool [B]
+                  # centre of the union box of r.gripper_geom_ids: visible geoms whose own
+                  # name (else body name) matches finger|gripper|hand|pad|palm
     u, v, depth = r.project(points_world)    # [...,3] -> [...] each (pixel-centre units)
 
 Conventions match mujoco.Renderer: image row 0 is the top, the camera looks along its -z

@@ -70,6 +70,9 @@ class TextTokenizer:
         self.action_base = int(self._tok.token_to_id(action_token(0)))
         self.vocab_size = int(self._tok.get_vocab_size(with_added_tokens=True))
         self._tok.encode_special_tokens = True  # text never produces a special id
+        # A twin that does match special tokens in text (e.g. a user's chat-template markers).
+        self._tok_specials = Tokenizer.from_str(self._tok.to_str())
+        self._tok_specials.encode_special_tokens = False
         self._special_ids = frozenset(self.special_ids())
         self._shown = {self._tok.token_to_id(t): _SHOWN[t] for t in CONTROL_TOKENS}
 
@@ -172,19 +175,30 @@ class TextTokenizer:
         _write_atomic(os.path.join(directory, SPECIALS_FILE), json.dumps(meta, indent=1) + "\n")
 
     # -- encoding ----------------------------------------------------------------------
-    def encode(self, text: str) -> list[int]:
-        """Ids of `text` (no bos/eos added; special tokens in the text are ordinary text)."""
+    def encode(self, text: str, allow_special: bool = False) -> list[int]:
+        """Ids of `text` (no bos/eos added).
+
+        By default special-token strings in the text are encoded as ordinary text, so data can
+        never produce a control id; `allow_special=True` maps them to their ids (for trusted
+        template text such as a backbone's chat markers).
+        """
         if not isinstance(text, str):
             raise TypeError(f"encode expects a str, got {type(text).__name__}")
-        return self._tok.encode(text, add_special_tokens=False).ids
+        tok = self._tok_specials if allow_special else self._tok
+        return tok.encode(text, add_special_tokens=False).ids
 
-    def encode_batch(self, texts: Sequence[str]) -> list[list[int]]:
+    def encode_batch(self, texts: Sequence[str], allow_special: bool = False) -> list[list[int]]:
         """`encode` of each text (parallel in Rust)."""
         texts = list(texts)
         for t in texts:
             if not isinstance(t, str):
                 raise TypeError(f"encode_batch expects strings, got {type(t).__name__}")
-        return [e.ids for e in self._tok.encode_batch(texts, add_special_tokens=False)]
+        tok = self._tok_specials if allow_special else self._tok
+        return [e.ids for e in tok.encode_batch(texts, add_special_tokens=False)]
+
+    def token_to_id(self, token: str) -> Optional[int]:
+        """Id of one vocabulary entry (e.g. a user's `<|im_start|>`), or None."""
+        return self._tok.token_to_id(token)
 
     def decode(self, ids: Iterable[int], skip_special: bool = True) -> str:
         """Text of `ids`; control and action ids are dropped (or shown, with skip_special=False)."""

@@ -401,6 +401,10 @@ class VQTokenizer:
         cfg = Config.from_dict({"tokenizer": meta["tokenizer"]}).tokenizer
         chunk_len, action_dim = int(meta["chunk_len"]), int(meta["action_dim"])
         abstract = jax.eval_shape(lambda: init_params(jax.random.PRNGKey(0), cfg, chunk_len, action_dim))
+        # Restore onto this process's first device (a checkpoint written by another process or
+        # machine names devices that may not exist here).
+        local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        abstract = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=local), abstract)
         ckptr = ocp.StandardCheckpointer()
         params = ckptr.restore(os.path.join(directory, PARAMS_DIR), abstract)
         ckptr.close()

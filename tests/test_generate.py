@@ -1,0 +1,158 @@
+"""Demonstration generation end to end on CPU: one scene of the core suite, 2 demos per task,
+generated with an interruption, resumed, stored, reloaded and checked step by step."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ecot_jax.config import load_config
+from ecot_jax.data import annotate, schema
+from ecot_jax.data import generate as G
+from ecot_jax.sim.tasks import get_suite
+
+SCENE = "kitchen_stove"
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """Generate with an interruption after the first wave, then resume; returns (dir, calls)."""
+    out = str(tmp_path_factory.mktemp("gen") / "ds")
+    cfg = load_config("tiny", overrides=["sim.image_size=64", "sim.max_steps=150", "data.gen_batch=3"])
+    tasks = [t.name for t in get_suite("core").tasks_in_scene(SCENE)]
+    calls = []
+    real = G.rollout_wave
+
+    def interrupted(*a, **k):
+        calls.append(("first", list(zip(a[3].tolist(), a[4].tolist()))))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    G.rollout_wave = interrupted
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            G.generate_dataset("core", 2, out, cfg, tasks=tasks, progress=False)
+    finally:
+        G.rollout_wave = real
+    partial = {"info": os.path.exists(os.path.join(out, "info.json"))}
+
+    def counted(*a, **k):
+        calls.append(("resume", list(zip(a[3].tolist(), a[4].tolist()))))
+        return real(*a, **k)
+
+    G.rollout_wave = counted
+    try:
+        gen = G.generate_dataset("core", 2, out, cfg, tasks=tasks, progress=False)
+    finally:
+        G.rollout_wave = real
+    return out, calls, partial, gen, tasks, cfg
+
+
+def test_resume_skips_finished_demos(generated):
+    out, calls, partial, gen, tasks, _ = generated
+    assert not partial["info"]  # the interrupted dataset is not complete
+    resumed = [c for c in calls if c[0] == "resume"]
+    assert len(resumed) == 1  # 3 of 6 demos were done: one wave of 3 remains
+    done_first = set(calls[0][1])  # (task index, env seed) of the first, completed wave
+    assert len(done_first) == 3
+    assert not done_first & set(resumed[0][1])  # no finished demo was simulated again
+    # a resume of a complete dataset simulates nothing
+    from ecot_jax.data.store import open_dataset
+    n_before = len(open_dataset(out))
+    real = G.rollout_wave
+    G.rollout_wave = lambda *a, **k: pytest.fail("resume of a complete dataset must not simulate")
+    try:
+        G.generate_dataset("core", 2, out, generated[5], tasks=tasks, progress=False)
+    finally:
+        G.rollout_wave = real
+    assert len(open_dataset(out)) == n_before
+
+
+def test_info_counts(generated):
+    out, _, _, gen, tasks, _ = generated
+    from ecot_jax.data.store import open_dataset
+    ds = open_dataset(out)
+    with open(os.path.join(out, "info.json")) as f:
+        info = json.load(f)
+    g = info["generation"]
+    assert set(g["per_task"]) == set(tasks)
+    for t in tasks:
+        c = g["per_task"][t]
+        assert c["kept"] + c["dropped"] == 2
+    assert g["kept"] == ds.num_episodes == info["num_episodes"]
+    assert g["kept_steps"] == len(ds)
+    assert g["kept"] >= 4  # the expert solves these tasks
+    assert g["params"]["suite"] == "core" and g["demo_seed_offset"] == G.DEMO_SEED_OFFSET
+    lengths = ds.episode_bounds[:, 1] - ds.episode_bounds[:, 0]
+    kept = g["demos"]["kept"]
+    assert sorted(lengths.tolist()) == sorted(n for d in kept.values() for n in d.values())
+
+
+def test_every_step_has_every_field(generated):
+    out = generated[0]
+    from ecot_jax.data.store import open_dataset
+    ds = open_dataset(out)
+    H = W = 64
+    suite = get_suite("core")
+    names = {t.name: t for t in suite.tasks}
+    moves = set()
+    for e, (s, t_end) in enumerate(ds.episode_bounds):
+        ep = ds.step(int(s))
+        task = names[ep["task"]]
+        subtasks_seen = []
+        for i in range(int(s), int(t_end)):
+            st = ds.step(i)
+            assert st["image"].shape == (H, W, 3) and st["image"].dtype == np.uint8
+            assert st["action"].shape == (7,) and np.all(np.abs(st["action"]) <= 1.0)
+            assert st["proprio"].shape == (8,)
+            assert st["instruction"] == task.instruction
+            r = st["reasoning"]
+            assert isinstance(r, schema.ReasoningRecord)
+            assert r.plan == task.plan
+            assert r.subtask in task.plan
+            assert r.subtask_reason and r.move_reason.endswith(f", thus the robot should {r.move}")
+            assert annotate.is_move_label(r.move), r.move
+            moves.add(r.move)
+            assert r.gripper is None or (0 <= r.gripper[0] < W and 0 <= r.gripper[1] < H)
+            assert r.bboxes, "some object is always visible"
+            for name, (x1, y1, x2, y2) in r.bboxes:
+                assert 0 <= x1 <= x2 < W and 0 <= y1 <= y2 < H, (name, (x1, y1, x2, y2))
+            text = schema.render(r)
+            assert schema.parse(text) == r and schema.render(schema.parse(text)) == text
+            if not subtasks_seen or subtasks_seen[-1] != r.subtask:
+                subtasks_seen.append(r.subtask)
+        # subtasks follow the plan in order, starting with the first
+        assert subtasks_seen == list(task.plan[:len(subtasks_seen)]) and len(subtasks_seen) >= 3
+        assert st["reasoning"].move != ""  # the last step copies a label
+    # real motion is labelled: the expert moves, grasps and releases
+    assert any("close gripper" in m for m in moves) and any("open gripper" in m for m in moves)
+    assert any(m.startswith("move ") for m in moves)
+
+
+def test_images_change_and_images_show_objects(generated):
+    from ecot_jax.data.store import open_dataset
+    ds = open_dataset(generated[0])
+    s, e = ds.episode_bounds[0]
+    first, last = ds.images[int(s)].astype(int), ds.images[int(e) - 1].astype(int)
+    assert np.abs(first - last).mean() > 0.5  # the scene changed over the episode
+    assert ds.images[int(s)].std() > 5  # not a blank frame
+
+
+def test_demo_seeds_disjoint_from_eval():
+    cfg = load_config("tiny")
+    evals = set(range(cfg.eval.seed_start, cfg.eval.seed_start + 1000))
+    demos = {G.demo_seed(s, d) for s in range(3) for d in range(100)}
+    assert not evals & demos and len(demos) == 300
+    assert G.demo_seed(0, 0) == G.DEMO_SEED_OFFSET
+
+
+def test_cli_user_errors(tmp_path, capsys):
+    assert G.main(["--suite", "nope", "--demos-per-task", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown suite" in capsys.readouterr().err
+    assert G.main(["--suite", "core", "--split", "sideways", "--out", str(tmp_path / "y")]) == 2
+    assert "sideways" in capsys.readouterr().err
+    assert G.main(["--suite", "core", "--demos-per-task", "0", "--out", str(tmp_path / "z")]) == 2
+    assert G.main(["--suite", "core", "--tasks", "no/such", "--out", str(tmp_path / "w")]) == 2
+    assert "no/such" in capsys.readouterr().err
