@@ -40,8 +40,8 @@ def setup_logging(level: int = logging.INFO) -> None:
 
 
 def make_parser(prog: str, description: str, default_out: Optional[str] = None) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=prog, description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(prog=prog, description=description, epilog=config_keys_help(),
+                                formatter_class=_HelpFormatter)
     p.add_argument("--config", metavar="FILE", default=None,
                    help="YAML config file (partial is fine: applied on top of its preset)")
     p.add_argument("--preset", default=None, choices=list(PRESETS),
@@ -50,6 +50,24 @@ def make_parser(prog: str, description: str, default_out: Optional[str] = None) 
                    help="override a config value, e.g. --set train.steps=100 (repeatable)")
     p.add_argument("--out", metavar="DIR", default=default_out, help="output directory")
     return p
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    pass
+
+
+def config_keys_help() -> str:
+    """Every config key with its default (the `tiny` preset), for --help."""
+    from ecot_jax.config import preset_config
+
+    def walk(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from walk(v, prefix + k + ".")
+            else:
+                yield f"  {prefix}{k}={v}"
+
+    return "config keys for --set (defaults of the tiny preset):\n" + "\n".join(walk(preset_config("tiny").to_dict()))
 
 
 def resolve_config(args: argparse.Namespace, extra_overrides: Optional[list[str]] = None,

@@ -170,8 +170,23 @@ def estimate(plan: dict) -> list[dict]:
         except Exception:
             n_tasks = 0
         episodes = n_tasks * int(plan["eval"].get("seeds", cfg.eval.seeds)) * len(plan["splits"]) * len(r["modes"])
+        # Cost: 6N(+attention) FLOPs per token over a typical sequence (image tokens, ~24 prompt
+        # tokens, ~250 reasoning tokens when the recipe trains on reasoning, 8 action tokens).
+        from ecot_jax.model.vla import model_flops_per_token
+
+        reasoning = 250 if r["recipe"] in ("ecot", "pretrain", "cotrain", "dropout", "scaffold") else 0
+        if r["recipe"] == "thinking":
+            reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
+        if r["recipe"] == "dropout" or r["recipe"] == "scaffold" or r["recipe"] == "cotrain":
+            reasoning //= 2
+        seq = (cfg.sim.image_size // cfg.model.patch) ** 2 + 24 + reasoning + 8
+        flops = samples * seq * model_flops_per_token(cfg.model, seq, cfg.tokenizer.text_vocab + 300,
+                                                      cfg.sim.image_size)  # forward + backward
         rows.append({"name": r["name"], "recipe": r["recipe"], "model": cfg.model.preset, "stages": stages,
-                     "train_steps": steps, "train_samples": samples, "eval_episodes": episodes, "modes": r["modes"]})
+                     "train_steps": steps, "train_samples": samples, "eval_episodes": episodes, "modes": r["modes"],
+                     "train_pflop": flops / 1e15,
+                     # 40% MFU on one H100 (989 TFLOP/s dense bf16)
+                     "train_minutes_h100": flops / (0.4 * 989e12) / 60})
     return rows
 
 
@@ -385,11 +400,14 @@ def main(argv=None):
     out = args.out or os.path.join("runs", "sweeps", plan["name"])
     rows = estimate(plan)
     print(f"plan {plan['name']}: {len(rows)} runs -> {out}")
-    print(f"{'run':24s} {'recipe':9s} {'model':8s} {'steps':>8s} {'samples':>10s} {'episodes':>9s}  modes")
+    print(f"{'run':24s} {'recipe':9s} {'model':8s} {'steps':>8s} {'samples':>10s} {'PFLOP':>8s} {'H100 min':>8s} "
+          f"{'episodes':>9s}  modes")
     for r in rows:
         print(f"{r['name']:24s} {r['recipe']:9s} {r['model']:8s} {r['train_steps']:8d} {r['train_samples']:10d} "
-              f"{r['eval_episodes']:9d}  {','.join(r['modes'])}")
+              f"{r['train_pflop']:8.2f} {r['train_minutes_h100']:8.1f} {r['eval_episodes']:9d}  {','.join(r['modes'])}")
     print(f"total: {sum(r['train_samples'] for r in rows)} training samples, "
+          f"{sum(r['train_pflop'] for r in rows):.2f} PFLOP of training (about "
+          f"{sum(r['train_minutes_h100'] for r in rows):.1f} min on one H100 at 40% MFU), "
           f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
     if args.dry_run:
         return 0

@@ -587,7 +587,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 rec = {"step": done, "stage": stage_name, **m, "step_time": dt,
                        "samples_per_s": global_batch / dt, "tokens_per_s": tok_last / n_last / dt,
                        "padding_fraction": loader.padding_fraction}
-                fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1])
+                fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1], trainer.vocab,
+                                            cfg.sim.image_size)
                 if pf:
                     rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
                 mlog.write(rec)

@@ -242,3 +242,48 @@ def test_facts_validation():
         dataclasses.replace(facts, boxes=facts.boxes[:, :1])
     with pytest.raises(ValueError, match="phase"):
         dataclasses.replace(facts, phase=facts.phase + 10)
+
+
+def test_fixture_phases_with_kinds():
+    """A drawer task: reach the handle, grasp it, pull (move backward), release; kinds given."""
+    T = 30
+    ee = np.zeros((T, 3))
+    ee[:, 2] = 0.1
+    grip = np.ones(T)
+    phase = np.zeros(T, np.int64)
+    for t in range(1, T):
+        ee[t] = ee[t - 1]
+        if t < 8:
+            ee[t, 1] += 0.02
+        elif t < 12:
+            phase[t] = 1
+            grip[t] = max(0.0, grip[t - 1] - 0.3)
+        elif t < 24:
+            phase[t] = 2
+            grip[t] = 0.0
+            ee[t, 0] -= 0.02  # pulled towards the camera
+        else:
+            phase[t] = 3
+            grip[t] = min(1.0, grip[t - 1] + 0.3)
+    handle = np.tile(np.array([0.0, 0.16, 0.1]), (T, 1))
+    handle[12:, 0] = ee[12:, 0]
+    pos = np.stack([handle, handle, np.tile(np.array([0.1, 0.3, 0.0]), (T, 1))], 1)
+    facts = A.EpisodeFacts(
+        instruction="open the top drawer of the cabinet", task="open_drawer",
+        subtasks=("move to the handle of the top drawer of the cabinet", "grasp the handle of the top drawer of the cabinet",
+                  "pull the top drawer of the cabinet open", "release the handle"),
+        phase=phase, ee_pos=ee, gripper_open=grip,
+        object_names=("top drawer of the cabinet", "handle of the top drawer of the cabinet", "cabinet"),
+        object_pos=pos, boxes=np.tile(np.array([[0, 0, 0, 0], [0, 0, 0, 0], [5, 5, 30, 30]]), (T, 1, 1)),
+        visible=np.tile(np.array([False, False, True]), (T, 1)), gripper_px=np.full((T, 2), 10), axes=np.eye(3),
+        phase_objects=(1, 1, 0, 1), phase_targets=(0, 0, -1, 0),
+        phase_kinds=("reach_handle", "grasp_handle", "open", "release_handle"))
+    recs = A.annotate_episode(facts, np.random.default_rng(0))
+    assert recs[2].move == "move left" and "handle of the top drawer of the cabinet is to the left" in recs[2].move_reason
+    assert recs[15].move == "move backward"
+    assert "top drawer of the cabinet" in recs[15].move_reason  # the mechanism explains the pull
+    assert [n for n, _ in recs[0].bboxes] == ["cabinet"]  # parts are never boxed
+    for r in recs:
+        assert r.move_reason.endswith(f", thus the robot should {r.move}")
+        assert "{" not in r.move_reason and "{" not in r.subtask_reason
+        assert schema.parse(schema.render(r)) == r

@@ -222,3 +222,47 @@ def test_expert_solves_a_scene(rollout_kitchen_scene1):
     env, at_reset, success = rollout_kitchen_scene1
     assert not at_reset.any(), [t.instruction for t, s in zip(env.tasks, at_reset) if s]
     assert success.all(), [t.instruction for t, s in zip(env.tasks, success) if not s]
+
+
+def test_every_goal_is_false_at_reset(suite):
+    """Host-side check of all 90 tasks, every split, 3 seeds: at the initial state no task's goal
+    holds. Joint atoms use LIBERO's thresholds; on/in need the object's origin over the target
+    (region box in xy, or within 3 cm of the target object), which never holds at reset; relation
+    atoms are covered by test_relative_goals_are_false_at_init."""
+    import mujoco
+
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim import predicates as P
+    from ecot_jax.sim.env import Env
+
+    for scene in suite.scenes:
+        env = Env("libero90", scene, SimConfig())
+        m = env.mj_model
+        d = mujoco.MjData(m)
+        for ti, t in enumerate(env.tasks):
+            for split in SPLITS:
+                for seed in range(3):
+                    d.qpos[:] = env.init_qpos(ti, seed, split)
+                    mujoco.mj_forward(m, d)
+                    vals = []
+                    for a in t.goal:
+                        if a.pred in ("open", "close", "turnon", "turnoff"):
+                            part = env.cs.parts[a.args[0]]
+                            q = d.qpos[env.index.qadr(part.joint)]
+                            door = part.kind == "door"
+                            vals.append({"open": q < (P.DOOR_OPEN if door else P.DRAWER_OPEN),
+                                         "close": q > (P.DOOR_CLOSED if door else P.DRAWER_CLOSED),
+                                         "turnon": q >= P.KNOB_ON, "turnoff": q < P.KNOB_OFF}[a.pred])
+                        elif a.pred in ("on", "in"):
+                            pa = d.xpos[env.index.body(a.args[0])]
+                            tgt = a.args[1]
+                            if env.index.is_object(tgt):
+                                vals.append(np.linalg.norm(pa[:2] - d.xpos[env.index.body(tgt)][:2]) < P.ON_XY)
+                            else:
+                                part = env.cs.parts[tgt]
+                                sid = env.index.site(part.region_site or part.site)
+                                loc = d.site_xmat[sid].reshape(3, 3).T @ (pa - d.site_xpos[sid])
+                                vals.append(bool(np.all(np.abs(loc[:2]) < m.site_size[sid][:2])))
+                        else:
+                            vals.append(False)
+                    assert not all(vals), f"{t.name} [{split}, seed {seed}]: goal {t.goal} holds at reset"

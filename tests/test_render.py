@@ -6,7 +6,6 @@ mujoco is first imported. Scenes are LIBERO-like tabletops built here from primi
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -62,6 +61,7 @@ SCENE_XML = """
       <geom type="sphere" size="0.01" rgba="1 0 0 0"/></body>
     <body name="gripper" pos="0 0 1.1"><freejoint/>
       <geom name="hand" type="box" size="0.02 0.06 0.02" rgba="0.2 0.2 0.2 1"/>
+      <camera name="wrist_cam" pos="0.12 0 0.1" xyaxes="0 -1 0 0.6 0 0.8" fovy="60"/>
       <body name="wrist_link" pos="0 0 0.07">
         <geom name="wrist" type="capsule" size="0.02 0.05" rgba="0.95 0.95 0.95 1"/></body>
       <body name="left_finger" pos="0 0.04 -0.045">
@@ -336,6 +336,31 @@ def test_second_camera_and_resolution(tmp_path):
     out2 = jax.device_get(r2.render(xpos, xmat))
     for key in ("rgb", "depth", "seg"):
         np.testing.assert_array_equal(out[key], out2[key])
+
+
+def test_moving_camera(tmp_path):
+    """A camera on a moving body reads its pose per environment (cam_xpos / cam_xmat)."""
+    m = mujoco.MjModel.from_xml_string(SCENE_XML)
+    qpos = random_qpos(m, 2, seed=2)
+    xpos, xmat = poses(m, qpos)
+    d = mujoco.MjData(m)
+    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "wrist_cam")
+    cam_pos, cam_mat = [], []
+    for q in qpos:
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        cam_pos.append(d.cam_xpos[cid].copy())
+        cam_mat.append(d.cam_xmat[cid].reshape(3, 3).copy())
+    _, ref_depth, ref_seg = mujoco_reference(tmp_path, SCENE_XML, qpos, 32, "wrist_cam")
+    r = Renderer(m, 32, camera="wrist_cam")
+    assert not r.static_camera
+    with pytest.raises(ValueError, match="moves"):
+        r.render(xpos, xmat)
+    out = jax.device_get(r.render(xpos, xmat, np.stack(cam_pos), np.stack(cam_mat)))
+    assert (out["seg"] == ref_seg).mean() > 0.97
+    fg = ref_seg >= 0
+    assert np.median(np.abs(out["depth"][fg] - ref_depth[fg])) < 0.01
 
 
 def test_render_data_from_mjx(scene):

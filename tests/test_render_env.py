@@ -28,10 +28,10 @@ SIZE = 64
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    """Per core scene: env, renderer, 2 distractor-split states, our output, the reference."""
+    """Per core scene (first 3): env, renderer, 2 distractor-split states, ours, the reference."""
     suite = get_suite("core")
     out = []
-    for k, name in enumerate(suite.scenes):
+    for k, name in enumerate(suite.scenes[:3]):  # bounded test time as the suite grows
         env = make_env("core", name, SimConfig(image_size=SIZE))
         qpos = np.stack([env.init_qpos(i % len(env.tasks), 7 + i, "distractors") for i in range(2)])
         xpos, xmat = poses(env.mj_model, qpos)

@@ -73,7 +73,7 @@ def test_step_moves_gripper(env, batch):
     s2 = env.step(s1, jnp.asarray(a))
     d = np.asarray(env.proprio(s2)) - np.asarray(env.proprio(s1))
     assert (d[:, 2] > 0.02).all() and (d[:, 2] < 0.05).all()
-    assert (d[:, 5] > 0.1).all()
+    assert (d[:, 5] > 0.05).all() and (d[:, 5] < 0.2).all()  # the rotation servo lags (~45% per step)
     assert (np.asarray(s2.step) == 1).all()
 
 

@@ -1,7 +1,5 @@
 """Each predicate true and false in constructed states (C MuJoCo settles them, MJX data via put_data)."""
 
-import math
-
 import jax
 import mujoco
 import numpy as np

@@ -79,7 +79,7 @@ def test_scene_model_rules(scene):
 
 
 def test_display_names_numbered():
-    from ecot_jax.sim.assets import Item, bowl
+    from ecot_jax.sim.assets import bowl
     from ecot_jax.sim.scenes import display_names
     a = [bowl("black_bowl_1", "black bowl"), bowl("black_bowl_2", "black bowl"), bowl("w", "white bowl")]
     assert display_names(a) == ("black bowl 1", "black bowl 2", "white bowl")

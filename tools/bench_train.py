@@ -66,7 +66,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     dt = (time.perf_counter() - t0) / steps
     n_img = (image_size // cfg.model.patch) ** 2
     tokens = batch * (seq + n_img)
-    fpt = model_flops_per_token(cfg.model, seq + n_img)
+    fpt = model_flops_per_token(cfg.model, seq + n_img, trainer.vocab, image_size)
     pf = peak_flops()
     res = {"preset": preset, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
            "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "devices": jax.device_count(),

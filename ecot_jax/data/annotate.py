@@ -778,7 +778,7 @@ def _move_reason(move: str, goal: int, g: np.ndarray, opos: Optional[np.ndarray]
     if st.kind in _KIND_REASONS:  # moving a fixture: the motion follows the mechanism
         reasons.append(_pick(rng, _KIND_REASONS[st.kind]))
         parts = [p for p in parts if not p.startswith("move ")]
-    if parts[0].startswith("move "):
+    if parts and parts[0].startswith("move "):
         words = parts[0].split(" ")[1:]
         moved = {}
         for w in words:

@@ -22,7 +22,7 @@ Conventions: an object's body origin is the centre of its bottom face; a fixture
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 # Colours (rgba). Distinct: the policy sees only the image.

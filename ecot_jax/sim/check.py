@@ -19,7 +19,6 @@ import time
 from typing import Optional
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config

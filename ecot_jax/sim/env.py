@@ -26,7 +26,7 @@ lax.scan / vmap in callers); the batched methods are jitted vmaps of them.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, NamedTuple, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp

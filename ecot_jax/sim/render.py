@@ -78,13 +78,14 @@ def _valid(t, near, far):
 
 
 def _quadric_first(a, b, c, near, far):
-    """First root > near of a t^2 + 2 b t + c = 0 (a > 0)."""
+    """Entry root of a t^2 + 2 b t + c = 0 (a > 0), if in (near, far).
+
+    Only entry points count: like MuJoCo's renderer (back faces culled), a solid seen from
+    inside, or entered before the near plane, is invisible.
+    """
     disc = b * b - a * c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    inv_a = 1.0 / jnp.maximum(a, 1e-30)
-    t1 = (-b - sq) * inv_a
-    t2 = (-b + sq) * inv_a
-    t = jnp.where(t1 > near, t1, t2)
+    t = (-b - sq) / jnp.maximum(a, 1e-30)
     return jnp.where((disc >= 0.0) & _valid(t, near, far), t, _MISS)
 
 
@@ -127,11 +128,11 @@ def _hit_cylinder(o, d, size, near, far):
     (ox, oy, oz), (dx, dy, dz) = o, d
     t = _hit_side(o, d, r, h, near, far)
     inv_dz = 1.0 / jnp.where(jnp.abs(dz) > 1e-12, dz, 1e-12)
-    for zc in (h, -h):
+    for zc, entering in ((h, dz < 0), (-h, dz > 0)):  # caps count only when entered
         tc = (zc - oz) * inv_dz
         x = ox + tc * dx
         y = oy + tc * dy
-        ok = (x * x + y * y <= r * r) & _valid(tc, near, far)
+        ok = (x * x + y * y <= r * r) & entering & _valid(tc, near, far)
         t = jnp.minimum(t, jnp.where(ok, tc, _MISS))
     return t
 
@@ -144,12 +145,11 @@ def _hit_box(o, d, size, near, far):
         t2 = (si - oi) * inv
         tnear = jnp.maximum(tnear, jnp.minimum(t1, t2))
         tfar = jnp.minimum(tfar, jnp.maximum(t1, t2))
-    t = jnp.where(tnear > near, tnear, tfar)
-    return jnp.where((tnear <= tfar) & _valid(t, near, far), t, _MISS)
+    return jnp.where((tnear <= tfar) & _valid(tnear, near, far), tnear, _MISS)  # entry only
 
 
 def _hit_plane(o, d, size, near, far):
-    """Finite (or, for size 0, infinite) plane z = 0, seen from both sides as in MuJoCo."""
+    """Finite (or, for size 0, infinite) plane z = 0; two-sided, as MuJoCo draws planes."""
     (ox, oy, oz), (dx, dy, dz) = o, d
     inv_dz = 1.0 / jnp.where(jnp.abs(dz) > 1e-12, dz, 1e-12)
     t = -oz * inv_dz

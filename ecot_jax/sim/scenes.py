@@ -26,13 +26,13 @@ gravity compensation; two finger slide joints with position actuators (force-lim
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterable
 
 import mujoco
 import numpy as np
 
-from ecot_jax.sim.assets import Asset, Item, Part, PAD_FRICTION, OBJ_FRICTION, box, cyl, _f
+from ecot_jax.sim.assets import Asset, Item, Part, PAD_FRICTION, OBJ_FRICTION, box, _f
 
 TABLE_TOP = 0.90  # m, like LIBERO
 TABLE_HALF = (0.5, 0.6)  # 1.0 x 1.2 m

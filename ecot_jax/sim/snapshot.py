@@ -76,7 +76,6 @@ def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_
              sim_cfg) -> dict:
     """Run the snapshot and write it; returns a small summary dict."""
     import jax
-    import jax.numpy as jnp
     import mujoco
 
     from ecot_jax.sim.env import make_env

@@ -23,12 +23,12 @@ from __future__ import annotations
 import importlib
 import math
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
-from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE,
-                                 WOOD, YELLOW, Asset, Item)
-from ecot_jax.sim.scenes import SCENES, SceneSpec, display_names, get_scene, register_scene
+from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
+                                 Item)
+from ecot_jax.sim.scenes import SceneSpec, display_names, get_scene, register_scene
 
 SPLITS = ("standard", "perturb", "distractors")
 PERTURB_XY = 0.04  # m added to each side of an init region in perturb / distractors

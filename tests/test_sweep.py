@@ -1,0 +1,82 @@
+"""Sweeps: plan parsing and errors, dry run, and a slice of experiments/smoke.yaml end to end."""
+
+import json
+import os
+import shutil
+
+import pytest
+import yaml
+
+from conftest import ROOT, write_synthetic_dataset
+from test_train import FAST
+
+
+def test_plan_from_smoke_yaml():
+    from ecot_jax.sweep import estimate, load_plan
+
+    plan = load_plan(os.path.join(ROOT, "experiments", "smoke.yaml"))
+    recipes = {r["recipe"] for r in plan["runs"]}
+    assert recipes == {"vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking"}
+    modes = {m for r in plan["runs"] for m in r["modes"]}
+    assert {"direct", "reason"} <= modes and any(m.startswith("thinking:") for m in modes)
+    rows = estimate(plan)
+    cot = next(r for r in rows if r["recipe"] == "cotrain")
+    vla = next(r for r in rows if r["recipe"] == "vla")
+    assert cot["train_samples"] == 2 * vla["train_samples"]
+    for f in ("libero90_paper.yaml", "libero90_gpu.yaml"):
+        p = load_plan(os.path.join(ROOT, "experiments", f))
+        assert {r["recipe"] for r in p["runs"]} == recipes
+
+
+def test_plan_errors(tmp_path):
+    from ecot_jax.cli import UserError
+    from ecot_jax.sweep import load_plan
+
+    bad = {"runs": [{"name": "a", "recipe": "vla", "modez": ["direct"]}]}
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(bad))
+    with pytest.raises(UserError, match="modes"):
+        load_plan(str(p))
+    p.write_text(yaml.safe_dump({"runs": [{"recipe": "vla", "set": {"train.stepz": 3}}]}))
+    with pytest.raises(UserError, match="train.steps"):
+        load_plan(str(p))
+    p.write_text(yaml.safe_dump({"runs": [{"recipe": "vla", "modes": ["sideways"]}]}))
+    with pytest.raises(UserError, match="sideways"):
+        load_plan(str(p))
+    p.write_text(yaml.safe_dump({"grid": {"recipe": ["vla", "ecot"], "train.seed": [0, 1]}}))
+    assert len(load_plan(str(p))["runs"]) == 4
+
+
+def test_dry_run_prints_plan(capsys):
+    from ecot_jax.sweep import main
+
+    assert main([os.path.join(ROOT, "experiments", "smoke.yaml"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "7 runs" in out and "PFLOP" in out and "thinking:20" in out
+
+
+def test_smoke_slice_produces_table_and_plot(tmp_path):
+    """Two runs of smoke.yaml (on a small synthetic dataset): train, evaluate, report; then resume."""
+    from ecot_jax.sweep import main
+
+    data = write_synthetic_dataset(str(tmp_path / "ds"))
+    with open(os.path.join(ROOT, "experiments", "smoke.yaml")) as f:
+        spec = yaml.safe_load(f)
+    spec["data"] = data
+    spec["set"].update({k: v for k, v in (s.split("=", 1) for s in FAST)
+                        if k not in ("recipe.max_len", "recipe.buckets", "recipe.think_min", "recipe.think_max")})
+    spec["set"].update({"train.steps": 6, "recipe.reasoning_steps": 3, "sim.max_steps": 10, "sim.image_size": 32,
+                        "recipe.buckets": "[32, 64, 128]", "recipe.max_len": 128})
+    spec["eval"].update({"seeds": 1, "tasks": ["kitchen_stove/turn_on_the_stove"], "max_new_tokens": 40})
+    exp = tmp_path / "smoke_slice.yaml"
+    exp.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "out"
+    assert main([str(exp), "--only", "vla", "dropout", "--out", str(out)]) == 0
+    md = (out / "report.md").read_text()
+    assert "vla [direct]" in md and "dropout [reason]" in md and "paper 82.0" in md and "control Hz" in md
+    assert (out / "report.csv").read_text().count("\n") == 1 + 3  # header + vla direct + dropout x2
+    assert (out / "report.png").stat().st_size > 1000
+    # An interrupted / repeated sweep skips what is finished.
+    mtime = os.path.getmtime(out / "runs" / "vla" / "train_summary.json")
+    assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
+    assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
