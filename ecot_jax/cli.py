@@ -81,6 +81,24 @@ def resolve_config(args: argparse.Namespace, extra_overrides: Optional[list[str]
     return cfg
 
 
+def enable_compilation_cache() -> None:
+    """Keep compiled XLA programs across runs (MJX scenes take minutes to compile on a CPU).
+
+    Uses $JAX_COMPILATION_CACHE_DIR when set, else $ECOT_CACHE/jit (default ~/.cache/ecot_jax/jit);
+    ECOT_NO_JIT_CACHE=1 turns it off.
+    """
+    if os.environ.get("ECOT_NO_JIT_CACHE") == "1" or os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    try:
+        import jax
+
+        root = os.path.expanduser(os.environ.get("ECOT_CACHE", "~/.cache/ecot_jax"))
+        jax.config.update("jax_compilation_cache_dir", os.path.join(root, "jit"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except Exception as e:  # an old jax without the option: run uncached
+        log.debug("no compilation cache: %s", e)
+
+
 def die(msg: str, code: int = 2) -> None:
     print(f"error: {msg}", file=sys.stderr)
     raise SystemExit(code)
@@ -92,6 +110,7 @@ def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[O
     @functools.wraps(fn)
     def wrapped(argv: Optional[list[str]] = None) -> int:
         setup_logging()
+        enable_compilation_cache()
         try:
             rc = fn(argv)
         except (UserError, ConfigError) as e:

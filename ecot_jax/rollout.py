@@ -120,7 +120,7 @@ class CheckpointPolicy:
 
         abstract = trainer.abstract_state()
         restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-        self.params = restored["params"]
+        self.params = {"params": restored["params"]}  # flax variables
         self.step = int(step)
         self.run_dir = run_dir
         self.decoder = Decoder(cfg.model, trainer.vocab, cfg.sim.image_size, action_base=int(self.text.action_ids[0]),

@@ -82,7 +82,9 @@ def ecot_ckpt(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("ro")
     data = write_synthetic_dataset(str(root / "ds"))
-    cfg = load_config(overrides=FAST + ["train.steps=150", "train.learning_rate=3e-3", "recipe.name=ecot",
+    # max_len large enough for the whole reasoning string (the model must see it to produce it)
+    cfg = load_config(overrides=FAST + ["recipe.max_len=384", "recipe.buckets=[64, 128, 256, 384]",
+                                        "train.steps=150", "train.learning_rate=3e-3", "recipe.name=ecot",
                                         "train.log_every=50", "train.ckpt_every=150", f"out={root / 'run'}"])
     train(cfg, data_dir=data)
     return str(root / "run"), data
@@ -97,7 +99,7 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
 
     run, data = ecot_ckpt
     ds = open_dataset(data)
-    pol = CheckpointPolicy(run, mode="reason", max_new_tokens=160)
+    pol = CheckpointPolicy(run, mode="reason", max_new_tokens=384)
     idx = [0, 40, 80, 120]
     imgs = np.stack([ds.step(i)["image"] for i in idx])
     out = pol(imgs, [ds.step(i)["instruction"] for i in idx], jax.random.PRNGKey(0))

@@ -612,8 +612,8 @@ _STOP_REASONS = {
     "done": ("the task is complete", "the goal already holds", "everything is in place"),
     "grasp": ("the gripper is already around the {obj}", "the fingers are in position on the {obj}"),
     "release": ("the {obj} is already free of the gripper", "the {obj} has been let go"),
-    "default": ("the gripper is where the {subtask_lc} needs it", "the gripper is holding its position for the {subtask_lc}",
-                "the gripper is already in place for the {subtask_lc}"),
+    "default": ("the gripper is already in place at the {goal}", "the gripper is holding still at the {goal}",
+                "the gripper has reached the {goal}"),
 }
 _GRIPPER_REASONS = {
     "close": ("the {obj} is between the fingers", "the gripper has reached the {obj}", "the {obj} must be held firmly"),
@@ -632,8 +632,8 @@ _KIND_REASONS = {
     "turn_on": ("turning the knob this way switches the {obj} on",),
     "turn_off": ("turning the knob this way switches the {obj} off",),
 }
-_GENERIC_REASONS = ("this is the clear path for the {subtask_lc}", "this keeps the {subtask_lc} on track",
-                    "the {subtask_lc} needs the gripper there")
+_GENERIC_REASONS = ("this is the clear path to the {goal}", "this keeps the gripper on course for the {goal}",
+                    "the gripper has to line up with the {goal}")
 
 
 def _pick(rng: np.random.Generator, options: Sequence[str]) -> str:
@@ -723,9 +723,11 @@ def template_generator(facts: EpisodeFacts, moves: Sequence[str], prompts: Mappi
                    instruction=facts.instruction, instruction_lc=facts.instruction.lower().rstrip("."))
         if o >= 0:
             # where the object is: relative to the destination if there is one, else the gripper
-            ref = opos[s, g] if g >= 0 and g != o else gpos[s]
-            ref_name = f"the {names[g]}" if g >= 0 and g != o else "the gripper"
-            rel = relation_phrase(opos[s, o] - ref, dims=(0, 1))
+            rel = None
+            if g >= 0 and g != o:
+                rel, ref_name = relation_phrase(opos[s, o] - opos[s, g], dims=(0, 1)), f"the {names[g]}"
+            if rel is None:  # no destination, or at the same place (a handle and its drawer)
+                rel, ref_name = relation_phrase(opos[s, o] - gpos[s], dims=(0, 1)), "the gripper"
             fmt["obj_rel"] = f"{rel} {ref_name}" if rel else f"right next to {ref_name}"
         else:
             fmt["obj_rel"] = "on the table"

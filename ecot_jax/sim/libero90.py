@@ -29,7 +29,9 @@ Extra assets defined here on top of `assets.py`'s building blocks (registered in
 a "right side" target region, a two-level cabinet shelf (shelf board, top, space under),
 a frying pan gripped by its rim, a small book, a microwave whose door is pulled diagonally
 (so one pull direction both opens and closes the hinge), and plates/mugs carrying side
-regions ("left side of the plate", "front of the white mug").
+regions ("left side of the plate", "front of the white mug"). Every support is reduced to
+its floor geom (`base_only`: caddy, tray, basket, drawer, bowl) so that a carried object's
+contact pairs never crowd the finger pads out of MJX's `max_geom_pairs` budget.
 """
 
 from __future__ import annotations
@@ -41,10 +43,10 @@ import re
 from typing import Iterable, Sequence
 
 from ecot_jax.sim import assets as A
-from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, GREY, ORANGE, PINK, PURPLE, RED,
-                                 SILVER, WHITE, WOOD, YELLOW, Asset, Item, Part, box, capsule, cyl, site)
-from ecot_jax.sim.scenes import TABLE_TOP, SceneSpec, register_scene
-from ecot_jax.sim.tasks import PERTURB_XY, PERTURB_YAW, Atom, Place, Primitive, TaskSpec, make_task, register_suite
+from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD,
+                                 YELLOW, Asset, Item, Part, box, cyl, site)
+from ecot_jax.sim.scenes import SceneSpec, register_scene
+from ecot_jax.sim.tasks import Atom, Place, Primitive, TaskSpec, make_task, register_suite
 
 INSTRUCTIONS_FILE = os.path.join(os.path.dirname(__file__), "libero90_instructions.txt")
 PI2 = math.pi / 2
@@ -115,14 +117,15 @@ def caddy4(name: str, display: str = "caddy", rgba=WOOD) -> Asset:
         sn = f"{name}_{nm}_compartment"
         g.append(site(sn, (cx, cy, 2 * bt + h), (sx, sy, h)))
         parts.append(Part(sn, "region", f"{nm} compartment of the {display}", name, sn, drop_site=sn,
-                          support_geoms=geoms, support_z=-h))
+                          support_geoms=(f"{name}_base",), support_z=-h))
     side = f"{name}_right_side"
     g.append(site(side, (0.0, hy + 0.10, 0.02), (0.04, 0.04, 0.02)))
     parts.append(Part(side, "region", f"right side of the {display}", name, side, drop_site=side,
                       support_geoms=(), support_z=-0.02))
     xml = f'<body name="{name}" pos="{{pos}}" euler="{{euler}}">' + "".join(g) + "</body>"
-    return Asset(name, display, "fixture", xml, support_geoms=geoms, height=2 * bt + wall_h, parts=tuple(parts),
-                 footprint=0.28)
+    del geoms  # walls and dividers are rendered but pair with nothing (see base_only)
+    return Asset(name, display, "fixture", xml, support_geoms=(f"{name}_base",), height=2 * bt + wall_h,
+                 parts=tuple(parts), footprint=0.28)
 
 
 SHELF_LOW, SHELF_TOP = 0.19, 0.36  # board bottoms above the table (m)
@@ -186,7 +189,39 @@ def microwave_diag(name: str, display: str = "microwave", rgba=SILVER) -> Asset:
     return dataclasses.replace(a, parts=parts)
 
 
-for _k, _f in {"l90_plate_sides": plate_sides, "l90_mug_front": mug_front, "l90_caddy": caddy4,
+def base_only(a: Asset) -> Asset:
+    """`a` with every support (its own and its parts') reduced to its floor geom: one contact pair
+    per on/in relation instead of five. MJX keeps only the `max_geom_pairs` nearest box-box
+    pairs per step; a container's walls near a carried object would crowd out the finger-pad
+    pairs and drop the grasp. Objects dropped inside rest on the floor; walls stay visual."""
+    def floor(geoms):
+        g = [x for x in geoms if x.endswith(("_base", "_bottom"))]
+        return tuple(g[:1]) if g else tuple(geoms)
+
+    parts = tuple(dataclasses.replace(p, support_geoms=floor(p.support_geoms)) if p.support_geoms else p
+                  for p in a.parts)
+    return dataclasses.replace(a, support_geoms=floor(a.support_geoms), parts=parts)
+
+
+def bowl_nest(name: str, display: str = "bowl", rgba=BLACK, half: float = 0.045) -> Asset:
+    """A bowl others stack on by nesting onto its base (one contact pair; see base_only): the
+    upper bowl is released just above the lower one's base and rests on it, 12 mm up."""
+    a = base_only(A.bowl(name, display, rgba, half=half))
+    return dataclasses.replace(a, support_z=0.012)
+
+
+def cabinet_l90(name: str, display: str = "cabinet", rgba=WOOD) -> Asset:
+    """The sim core's cabinet; objects put in a drawer rest on the drawer's bottom only."""
+    a = A.cabinet(name, display, rgba)
+    parts = tuple(dataclasses.replace(p, support_geoms=(f"{p.name}_bottom",)) if p.kind == "drawer" else p
+                  for p in a.parts)
+    return dataclasses.replace(a, parts=parts)
+
+
+for _k, _f in {"l90_bowl": bowl_nest, "l90_cabinet": cabinet_l90,
+               "l90_tray": lambda n, d="tray", rgba=DARK_GREY: base_only(A.tray(n, d, rgba)),
+               "l90_basket": lambda n, d="basket", rgba=BROWN: base_only(A.basket(n, d, rgba)),
+               "l90_plate_sides": plate_sides, "l90_mug_front": mug_front, "l90_caddy": caddy4,
                "l90_cabinet_shelf": cabinet_shelf, "l90_frying_pan": frying_pan_rim, "l90_book": small_book,
                "l90_microwave": microwave_diag}.items():
     A.ASSETS.setdefault(_k, _f)
@@ -202,10 +237,10 @@ def _obj(kind: str, name: str, display: str, **kw) -> Item:
 
 
 def black_bowl(n: int, half: float = 0.045) -> Item:
-    return _obj("bowl", f"black_bowl_{n}", "black bowl", rgba=BLACK, half=half)
+    return _obj("l90_bowl", f"black_bowl_{n}", "black bowl", rgba=BLACK, half=half)
 
 
-WHITE_BOWL = _obj("bowl", "white_bowl_1", "white bowl", rgba=WHITE, half=0.045)
+WHITE_BOWL = _obj("l90_bowl", "white_bowl_1", "white bowl", rgba=WHITE, half=0.045)
 PLATE = _obj("plate", "plate_1", "plate", rgba=PLATE_BLUE, radius=0.08)
 BUTTER = lambda n: _obj("grocery_box", f"butter_{n}", "butter", size=(0.02, 0.035, 0.018), rgba=YELLOW,
                         label_rgba=CREAM)
@@ -229,10 +264,10 @@ RED_MUG = _obj("mug", "red_mug_1", "red mug", rgba=RED)
 WHITE_MUG = _obj("mug", "white_mug_1", "white mug", rgba=WHITE)
 YW_MUG = _obj("mug", "yellow_white_mug_1", "yellow and white mug", rgba=YELLOW_WHITE)
 BOOK = _obj("l90_book", "book_1", "book", rgba=BLUE)
-BASKET = _obj("basket", "basket_1", "basket", rgba=BROWN)
-TRAY = _obj("tray", "tray_1", "tray", rgba=DARK_GREY)
+BASKET = _obj("l90_basket", "basket_1", "basket", rgba=BROWN)
+TRAY = _obj("l90_tray", "tray_1", "tray", rgba=DARK_GREY)
 
-CAB = Item("cabinet", "cabinet_1", "cabinet", (("rgba", WOOD),), pos=(-0.16, 0.34), yaw=PI2)
+CAB = Item("l90_cabinet", "cabinet_1", "cabinet", (("rgba", WOOD),), pos=(-0.16, 0.34), yaw=PI2)
 TOP, BOT = "cabinet_1_top_drawer", "cabinet_1_bottom_drawer"
 CAB_TOP = "cabinet_1_top_region"
 CLOSED = ((f"{TOP}_joint", -0.004, 0.0), (f"{BOT}_joint", -0.004, 0.0))
