@@ -480,7 +480,7 @@ def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):
                 draw.text((4, 258 + 12 * li), line[:64], fill=(255, 255, 255))
             frames.append(np.asarray(canvas))
         task = runner.env.tasks[int(tix[e])].name
-        path = os.path.join(vdir, f"{split}_{task}_seed{int(seeds[e])}.gif")
+        path = os.path.join(vdir, f"{split}_{task.replace('/', '__')}_seed{int(seeds[e])}.gif")
         imageio.mimsave(path, frames, duration=0.5, loop=0)
 
 

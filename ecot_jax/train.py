@@ -279,7 +279,7 @@ def loss_and_metrics(logits, tokens, loss_mask, kind):
 class Trainer:
     """Owns the model, mesh, optimizer and the jitted step of one training stage."""
 
-    def __init__(self, cfg: Config, vocab_size: int, steps: int, mesh):
+    def __init__(self, cfg: Config, vocab_size: int, steps: int, mesh, stage_start: int = 0):
         import jax
         import jax.numpy as jnp
 
@@ -288,6 +288,7 @@ class Trainer:
 
         self.cfg = cfg
         self.mesh = mesh
+        self.stage_start = stage_start  # global step at which this stage's optimiser starts
         self.vocab = padded_vocab(vocab_size)
         self.model = VLA(cfg.model, vocab_size=self.vocab, image_size=cfg.sim.image_size)
         self.tx, self.schedule = make_optimizer(cfg, steps)
@@ -374,7 +375,7 @@ class Trainer:
             updates, opt_state = tx.update(grads, state["opt_state"], params)
             params = optax.apply_updates(params, updates)
             metrics["grad_norm"] = optax.tree.norm(grads)
-            metrics["lr"] = self.schedule(state["step"])
+            metrics["lr"] = self.schedule(state["step"] - self.stage_start)  # the optimiser's own count
             return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, metrics
 
         bs = {k: batch_sharding(self.mesh, nd) for k, nd in (("images", 4), ("tokens", 2), ("loss_mask", 2), ("kind", 2))}
@@ -538,7 +539,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         if start_step >= stage_end and stage_idx < len(stages) - 1:
             stage_start = stage_end
             continue
-        trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh)
+        trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh, stage_start=stage_start)
         abstract = trainer.abstract_state()
         state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
         if state is None:

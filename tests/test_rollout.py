@@ -1,5 +1,6 @@
 """Rollout harness: expert through the harness = expert alone, noop = 0, determinism, reasoning parses."""
 
+import dataclasses
 import json
 import os
 
@@ -121,7 +122,10 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
 
     run, _ = ecot_ckpt
     cfg = _cfg(["sim.max_steps=20", "eval.mode=direct"])
-    a = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "a"), progress=False)
+    with_video = cfg.replace(eval=dataclasses.replace(cfg.eval, video=1))
+    a = evaluate(with_video, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "a"), progress=False)
     b = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "b"), progress=False)
     assert a["splits"] == b["splits"]
+    gifs = os.listdir(tmp_path / "a" / "videos")
+    assert len(gifs) == 1 and gifs[0].endswith(".gif")
     assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7
