@@ -56,7 +56,7 @@ def test_every_recipe_trains_from_the_cli(recipe, data_dir, tmp_path):
 def test_model_learns_actions(recipe, data_dir, tmp_path):
     from ecot_jax.train import train
 
-    cfg = _cfg(str(tmp_path / recipe), ["train.steps=120", "train.learning_rate=3e-3", f"recipe.name={recipe}",
+    cfg = _cfg(str(tmp_path / recipe), ["train.steps=300", "train.batch_size=16", "train.learning_rate=3e-3", f"recipe.name={recipe}",
                                         "train.ckpt_every=1000", "train.log_every=10"])
     summary = train(cfg, data_dir=data_dir)
     with open(os.path.join(cfg.out, "metrics.jsonl")) as f:
