@@ -277,26 +277,27 @@ def _drop_steps(steps: list[np.ndarray], rng: np.random.Generator) -> list[np.nd
     return [s for i, s in enumerate(steps) if i not in dropped]
 
 
-def layout_dropout(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: RecipeConfig):
-    """Reasoning dropout: ECoT with k ~ U{0..K} steps dropped; loss on what is kept."""
+def _dropped(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: RecipeConfig, reasoning_loss: bool,
+             form: str):
+    """Dropout's sampling (shared by dropout and scaffold): k ~ U{0..K} steps dropped; a sample
+    with no annotation, or with every step dropped, is a plain vla sample."""
     steps = p.steps(sample.get("reasoning"))
     if not steps:
         return _vla(p, sample, cfg, 0)
     kept = _drop_steps(steps, rng)
     if not kept:
         return _vla(p, sample, cfg, len(steps))
-    return _with_steps(p, sample, cfg, kept, len(steps), True, True, "dropout")
+    return _with_steps(p, sample, cfg, kept, len(steps), reasoning_loss, reasoning_loss, form)
+
+
+def layout_dropout(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: RecipeConfig):
+    """Reasoning dropout: ECoT with k ~ U{0..K} steps dropped; loss on what is kept."""
+    return _dropped(p, sample, rng, cfg, True, "dropout")
 
 
 def layout_scaffold(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: RecipeConfig):
     """Reasoning scaffolding: dropout's sampling; loss on actions and eos only."""
-    steps = p.steps(sample.get("reasoning"))
-    if not steps:
-        return _vla(p, sample, cfg, 0)
-    kept = _drop_steps(steps, rng)
-    if not kept:
-        return _vla(p, sample, cfg, len(steps))
-    return _with_steps(p, sample, cfg, kept, len(steps), False, False, "scaffold")
+    return _dropped(p, sample, rng, cfg, False, "scaffold")
 
 
 def layout_thinking(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: RecipeConfig):

@@ -212,6 +212,7 @@ class SceneRunner:
 
         self.env = make_env(suite, scene, sim_cfg)
         self.sim_cfg = sim_cfg
+        self.expert = None  # the scripted expert, built on first use
         self.renderer = Renderer(self.env.mj_model, height=sim_cfg.image_size, width=sim_cfg.image_size,
                                  camera="agentview")
         env = self.env
@@ -339,18 +340,23 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     total_decisions, total_policy_time, all_tokens, n_episodes = 0, 0.0, [], 0
     videos_left = ev.video
     video_records = []
+    runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
     for split in splits:
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
             tasks = [(i, t) for i, t in enumerate(suite.tasks_in_scene(scene)) if t.name in wanted]
             if not tasks:
                 continue
-            runner = SceneRunner(suite.name, scene, cfg.sim)
+            if scene not in runners:
+                runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
+            runner = runners[scene]
             expert = None
             if policy_kind == "expert":
-                from ecot_jax.sim.expert import make_expert
+                if runner.expert is None:
+                    from ecot_jax.sim.expert import make_expert
 
-                expert = make_expert(runner.env, noise=0.0)
+                    runner.expert = make_expert(runner.env, noise=0.0)
+                expert = runner.expert
             tix = np.repeat([i for i, _ in tasks], len(seeds)).astype(np.int32)
             sds = np.tile(seeds, len(tasks)).astype(np.int32)
             wave = ev.batch or len(tix)

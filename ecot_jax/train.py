@@ -17,6 +17,7 @@ stats.json), `checkpoints/<step>/`, `metrics.jsonl`, TensorBoard events in `tb/`
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -243,7 +244,10 @@ def make_optimizer(cfg: Config, steps: int):
                                       optax.constant_schedule(t.learning_rate)], [max(warmup, 1)])
     else:
         raise UserError(f"train.schedule={t.schedule!r}: valid values are 'cosine' and 'constant'")
-    decay_mask = lambda params: __import__("jax").tree_util.tree_map(lambda p: p.ndim >= 2, params)
+    import jax
+
+    def decay_mask(params):  # no weight decay on norms and biases
+        return jax.tree_util.tree_map(lambda p: p.ndim >= 2, params)
     tx = optax.chain(optax.clip_by_global_norm(t.grad_clip),
                      optax.adamw(sched, b1=0.9, b2=0.95, eps=1e-8, weight_decay=t.weight_decay, mask=decay_mask))
     return tx, sched
@@ -283,6 +287,8 @@ class Trainer:
         import jax
         import jax.numpy as jnp
 
+        import flax.linen as nn
+
         from ecot_jax.model.vla import VLA
         from ecot_jax.parallel import param_shardings
 
@@ -300,7 +306,7 @@ class Trainer:
         self.param_shardings = param_shardings(abstract["params"], mesh, cfg.train.mesh)
         self.abstract_params = jax.tree_util.tree_map(
             lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
-            __import__("flax").linen.meta.unbox(abstract["params"]), self.param_shardings)
+            nn.meta.unbox(abstract["params"]), self.param_shardings)
         self._step_fns: dict = {}
 
     # -- state -------------------------------------------------------------------------------
@@ -470,7 +476,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     interruption; checkpoints are written as usual).
     """
     import jax
-    import jax.numpy as jnp
+    import orbax.checkpoint as ocp
     from tqdm import tqdm
 
     from ecot_jax import recipes
@@ -544,8 +550,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
         if state is None:
             if start_step > 0:
-                import orbax.checkpoint as ocp
-
                 log.info("resuming from step %d", start_step)
                 state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
             else:
@@ -572,7 +576,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                    dynamic_ncols=True, mininterval=2.0)
         it = iter(loader)
         t_last, n_last, tok_last = time.perf_counter(), 0, 0
-        pending = None
         for _ in range(remaining):
             lstep, batch = next(it)
             gstep = stage_start + lstep
@@ -601,7 +604,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                              m["action_acc"], m["reasoning_acc"], rec["samples_per_s"])
                 t_last, n_last, tok_last = time.perf_counter(), 0, 0
             if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
-                mngr.save(done, args=__import__("orbax.checkpoint").checkpoint.args.StandardSave(state))
+                mngr.save(done, args=ocp.args.StandardSave(state))
             bar.update(1)
         bar.close()
         loader.close()
@@ -651,14 +654,8 @@ def build_parser():
     p.add_argument("--coordinator", default=None, help="multi-process: coordinator host:port")
     p.add_argument("--num-processes", type=int, default=None, help="multi-process: number of processes")
     p.add_argument("--process-id", type=int, default=None, help="multi-process: this process's id")
-    p.add_argument("--stop-after", type=int, default=None, help=argparse_suppress())
+    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
     return p
-
-
-def argparse_suppress():
-    import argparse
-
-    return argparse.SUPPRESS
 
 
 @main_wrapper
