@@ -169,6 +169,7 @@ class EvalConfig:
     split: str = "standard"  # standard | perturb | distractors | all
     mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
     batch: int = 0  # environments per wave; 0 -> all at once
+    workers: int = 1  # processes the scenes are spread over (they compile side by side)
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
     max_new_tokens: int = 400
     temperature: float = 0.0
@@ -179,7 +180,7 @@ class EvalConfig:
 class SweepConfig:
     """Sweep placement."""
 
-    gpus_per_run: int = 0  # 0 -> all visible devices for each run, sequentially
+    gpus_per_run: int = 0  # 0 -> every run sees all visible devices (parallel runs share them)
     parallel_runs: int = 1
 
 

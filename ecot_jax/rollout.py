@@ -308,6 +308,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     for s in splits:
         if s not in SPLITS:
             raise UserError(f"--split {s!r}: valid splits are {', '.join(SPLITS)} or all")
+    if ev.workers < 1:
+        raise UserError(f"eval.workers={ev.workers} must be >= 1")
+    if ev.workers > 1:
+        groups = _scene_groups(cfg, ev)
+        if len(groups) > 1:
+            return _evaluate_parallel(cfg, groups, policy_kind, checkpoint, out)
     policy = None
     ckpt_info: dict = {}
     if policy_kind == "checkpoint":
@@ -401,6 +407,110 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     for rec in video_records:
         _write_videos(out, *rec, policy=policy)
     log.info("results in %s", out)
+    return results
+
+
+def _scene_groups(cfg: Config, ev) -> list[list[str]]:
+    """The wanted tasks' names in at most ev.workers groups of whole scenes, about equal in size."""
+    from ecot_jax.sim.tasks import get_suite
+
+    suite = get_suite(cfg.sim.suite)
+    wanted = set(ev.tasks) if ev.tasks else {t.name for t in suite.tasks}
+    unknown = wanted - {t.name for t in suite.tasks}
+    if unknown:
+        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: "
+                        f"{', '.join(t.name for t in suite.tasks)}")
+    by_scene = {s: [t.name for t in suite.tasks_in_scene(s) if t.name in wanted] for s in suite.scenes}
+    by_scene = {s: v for s, v in by_scene.items() if v}
+    groups: list[list[str]] = [[] for _ in range(min(ev.workers, len(by_scene)))]
+    for scene in sorted(by_scene, key=lambda s: -len(by_scene[s])):
+        min(groups, key=len).extend(by_scene[scene])
+    return [g for g in groups if g]
+
+
+def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, checkpoint: Optional[str],
+                       out: Optional[str]) -> dict:
+    """Evaluate scene groups in separate processes (sharing the device) and merge their results.
+
+    Each worker compiles its scenes' programs on its own CPU core, which is what dominates a
+    many-scene evaluation's wall time; the episodes, seeds and per-episode results are the
+    same as in one process (each scene's waves are seeded by the scene's own wave offsets)."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    ckpt = checkpoint or (latest_run() if policy_kind == "checkpoint" else None)
+    if policy_kind == "checkpoint" and ckpt is None:
+        raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
+                        "or pass --checkpoint DIR")
+    out = out or cfg.out or (os.path.join(_run_dir(ckpt), "eval") if ckpt else os.path.join("runs", f"eval_{policy_kind}"))
+    parts = os.path.join(out, ".parts")
+    os.makedirs(parts, exist_ok=True)
+    t0 = time.perf_counter()
+    procs = []
+    for k, names in enumerate(groups):
+        d = cfg.to_dict()
+        d["eval"].update(workers=1, tasks=list(names), video=cfg.eval.video if k == 0 else 0)
+        d["out"] = None
+        cfg_path = os.path.join(parts, f"k{k:02d}.yaml")
+        with open(cfg_path, "w") as f:
+            yaml.safe_dump(d, f, sort_keys=False)
+        part = os.path.join(parts, f"k{k:02d}")
+        cmd = [sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind, "--out", part]
+        if ckpt:
+            cmd += ["--checkpoint", ckpt]
+        log.info("worker %d: %d tasks -> %s", k, len(names), part)
+        procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL), part))
+    failed = [(part, p.returncode) for p, part in procs if p.wait() != 0]
+    if failed:
+        raise UserError("evaluation worker(s) failed: " + "; ".join(f"{p} (exit {rc})" for p, rc in failed))
+    parts_res = []
+    for _, part in procs:
+        with open(os.path.join(part, "results.json")) as f:
+            parts_res.append(json.load(f))
+    results = merge_results(parts_res, wall=time.perf_counter() - t0)
+    _write_results(out, results)
+    import shutil
+
+    vsrc = os.path.join(procs[0][1], "videos")  # worker 0's videos
+    if os.path.isdir(vsrc):
+        vdst = os.path.join(out, "videos")
+        shutil.rmtree(vdst, ignore_errors=True)
+        os.replace(vsrc, vdst)
+
+    shutil.rmtree(parts, ignore_errors=True)
+    log.info("results of %d workers in %s", len(procs), out)
+    return results
+
+
+def merge_results(parts: list[dict], wall: float) -> dict:
+    """Merge the results.json of workers that evaluated disjoint task sets."""
+    first = parts[0]
+    results = {k: v for k, v in first.items() if k not in ("splits", "timing")}
+    results["splits"] = {}
+    for split in first["splits"]:
+        tasks: dict = {}
+        for p in parts:
+            tasks.update(p["splits"][split]["tasks"])
+        succ = sum(r["successes"] for r in tasks.values())
+        trials = sum(r["trials"] for r in tasks.values())
+        m = succ / max(trials, 1)
+        results["splits"][split] = {"mean": m, "stderr": math.sqrt(m * (1 - m) / max(trials, 1)),
+                                    "episodes": trials, "tasks": dict(sorted(tasks.items()))}
+    n = sum(p["timing"]["episodes"] for p in parts)
+    timing = {"wall_time_s": wall, "episodes": n, "episodes_per_min": 60 * n / max(wall, 1e-9), "workers": len(parts)}
+    ts = [p["timing"] for p in parts]
+    for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
+        if k in ts[0]:
+            timing[k] = float(np.median([t[k] for t in ts]))
+    if "decisions_per_s_batched" in ts[0]:  # the workers shared the device: their rates add up
+        timing["decisions_per_s_batched"] = float(sum(t["decisions_per_s_batched"] for t in ts))
+        timing["control_hz_batched"] = timing["decisions_per_s_batched"] * ts[0].get("actions_per_decision", 1)
+        w = [t["episodes"] for t in ts]
+        timing["generated_tokens_per_decision"] = float(np.average([t["generated_tokens_per_decision"] for t in ts],
+                                                                   weights=w))
+    results["timing"] = timing
     return results
 
 
@@ -508,6 +618,8 @@ def build_parser():
     p.add_argument("--policy", default="checkpoint", choices=("checkpoint", "expert", "noop"))
     p.add_argument("--batch", type=int, default=None, help="environments per wave (default: a whole scene)")
     p.add_argument("--video", type=int, default=None, metavar="K", help="write K annotated episodes as GIFs")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes to spread the scenes over (default eval.workers = 1)")
     return p
 
 
@@ -526,7 +638,7 @@ def main(argv=None):
             args.config = cfg_file
     for flag, key in ((args.suite, "sim.suite"), (args.seeds, "eval.seeds"), (args.seed_start, "eval.seed_start"),
                       (args.split, "eval.split"), (args.mode, "eval.mode"), (args.batch, "eval.batch"),
-                      (args.video, "eval.video")):
+                      (args.video, "eval.video"), (args.workers, "eval.workers")):
         if flag is not None:
             extra.append(f"{key}={flag}")
     if args.tasks:

@@ -23,7 +23,9 @@ Each run trains (`ecot_jax.train.train`) into OUT/runs/NAME and is then evaluate
 its modes and the listed splits into OUT/runs/NAME/eval_MODE. A run whose outputs exist is
 skipped, so an interrupted sweep resumes where it stopped (a half-trained run resumes from
 its checkpoint). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
-given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES.
+given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the N
+runs share every visible device (small models on one large GPU: each gets 0.9/N of its memory,
+and XLA compiles the N runs' programs on N CPU cores at once).
 
 Reports in OUT: `report.md` and `report.csv` (rows: splits; columns: recipe x mode; mean +/-
 standard error, the paper's LIBERO-90 number beside ours where they correspond, and each
@@ -66,7 +68,7 @@ COLUMN_NAMES = {"ecot": "full ECoT", "vla": "standard VLA", "pretrain": "pre-tra
                 "dropout": "dropout", "scaffold": "scaffold", "thinking": "thinking"}
 RUN_KEYS = {"name", "recipe", "modes", "set", "preset"}
 TOP_KEYS = {"name", "preset", "set", "data", "eval", "runs", "grid", "description", "sweep"}
-EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens"}
+EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens", "workers"}
 
 
 def _check_keys(d: dict, allowed: set, where: str) -> None:
@@ -193,7 +195,7 @@ def estimate(plan: dict) -> list[dict]:
 def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
     ev = plan["eval"]
     sets = [f"eval.mode={mode}", "eval.split=all" if len(plan["splits"]) == 3 else f"eval.split={plan['splits'][0]}"]
-    for k in ("seeds", "seed_start", "batch", "video", "max_new_tokens"):
+    for k in ("seeds", "seed_start", "batch", "video", "max_new_tokens", "workers"):
         if k in ev:
             sets.append(f"eval.{k}={ev[k]}")
     if "suite" in ev:
@@ -354,7 +356,8 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     """Run each pending run in its own subprocess, `parallel_runs` at a time, on disjoint GPUs."""
     first_cfg: Config = plan["runs"][0]["cfg"]
     par = max(1, first_cfg.sweep.parallel_runs)
-    gpr = max(1, first_cfg.sweep.gpus_per_run)
+    shared = first_cfg.sweep.gpus_per_run == 0  # the runs share every visible device
+    gpr = 1 if shared else first_cfg.sweep.gpus_per_run
     pending = list(plan["runs"])
     active: list[tuple[subprocess.Popen, list[int]]] = []
     free = list(range(par * gpr))
@@ -362,10 +365,14 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
         while pending and len(free) >= gpr:
             run = pending.pop(0)
             gpus, free = free[:gpr], free[gpr:]
-            env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
+            if shared:  # small models side by side on one device: split its memory between them
+                env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
+                           XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / par:.3f}")
+            else:
+                env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
             cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
                    "--no-report", "--serial"]
-            log.info("launching %s on GPU(s) %s", run["name"], gpus)
+            log.info("launching %s on %s", run["name"], "the shared device(s)" if shared else f"GPU(s) {gpus}")
             logf = open(os.path.join(out, f"{run['name']}.log"), "a")
             active.append((subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT), gpus))
         time.sleep(2)

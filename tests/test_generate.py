@@ -156,3 +156,30 @@ def test_cli_user_errors(tmp_path, capsys):
     assert G.main(["--suite", "core", "--demos-per-task", "0", "--out", str(tmp_path / "z")]) == 2
     assert G.main(["--suite", "core", "--tasks", "no/such", "--out", str(tmp_path / "w")]) == 2
     assert "no/such" in capsys.readouterr().err
+
+
+def test_workers_give_the_same_episodes(generated, tmp_path):
+    """Two scenes in two worker processes, merged: every demo there, identical to one process."""
+    from ecot_jax.data.store import iter_episodes, open_dataset
+
+    out_dir, _, _, _, _, cfg = generated
+    tasks = [t.name for s in (SCENE, "kitchen_microwave") for t in get_suite("core").tasks_in_scene(s)]
+    out = str(tmp_path / "par")
+    gen = G.generate_dataset("core", 1, out, cfg, tasks=tasks, progress=False, workers=2)
+    assert gen["workers"] == 2 and gen["kept"] + gen["dropped"] == len(tasks)
+    assert not os.path.exists(os.path.join(out, ".parts"))
+    ds = open_dataset(out)
+    assert set(ds.info["episodes_per_task"]) | set(gen["demos"]["dropped"]) == set(tasks)
+    single = {(e["task"], e["demo_id"]): e for e in iter_episodes(open_dataset(out_dir))}
+    for e in iter_episodes(ds):
+        if (e["task"], e["demo_id"]) in single:  # demo 0 of the stove tasks, made in one process before
+            ref = single[(e["task"], e["demo_id"])]
+            np.testing.assert_allclose(e["actions"], ref["actions"], atol=1e-5)
+            assert e["extra"]["env_seed"] == ref["extra"]["env_seed"]
+    # the parallel result resumes as a complete dataset: nothing is simulated again
+    real = G.rollout_wave
+    G.rollout_wave = lambda *a, **k: pytest.fail("a complete dataset must not simulate")
+    try:
+        G.generate_dataset("core", 1, out, cfg, tasks=tasks, progress=False, workers=2)
+    finally:
+        G.rollout_wave = real

@@ -384,13 +384,97 @@ def _scene_programs(suite: str, scene: str, sim):
     return _PROGRAMS[key]
 
 
+def _scene_groups(st, selected, n: int) -> list[list[str]]:
+    """The selected tasks' names in at most n groups of whole scenes, about equal in size."""
+    by_scene: dict[str, list[str]] = {}
+    for t in selected:
+        by_scene.setdefault(t.scene, []).append(t.name)
+    groups: list[list[str]] = [[] for _ in range(min(n, len(by_scene)))]
+    for scene in sorted(by_scene, key=lambda s: -len(by_scene[s])):
+        min(groups, key=len).extend(by_scene[scene])
+    return [g for g in groups if g]
+
+
+def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str, seed: int,
+                       progress: bool, st, selected, workers: int) -> dict:
+    """Generate scene groups in `workers` processes into OUT/.parts/kK, then merge them into OUT.
+
+    XLA compiles each scene's rollout program on one CPU core; on a many-core host the scenes
+    compile side by side. Each part is an ordinary resumable dataset, and the merge skips
+    episodes already in OUT, so an interrupted parallel run resumes with the same command."""
+    import shutil
+    import subprocess
+    import sys
+
+    from ecot_jax.data.store import DatasetWriter, iter_episodes, open_dataset
+
+    parts_dir = os.path.join(out_dir, ".parts")
+    os.makedirs(parts_dir, exist_ok=True)
+    cfg_path = os.path.join(parts_dir, "config.yaml")
+    with open(cfg_path + ".tmp", "w") as f:
+        f.write(cfg.to_yaml())
+    os.replace(cfg_path + ".tmp", cfg_path)
+    groups = _scene_groups(st, selected, workers)
+    procs = []
+    t0 = time.time()
+    for k, names in enumerate(groups):
+        part = os.path.join(parts_dir, f"k{k:02d}_of_{len(groups):02d}")
+        if os.path.exists(os.path.join(part, "info.json")):
+            procs.append((None, part, names))
+            continue
+        cmd = [sys.executable, "-m", "ecot_jax.data.generate", "--config", cfg_path, "--suite", suite,
+               "--demos-per-task", str(demos_per_task), "--split", split, "--seed", str(seed),
+               "--tasks", ",".join(names), "--out", part, "--no-progress", "--workers", "1"]
+        log.info("worker %d: %d tasks -> %s", k, len(names), part)
+        procs.append((subprocess.Popen(cmd), part, names))
+    failed = [(part, p.returncode) for p, part, _ in procs if p is not None and p.wait() != 0]
+    if failed:
+        raise UserError("generation worker(s) failed: " + "; ".join(f"{p} (exit {rc})" for p, rc in failed)
+                        + "; run the same command again to resume")
+    log.info("%d workers finished in %.1f s; merging", len(procs), time.time() - t0)
+    writer = DatasetWriter(out_dir, image_size=cfg.sim.image_size, resume=True)
+    done = writer.done_keys
+    kept: dict = {}
+    dropped: dict = {}
+    gen0 = None
+    for _, part, _ in procs:
+        ds = open_dataset(part)
+        g = ds.info["generation"]
+        gen0 = gen0 or g
+        for t, dd in g["demos"]["kept"].items():
+            kept.setdefault(t, {}).update(dd)
+        for t, dd in g["demos"]["dropped"].items():
+            dropped.setdefault(t, {}).update(dd)
+        for ep in iter_episodes(ds):
+            if (ep["task"], ep["demo_id"]) in done:
+                continue
+            writer.add_episode(ep["images"], ep["actions"], ep["proprio"], ep["instruction"], ep["task"],
+                               ep["reasoning"], file_path=ep["file_path"], demo_id=ep["demo_id"],
+                               extra=ep["extra"])
+        writer.flush()
+    gen = {k: v for k, v in gen0.items() if k not in ("per_task", "kept", "dropped", "kept_steps", "dropped_steps",
+                                                        "demos")}
+    gen.update(_summarise([t.name for t in selected], kept, dropped), demos={"kept": kept, "dropped": dropped},
+               workers=len(procs))
+    writer.set_info("generation", gen)
+    if gen["kept"] == 0:
+        raise UserError(f"no successful demonstration was generated ({gen['dropped']} dropped)")
+    writer.close()
+    shutil.rmtree(parts_dir, ignore_errors=True)
+    log.info("generated %d demos (%d steps), dropped %d, with %d workers in %.1f s", gen["kept"], gen["kept_steps"],
+             gen["dropped"], len(procs), time.time() - t0)
+    return gen
+
+
 def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str = "standard",
-                     seed: int = 0, progress: bool = True, tasks: Optional[Sequence[str]] = None) -> dict:
+                     seed: int = 0, progress: bool = True, tasks: Optional[Sequence[str]] = None,
+                     workers: int = 1) -> dict:
     """Generate (or resume) an annotated demonstration dataset; returns info["generation"].
 
     `tasks` optionally restricts generation to these task names (default: every task of the
     suite). Uses cfg.sim (image size, settle/max steps, expert noise, rates) and
-    cfg.data (gen_batch, reasoning_generator)."""
+    cfg.data (gen_batch, reasoning_generator). `workers` > 1 generates groups of scenes in
+    that many processes and merges them (the dataset is the same set of episodes)."""
     from tqdm import tqdm
 
     from ecot_jax.data.store import DatasetWriter
@@ -418,6 +502,12 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
         if unknown:
             raise UserError(f"unknown task {unknown[0]!r} in suite {suite!r}; valid: {', '.join(all_names)}")
     selected = [t for t in st.tasks if tasks is None or t.name in tasks]
+    if not isinstance(workers, int) or workers < 1:
+        raise UserError(f"--workers {workers!r} must be an integer >= 1")
+    if workers > 1 and len({t.scene for t in selected}) > 1 and not os.path.exists(os.path.join(out_dir, "info.json")):
+        if os.path.isdir(os.path.join(out_dir, "shards")) and not os.path.isdir(os.path.join(out_dir, ".parts")):
+            raise UserError(f"{out_dir} holds an interrupted single-process run; resume it without --workers")
+        return _generate_parallel(suite, demos_per_task, out_dir, cfg, split, seed, progress, st, selected, workers)
     sim = cfg.sim
     params = {"suite": suite, "split": split, "seed": int(seed), "image_size": int(sim.image_size),
               "settle_steps": int(sim.settle_steps), "max_steps": int(sim.max_steps),
@@ -530,6 +620,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--seed", type=int, default=None, help="demo seed (default: data.seed)")
     p.add_argument("--tasks", default=None, help="comma-separated task names (default: all tasks of the suite)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes to spread the scenes over (each scene compiles on one core)")
     args = p.parse_args(argv)
     if not args.out:
         raise UserError("--out DIR is required (the dataset directory)")
@@ -539,7 +631,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     seed = args.seed if args.seed is not None else cfg.data.seed
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     gen = generate_dataset(suite, n, args.out, cfg, split=args.split, seed=seed, progress=not args.no_progress,
-                           tasks=tasks)
+                           tasks=tasks, workers=args.workers)
     print(f"kept {gen['kept']} demos ({gen['kept_steps']} steps), dropped {gen['dropped']}; wrote {args.out}")
     return 0
 

@@ -1,18 +1,24 @@
 """Check the scripted expert on every task of a suite: `python -m ecot_jax.sim.check`.
 
-    python -m ecot_jax.sim.check --suite core [--split standard] [--seeds 20] [--seed-start 0] [--json FILE]
+    python -m ecot_jax.sim.check --suite core [--split standard|perturb|distractors|all ...]
+        [--seeds 20] [--seed-start 0] [--scenes ...] [--workers N] [--json FILE]
 
 For each scene, all tasks x seeds run in one batch: reset, `sim.settle_steps` no-op steps,
 then up to `sim.max_steps` expert steps (lax.scan chunks; stops when every episode is done);
-an episode succeeds as soon as its goal holds. Prints a table; `--json` writes
-{"suite", "split", "seeds", "seed_start", "tasks": [{"name", "scene", "instruction",
-"expert_success", "episodes"}], "control_steps_per_s"} atomically.
+an episode succeeds as soon as its goal holds. Several splits reuse one compiled program per
+scene. `--workers N` runs the scenes in N processes (XLA compiles each scene's program on one
+core, so on a many-core GPU host this divides the wall time about N-fold) and merges their
+results. Prints a table per split; `--json` writes, atomically,
+{"suite", "seeds", "seed_start", "splits": {split: {"mean", "tasks": [{"name", "scene",
+"instruction", "expert_success", "episodes", "failed_seeds"}]}}, "control_steps_per_s"} and,
+for one split, also that split's "split" and "tasks" at the top level.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,14 +33,8 @@ from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
 CHUNK = 20
 
 
-def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, settle: int):
-    """Run every task of env x seeds; returns (success bool[n_tasks, n_seeds], control steps, seconds)."""
-    nt = len(env.tasks)
-    ti = np.repeat(np.arange(nt), len(seeds))
-    sd = np.tile(seeds, nt)
-    state = env.reset(ti, sd, split)
-    state = env.settle(state, settle)
-    es = expert.init(state)
+def make_chunk(env, expert):
+    """One jitted program per scene: CHUNK expert+env steps."""
 
     @jax.jit
     def chunk(state, es, key):
@@ -46,15 +46,27 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
         (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, CHUNK))
         return state, es
 
-    steps = 0
-    t0 = None
+    return chunk
+
+
+def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, settle: int, chunk=None):
+    """Run every task of env x seeds; returns (success bool[n_tasks, n_seeds], control steps, seconds).
+
+    The first chunk (which compiles, unless `chunk` was compiled before) is not timed."""
+    chunk = chunk or make_chunk(env, expert)
+    nt = len(env.tasks)
+    ti = np.repeat(np.arange(nt), len(seeds))
+    sd = np.tile(seeds, nt)
+    state = env.reset(ti, sd, split)
+    state = env.settle(state, settle)
+    es = expert.init(state)
+    steps, steps_timed, t0 = 0, 0, None
     while steps < max_steps:
         key, k = jax.random.split(key)
         state, es = chunk(state, es, k)
         done = np.asarray(state.done | state.success)
-        if t0 is None:  # exclude the first chunk (compilation) from the timing
+        if t0 is None:
             t0 = time.perf_counter()
-            steps_timed = 0
         else:
             steps_timed += CHUNK
         steps += CHUNK
@@ -74,23 +86,99 @@ def _write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def parse_splits(values: list[str]) -> list[str]:
+    out = []
+    for v in values:
+        for s in (SPLITS if v == "all" else [v]):
+            if s not in SPLITS:
+                raise UserError(f"--split {s!r} is not valid; choose from {', '.join(SPLITS)} or all")
+            if s not in out:
+                out.append(s)
+    return out
+
+
+def balance(scenes: list[str], weights: dict[str, int], n: int) -> list[list[str]]:
+    """Split scenes into at most n groups of about equal total weight (largest first)."""
+    groups: list[list[str]] = [[] for _ in range(min(n, len(scenes)))]
+    load = [0] * len(groups)
+    for s in sorted(scenes, key=lambda s: -weights[s]):
+        i = int(np.argmin(load))
+        groups[i].append(s)
+        load[i] += weights[s]
+    return [g for g in groups if g]
+
+
+def merge(parts: list[dict], scenes: list[str]) -> dict:
+    """Merge worker results (same suite, seeds and splits) into one, rows in `scenes` order."""
+    first = parts[0]
+    order = {s: i for i, s in enumerate(scenes)}
+    out = {k: first[k] for k in ("suite", "seeds", "seed_start")}
+    out["splits"] = {}
+    for split in first["splits"]:
+        rows = [r for p in parts for r in p["splits"][split]["tasks"]]
+        rows.sort(key=lambda r: order[r["scene"]])  # stable: task order within a scene kept
+        out["splits"][split] = {"mean": float(np.mean([r["expert_success"] for r in rows])), "tasks": rows}
+    steps = sum(p.get("control_steps", 0) for p in parts)
+    secs = sum(p.get("timed_seconds", 0.0) for p in parts)
+    out["control_steps"], out["timed_seconds"] = steps, secs
+    out["control_steps_per_s"] = steps / secs if secs > 0 else 0.0
+    out["platform"] = first.get("platform")
+    return out
+
+
+def _run_workers(argv_base: list[str], groups: list[list[str]], tmpdir: str) -> list[dict]:
+    procs = []
+    for i, g in enumerate(groups):
+        path = os.path.join(tmpdir, f"part{i}.json")
+        cmd = [sys.executable, "-m", "ecot_jax.sim.check", *argv_base, "--workers", "1", "--quiet",
+               "--json", path, "--scenes", *g]
+        procs.append((subprocess.Popen(cmd), path, g))
+    parts, failed = [], []
+    for p, path, g in procs:
+        if p.wait() != 0:
+            failed.append((p.returncode, g))
+        else:
+            with open(path) as f:
+                parts.append(json.load(f))
+    if failed:
+        raise UserError("worker(s) failed: " + "; ".join(f"rc {rc} for scenes {', '.join(g)}" for rc, g in failed))
+    return parts
+
+
+def print_table(res: dict) -> None:
+    for split, sres in res["splits"].items():
+        rows = sres["tasks"]
+        w = max(len(r["instruction"]) for r in rows)
+        print(f"## split {split}: {res['suite']}, seeds {res['seed_start']}..{res['seed_start'] + res['seeds'] - 1}")
+        print(f"{'scene':18s} {'task':{w}s} success  episodes")
+        for r in rows:
+            print(f"{r['scene']:18s} {r['instruction']:{w}s} {r['expert_success']:7.2f}  {r['episodes']:8d}")
+        low = [r for r in rows if r["expert_success"] < 0.9]
+        print(f"mean success {sres['mean']:.3f}; tasks below 0.90: {len(low)} of {len(rows)}")
+    print(f"control steps/s {res['control_steps_per_s']:.1f} ({res.get('platform')}, summed over workers)")
+
+
 @main_wrapper
 def main(argv: Optional[list[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     p = make_parser("python -m ecot_jax.sim.check", "Run the scripted expert on every task of a suite.")
     p.add_argument("--suite", default=None, help="suite name (default: sim.suite)")
-    p.add_argument("--split", default=None, help=f"one of {', '.join(SPLITS)} (default: sim.split)")
+    p.add_argument("--split", nargs="+", default=None,
+                   help=f"one or more of {', '.join(SPLITS)}, or all (default: sim.split)")
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
     p.add_argument("--scenes", nargs="*", default=None, help="only these scenes")
+    p.add_argument("--workers", type=int, default=1, help="processes to spread the scenes over")
+    p.add_argument("--quiet", action="store_true", help="no table (workers)")
     args = p.parse_args(argv)
     cfg = resolve_config(args, echo=False)
     suite = args.suite or cfg.sim.suite
-    split = args.split or cfg.sim.split
-    if split not in SPLITS:
-        raise UserError(f"--split {split!r} is not valid; choose one of {', '.join(SPLITS)}")
+    splits = parse_splits(args.split or [cfg.sim.split])
     if args.seeds < 1:
         raise UserError(f"--seeds must be >= 1, got {args.seeds}")
+    if args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
     try:
         st = get_suite(suite)
     except KeyError:
@@ -99,38 +187,79 @@ def main(argv: Optional[list[str]] = None) -> int:
     for s in scenes:
         if s not in st.scenes:
             raise UserError(f"--scenes {s!r} is not a scene of {suite}; valid: {', '.join(st.scenes)}")
+
+    if args.workers > 1 and len(scenes) > 1:
+        weights = {s: sum(1 for t in st.tasks if t.scene == s) for s in scenes}
+        base = _strip(argv, {"--json", "--scenes", "--workers"})
+        base += ["--suite", suite, "--split", *splits]
+        with tempfile.TemporaryDirectory(prefix="ecot_check_") as tmp:
+            res = merge(_run_workers(base, balance(scenes, weights, args.workers), tmp), scenes)
+    else:
+        res = _check(cfg, suite, splits, scenes, args.seeds, args.seed_start)
+    if len(splits) == 1:
+        res["split"] = splits[0]
+        res["tasks"] = res["splits"][splits[0]]["tasks"]
+    if not args.quiet:
+        print_table(res)
+    if args.json:
+        _write_json(args.json, res)
+    return 0
+
+
+def _strip(argv: list[str], opts: set[str]) -> list[str]:
+    """argv without the given options and their values (values run to the next --option)."""
+    out, skip = [], False
+    for a in argv:
+        if a.startswith("--"):
+            name = a.split("=", 1)[0]
+            skip = name in opts or name in ("--suite", "--split")
+            if skip:
+                if "=" in a:
+                    skip = False
+                continue
+        elif skip:
+            continue
+        out.append(a)
+    return out
+
+
+def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, seed_start: int) -> dict:
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
 
-    seeds = np.arange(args.seed_start, args.seed_start + args.seeds)
-    rows = []
+    seeds = np.arange(seed_start, seed_start + n_seeds)
+    rows = {s: [] for s in splits}
     total_steps, total_time = 0, 0.0
-    key = jax.random.PRNGKey(args.seed_start)
     for scene in scenes:
         t0 = time.perf_counter()
         env = make_env(suite, scene, cfg.sim)
         ex = make_expert(env)
-        key, k = jax.random.split(key)
-        succ, n, dt = run_scene(env, ex, seeds, split, k, cfg.sim.max_steps, cfg.sim.settle_steps)
-        total_steps += n
-        total_time += dt
-        for i, t in enumerate(env.tasks):
-            rows.append({"name": t.name, "scene": scene, "instruction": t.instruction,
-                         "expert_success": float(succ[i].mean()), "episodes": int(succ.shape[1])})
-        print(f"# {scene}: {len(env.tasks)} tasks x {len(seeds)} seeds in {time.perf_counter() - t0:.1f}s",
-              file=sys.stderr, flush=True)
-    rate = total_steps / total_time if total_time > 0 else 0.0
-    w = max(len(r["instruction"]) for r in rows)
-    print(f"{'scene':18s} {'task':{w}s} success  episodes")
-    for r in rows:
-        print(f"{r['scene']:18s} {r['instruction']:{w}s} {r['expert_success']:7.2f}  {r['episodes']:8d}")
-    print(f"mean success {np.mean([r['expert_success'] for r in rows]):.3f}; "
-          f"control steps/s {rate:.1f} ({jax.devices()[0].platform})")
-    out = {"suite": suite, "split": split, "seeds": int(args.seeds), "seed_start": int(args.seed_start),
-           "tasks": rows, "control_steps_per_s": float(rate)}
-    if args.json:
-        _write_json(args.json, out)
-    return 0
+        chunk = make_chunk(env, ex)
+        for split in splits:
+            # the key depends on (seed_start, scene, split) only, so any scene subset or worker
+            # split reproduces the same episodes
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed_start), _h(scene)), _h(split))
+            succ, n, dt = run_scene(env, ex, seeds, split, key, cfg.sim.max_steps, cfg.sim.settle_steps, chunk)
+            total_steps += n
+            total_time += dt
+            for i, t in enumerate(env.tasks):
+                rows[split].append({"name": t.name, "scene": scene, "instruction": t.instruction,
+                                    "expert_success": float(succ[i].mean()), "episodes": int(succ.shape[1]),
+                                    "failed_seeds": [int(s) for s in seeds[~succ[i]]]})
+        print(f"# {scene}: {len(env.tasks)} tasks x {len(seeds)} seeds x {len(splits)} split(s) in "
+              f"{time.perf_counter() - t0:.1f}s", file=sys.stderr, flush=True)
+    return {"suite": suite, "seeds": int(n_seeds), "seed_start": int(seed_start),
+            "splits": {s: {"mean": float(np.mean([r["expert_success"] for r in rows[s]])), "tasks": rows[s]}
+                       for s in splits},
+            "control_steps": int(total_steps), "timed_seconds": float(total_time),
+            "control_steps_per_s": float(total_steps / total_time) if total_time > 0 else 0.0,
+            "platform": jax.devices()[0].platform}
+
+
+def _h(s: str) -> int:
+    import zlib
+
+    return zlib.crc32(s.encode()) & 0x7FFFFFFF
 
 
 if __name__ == "__main__":

@@ -1,0 +1,110 @@
+"""Spreading scenes over worker processes: sim.check, data.generate and rollout give the same
+results as one process (the pieces are checked directly; one real parallel run each for
+generate and rollout, on two core scenes)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ecot_jax.sim import check as C
+
+
+def test_balance_keeps_whole_scenes_and_evens_the_load():
+    w = {"a": 7, "b": 6, "c": 5, "d": 2, "e": 2, "f": 1}
+    groups = C.balance(list(w), w, 3)
+    assert sorted(s for g in groups for s in g) == sorted(w)
+    loads = sorted(sum(w[s] for s in g) for g in groups)
+    assert loads == [7, 8, 8]
+    assert C.balance(["a", "b"], w, 8) == [["a"], ["b"]]  # never more groups than scenes
+
+
+def test_parse_splits():
+    assert C.parse_splits(["all"]) == ["standard", "perturb", "distractors"]
+    assert C.parse_splits(["perturb", "standard", "perturb"]) == ["perturb", "standard"]
+    with pytest.raises(Exception, match="'sideways'.*standard, perturb, distractors"):
+        C.parse_splits(["sideways"])
+
+
+def test_strip_drops_options_and_their_values():
+    argv = ["--suite", "core", "--split", "standard", "perturb", "--seeds", "5", "--json=x.json",
+            "--scenes", "a", "b", "--set", "sim.max_steps=20", "--workers", "3"]
+    assert C._strip(argv, {"--json", "--scenes", "--workers"}) == ["--seeds", "5", "--set", "sim.max_steps=20"]
+
+
+def _row(scene, name, s):
+    return {"name": name, "scene": scene, "instruction": name, "expert_success": s, "episodes": 2,
+            "failed_seeds": [] if s == 1 else [0]}
+
+
+def test_merge_orders_rows_by_scene_and_sums_rates():
+    p1 = {"suite": "x", "seeds": 2, "seed_start": 0, "control_steps": 100, "timed_seconds": 1.0, "platform": "cpu",
+          "splits": {"standard": {"tasks": [_row("b", "b1", 1.0)]}}}
+    p2 = {"suite": "x", "seeds": 2, "seed_start": 0, "control_steps": 300, "timed_seconds": 1.0, "platform": "cpu",
+          "splits": {"standard": {"tasks": [_row("a", "a1", 0.5), _row("a", "a2", 1.0)]}}}
+    m = C.merge([p1, p2], ["a", "b"])
+    assert [r["name"] for r in m["splits"]["standard"]["tasks"]] == ["a1", "a2", "b1"]
+    assert m["splits"]["standard"]["mean"] == pytest.approx(2.5 / 3)
+    assert m["control_steps_per_s"] == pytest.approx(200.0)
+
+
+def test_check_cli_several_splits_one_compile(tmp_path):
+    out = tmp_path / "c.json"
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    r = subprocess.run([sys.executable, "-m", "ecot_jax.sim.check", "--suite", "core", "--scenes", "kitchen_microwave",
+                        "--seeds", "2", "--split", "standard", "perturb", "--set", "sim.max_steps=40",
+                        "--json", str(out)], capture_output=True, text=True, env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert list(res["splits"]) == ["standard", "perturb"]
+    for s in res["splits"].values():
+        assert [t["scene"] for t in s["tasks"]] == ["kitchen_microwave"] * 2
+        assert all(t["episodes"] == 2 and len(t["failed_seeds"]) == round(2 * (1 - t["expert_success"]))
+                   for t in s["tasks"])
+    assert "## split perturb" in r.stdout
+    bad = subprocess.run([sys.executable, "-m", "ecot_jax.sim.check", "--split", "sideways"], capture_output=True,
+                         text=True, env=env, timeout=300)
+    assert bad.returncode == 2 and "'sideways'" in bad.stderr
+
+
+def test_rollout_merge_results():
+    from ecot_jax.rollout import merge_results
+
+    def part(tasks, eps, rate):
+        return {"suite": "s", "policy": "checkpoint", "seeds": 2, "seed_start": 0,
+                "splits": {"standard": {"tasks": tasks}},
+                "timing": {"episodes": eps, "decision_hz_batch1": 10.0, "control_hz_batch1": 100.0,
+                           "decision_latency_batch1_s": 0.1, "actions_per_decision": 10,
+                           "decisions_per_s_batched": rate, "generated_tokens_per_decision": 7.0}}
+
+    m = merge_results([part({"a": {"successes": 2, "trials": 2}}, 2, 50.0),
+                       part({"b": {"successes": 0, "trials": 2}, "c": {"successes": 1, "trials": 2}}, 4, 30.0)],
+                      wall=60.0)
+    st = m["splits"]["standard"]
+    assert st["episodes"] == 6 and st["mean"] == pytest.approx(0.5)
+    assert st["stderr"] == pytest.approx(np.sqrt(0.25 / 6))
+    assert list(st["tasks"]) == ["a", "b", "c"]
+    assert m["timing"]["episodes_per_min"] == pytest.approx(6.0)
+    assert m["timing"]["decisions_per_s_batched"] == pytest.approx(80.0)
+    assert m["timing"]["control_hz_batched"] == pytest.approx(800.0)
+
+
+def test_rollout_with_two_workers_covers_every_task(tmp_path):
+    from ecot_jax.config import load_config
+    from ecot_jax.rollout import evaluate
+    from ecot_jax.sim.tasks import get_suite
+
+    suite = get_suite("core")
+    tasks = [t.name for s in ("kitchen_stove", "kitchen_microwave") for t in suite.tasks_in_scene(s)]
+    cfg = load_config(overrides=["sim.suite=core", "sim.image_size=32", "sim.max_steps=10", "eval.seeds=2",
+                                 "eval.workers=2", "eval.tasks=[" + ", ".join(tasks) + "]"])
+    res = evaluate(cfg, policy_kind="noop", out=str(tmp_path / "ev"), progress=False)
+    st = res["splits"]["standard"]
+    assert sorted(st["tasks"]) == sorted(tasks)
+    assert all(v == {"successes": 0, "trials": 2} for v in st["tasks"].values())
+    assert res["timing"]["workers"] == 2 and res["timing"]["episodes"] == 2 * len(tasks)
+    assert json.loads((tmp_path / "ev" / "results.json").read_text())["splits"]["standard"]["episodes"] == 10
+    assert not (tmp_path / "ev" / ".parts").exists()

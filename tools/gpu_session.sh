@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# GPU measurements in bounded stages; each stage writes logs and JSON under $OUT/<stage>/, and
+# everything is also packed into $OUT/results.tgz (the device tool returns at most 8 files).
+#
+#   OUT=/tmp/out bash tools/gpu_session.sh env check bench       # stages run in the order given
+#
+# Stages:
+#   env     versions and the card
+#   check   libero90 expert check: 50 seeds x 3 splits, scenes over $WORKERS processes
+#   sim     tools/bench_sim.py, core scene, batch 1024 and 8192
+#   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
+#   decode  tools/bench_decode.py --presets minivla
+#   train   tools/bench_train.py --presets minivla (MFU)
+#   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
+#   checkgen  check and gen side by side
+#   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
+#   rollout 4,500-episode rollouts of the sweep's vla (direct) and ecot (reason) checkpoints
+# Per-stage time limits (seconds) come from T_<STAGE> (defaults below). XLA's compilation cache
+# lives in $ECOT_CACHE (default ./.gpucache), so a later call on the same machine reuses it.
+set -u
+OUT=${OUT:-/tmp/ecot_gpu}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export ECOT_CACHE=${ECOT_CACHE:-$PWD/.gpucache}
+WORKERS=${WORKERS:-8}
+T_CHECK=${T_CHECK:-330} T_SIM=${T_SIM:-110} T_RENDER=${T_RENDER:-90}
+T_DECODE=${T_DECODE:-150} T_TRAIN=${T_TRAIN:-150} T_GEN=${T_GEN:-330} T_SWEEP=${T_SWEEP:-540}
+T_ROLLOUT=${T_ROLLOUT:-540}
+SUMMARY="$OUT/summary.txt"
+
+pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz . 2>/dev/null; }
+trap pack EXIT
+
+run() {  # dir seconds cmd...
+  local d=$1 secs=$2; shift 2
+  mkdir -p "$OUT/$d"
+  echo "=== $d: $*" | tee -a "$SUMMARY"
+  local t0=$(date +%s)
+  timeout --signal=INT --kill-after=15 "$secs" "$@" > "$OUT/$d/log.txt" 2>&1
+  local rc=$?
+  echo "=== $d rc=$rc $(( $(date +%s) - t0 ))s" | tee -a "$SUMMARY"
+  grep -v -E "cpu_aot_loader|pjrt_executable|warp" "$OUT/$d/log.txt" | tail -n 25
+  pack
+  return $rc
+}
+
+stage_env() {
+  mkdir -p "$OUT/env"
+  { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+    python3 -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, mujoco.mjx as mjx, numpy;
+print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__,
+      'numpy', numpy.__version__, jax.devices())"
+    git log -1 --format='commit %H %s' 2>/dev/null; } | tee "$OUT/env/versions.txt" | tee -a "$SUMMARY"
+}
+
+stage_check() {
+  run check "$T_CHECK" python3 -m ecot_jax.sim.check --suite libero90 --seeds 50 --split all \
+    --workers "$WORKERS" --json "$OUT/check/libero90_50seeds.json"
+}
+
+stage_sim() {
+  run sim "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 1024 8192 \
+    --steps 20 --json "$OUT/sim/sim.json"
+}
+
+stage_render() {
+  run render "$T_RENDER" python3 tools/bench_render.py --scene kitchen_table --batch 1024 --size 64 128 \
+    --json "$OUT/render/render.json"
+}
+
+stage_decode() {
+  run decode "$T_DECODE" python3 tools/bench_decode.py --presets minivla --thinking 100 --batches 256 \
+    --out "$OUT/decode/decode.json"
+}
+
+stage_train() {
+  run train "$T_TRAIN" python3 tools/bench_train.py --presets minivla --batch 32 64 --seq 256 --image-size 224 \
+    --steps 6 --json "$OUT/train/train.json"
+}
+
+stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
+stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
+stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
+# check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
+stage_checkgen() {
+  stage_check & local a=$!
+  stage_gen & local b=$!
+  wait $a $b
+}
+
+for s in "$@"; do
+  case "$s" in
+    env|check|sim|render|decode|train|gen|sweep|rollout|checkgen) "stage_$s" ;;
+    *) echo "unknown stage $s" ;;
+  esac
+done
+echo "----- summary"; cat "$SUMMARY"
