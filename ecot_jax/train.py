@@ -113,7 +113,25 @@ def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenize
 
     Fitted tokenizers are cached in DATA_DIR/tokenizers (or OUT/tokenizers when the dataset
     directory is read-only), keyed by their settings, so runs on one dataset share them.
+    Independent runs that start together on one dataset (a sweep's parallel runs) take a file
+    lock on the cache: the first fits, the others wait and load what it wrote.
     """
+    import fcntl
+
+    import jax
+
+    if jax.process_count() > 1:  # one job: its processes coordinate with barriers instead
+        return _prepare_tokenizers(cfg, ds, data_dir, out_dir)
+    cache = _writable_dir(os.path.join(data_dir, "tokenizers"), os.path.join(out_dir, "tokenizers"))
+    with open(os.path.join(cache, ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            return _prepare_tokenizers(cfg, ds, data_dir, out_dir)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenizers:
     import jax
 
     from ecot_jax.tokenize.text import TextTokenizer
@@ -158,7 +176,7 @@ def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenize
             else:
                 log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
                 vq, metrics = VQTokenizer.fit(chunks, tc, progress=first)
-                tmp = action_dir + ".tmp"
+                tmp = action_dir + f".tmp{os.getpid()}" if jax.process_count() == 1 else action_dir + ".tmp"
                 if first:
                     shutil.rmtree(tmp, ignore_errors=True)
                 _barrier("vq-tmp")

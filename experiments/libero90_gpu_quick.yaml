@@ -12,7 +12,8 @@
 # - training: 1,000 steps at batch 64 (co-training 128); reasoning pre-training 500 + 1,000;
 #   the VQ tokenizer 2,000 steps;
 # - evaluation: those 20 tasks x 10 seeds, standard split (200 episodes per test mode);
-# - four runs at a time share the GPU (sweep.parallel_runs: 4, gpus_per_run: 0).
+# - two runs at a time share the GPU (sweep.parallel_runs: 2, gpus_per_run: 0; four ran out of
+#   memory: a `small` train step at batch 64 and length 512+64 takes about 18 GB).
 name: libero90_gpu_quick
 preset: small
 data: data/libero90_quick
@@ -30,7 +31,7 @@ set:
   recipe.max_len: 512
   recipe.buckets: [128, 256, 512]
   tokenizer.vq_steps: 2000
-  sweep.parallel_runs: 4
+  sweep.parallel_runs: 2
   sweep.gpus_per_run: 0
 eval:
   suite: libero90

@@ -266,3 +266,30 @@ def test_every_goal_is_false_at_reset(suite):
                         else:
                             vals.append(False)
                     assert not all(vals), f"{t.name} [{split}, seed {seed}]: goal {t.goal} holds at reset"
+
+
+def test_expert_leaves_drawers_straight_up():
+    """Regression (kitchen_scene10): with a drawer pulled out at reset the expert first rises
+    straight up, and after any drawer push or pull it retreats straight up, so no sideways move
+    with open fingers drags a drawer it has just closed (or opened)."""
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import make_expert
+    from ecot_jax.sim.scenes import TABLE_TOP
+
+    env = make_env("libero90", "kitchen_scene10", SimConfig())
+    ex = make_expert(env, 0.0)
+    grip = ex._pt[("site", "grip_site")]
+    tab = {k: np.asarray(v) for k, v in ex.tab.items()}
+    for i, t in enumerate(env.tasks):
+        assert tab["ref"][i, 0] == grip, t.name  # every task here starts with the top drawer out
+        assert np.all(tab["off"][i, 0] == 0) and tab["zabs"][i, 0] >= TABLE_TOP + 0.3
+        handle = ex._pt.get(("site", "cabinet_1_top_drawer_handle_site"))
+        rows = [k for k in range(ex.n_ops[i]) if tab["ref"][i, k] == handle]
+        if any(p.kind in ("open", "close") for p in t.program):
+            assert len(rows) >= 3, t.name
+            up, away = rows[-2], rows[-1]  # after the release: straight up, then away at that height
+            assert np.all(tab["off"][i, up] == 0) and tab["zabs"][i, up] >= TABLE_TOP + 0.3, t.name
+            assert tab["zabs"][i, away] == tab["zabs"][i, up] and abs(tab["off"][i, away][2]) < 1e-9, t.name
+            assert np.linalg.norm(tab["off"][i, away][:2]) > 0.04, t.name
+            assert np.all(tab["grip"][i, rows[-3:]] < 0), t.name  # fingers open throughout

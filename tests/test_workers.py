@@ -108,3 +108,59 @@ def test_rollout_with_two_workers_covers_every_task(tmp_path):
     assert res["timing"]["workers"] == 2 and res["timing"]["episodes"] == 2 * len(tasks)
     assert json.loads((tmp_path / "ev" / "results.json").read_text())["splits"]["standard"]["episodes"] == 10
     assert not (tmp_path / "ev" / ".parts").exists()
+
+
+def test_check_resume_skips_finished_scenes_and_refuses_other_settings(tmp_path):
+    """A results file that already holds the scene: --resume compiles and runs nothing."""
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    f = tmp_path / "c.json"
+    row = _row("kitchen_microwave", "kitchen_microwave/open_the_microwave", 1.0)
+    f.write_text(json.dumps({"suite": "core", "seeds": 2, "seed_start": 0, "scenes_done": ["kitchen_microwave"],
+                             "splits": {"standard": {"mean": 1.0, "tasks": [row]}},
+                             "control_steps": 10, "timed_seconds": 1.0}))
+    base = [sys.executable, "-m", "ecot_jax.sim.check", "--suite", "core", "--seeds", "2", "--json", str(f)]
+    r = subprocess.run(base + ["--scenes", "kitchen_microwave", "--resume"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "open_the_microwave" in r.stdout or "kitchen_microwave" in r.stdout
+    assert json.loads(f.read_text())["complete"] is True
+    bad = subprocess.run(base + ["--seeds", "3", "--resume"], capture_output=True, text=True, env=env, timeout=300)
+    assert bad.returncode == 2 and "seeds=2" in bad.stderr and "seeds=3" in bad.stderr
+
+
+def test_merge_of_partial_results_lists_missing_scenes():
+    p1 = {"suite": "x", "seeds": 2, "seed_start": 0, "scenes_done": ["b"], "control_steps": 1, "timed_seconds": 1.0,
+          "splits": {"standard": {"tasks": [_row("b", "b1", 1.0)]}}}
+    m = C.merge([p1], ["a", "b"])
+    assert m["complete"] is False and m["scenes_done"] == ["b"]
+
+
+def test_parallel_runs_share_one_tokenizer_fit(tmp_path):
+    """Two runs that start together on one dataset: one fits the tokenizers, the other waits
+    for it and loads them (the sweep's shared-GPU runs used to collide on the cache)."""
+    from conftest import write_synthetic_dataset
+
+    data = write_synthetic_dataset(str(tmp_path / "ds"))
+    code = f"""
+import logging, sys
+logging.basicConfig(level=logging.INFO)
+from ecot_jax.config import load_config
+from ecot_jax.data.store import open_dataset
+from ecot_jax.train import prepare_tokenizers
+cfg = load_config(overrides=["tokenizer.vq_steps=30", "tokenizer.text_vocab=300"])
+t = prepare_tokenizers(cfg, open_dataset({data!r}), {data!r}, sys.argv[1])
+print("DIR", t.action_dir, t.action_codes.shape)
+"""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root)
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path / f"out{i}")], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e[-3000:]
+    dirs = {[ln for ln in o.splitlines() if ln.startswith("DIR")][0] for o, _ in outs}
+    assert len(dirs) == 1  # the same tokenizer dir and codes shape for both
+    assert sum(e.count("fitting the residual VQ") for _, e in outs) == 1
+    assert sum(e.count("fitting the text BPE") for _, e in outs) == 1
+    cache = os.path.join(data, "tokenizers")
+    assert not [d for d in os.listdir(cache) if ".tmp" in d]

@@ -28,7 +28,7 @@ T_DECODE=${T_DECODE:-150} T_TRAIN=${T_TRAIN:-150} T_GEN=${T_GEN:-330} T_SWEEP=${
 T_ROLLOUT=${T_ROLLOUT:-540}
 SUMMARY="$OUT/summary.txt"
 
-pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz . 2>/dev/null; }
+pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz --exclude checkpoints --exclude '*.npy' --exclude '*.msgpack' . 2>/dev/null; }
 trap pack EXIT
 
 run() {  # dir seconds cmd...
@@ -55,7 +55,7 @@ print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version
 
 stage_check() {
   run check "$T_CHECK" python3 -m ecot_jax.sim.check --suite libero90 --seeds 50 --split all \
-    --workers "$WORKERS" --json "$OUT/check/libero90_50seeds.json"
+    --workers "$WORKERS" --json "$OUT/check/libero90_50seeds.json" --resume
 }
 
 stage_sim() {

@@ -7,7 +7,7 @@ set -u
 D=${1:?usage: gpu_sweep.sh OUTDIR PART...}; shift
 mkdir -p "$D"
 Y=experiments/libero90_gpu_quick.yaml
-S=runs/sweeps/libero90_gpu_quick
+S=${SWEEP_OUT:-runs/sweeps/libero90_gpu_quick}
 WORKERS=${WORKERS:-8}
 for part in "$@"; do
   t0=$(date +%s)

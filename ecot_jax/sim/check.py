@@ -1,7 +1,7 @@
 """Check the scripted expert on every task of a suite: `python -m ecot_jax.sim.check`.
 
     python -m ecot_jax.sim.check --suite core [--split standard|perturb|distractors|all ...]
-        [--seeds 20] [--seed-start 0] [--scenes ...] [--workers N] [--json FILE]
+        [--seeds 20] [--seed-start 0] [--scenes ...] [--workers N] [--json FILE [--resume]]
 
 For each scene, all tasks x seeds run in one batch: reset, `sim.settle_steps` no-op steps,
 then up to `sim.max_steps` expert steps (lax.scan chunks; stops when every episode is done);
@@ -10,8 +10,11 @@ scene. `--workers N` runs the scenes in N processes (XLA compiles each scene's p
 core, so on a many-core GPU host this divides the wall time about N-fold) and merges their
 results. Prints a table per split; `--json` writes, atomically,
 {"suite", "seeds", "seed_start", "splits": {split: {"mean", "tasks": [{"name", "scene",
-"instruction", "expert_success", "episodes", "failed_seeds"}]}}, "control_steps_per_s"} and,
-for one split, also that split's "split" and "tasks" at the top level.
+"instruction", "expert_success", "episodes", "failed_seeds"}]}}, "scenes_done", "complete",
+"control_steps_per_s"} and, for one split, also that split's "split" and "tasks" at the top
+level. The file is rewritten after every finished scene (workers write their own parts the
+same way), so an interrupted or timed-out check keeps what it finished and exits with code 2
+naming the missing scenes; `--resume` with the same --json skips the scenes already there.
 """
 
 from __future__ import annotations
@@ -116,8 +119,12 @@ def merge(parts: list[dict], scenes: list[str]) -> dict:
     out["splits"] = {}
     for split in first["splits"]:
         rows = [r for p in parts for r in p["splits"][split]["tasks"]]
-        rows.sort(key=lambda r: order[r["scene"]])  # stable: task order within a scene kept
-        out["splits"][split] = {"mean": float(np.mean([r["expert_success"] for r in rows])), "tasks": rows}
+        rows.sort(key=lambda r: order.get(r["scene"], len(order)))  # stable: task order within a scene kept
+        mean = float(np.mean([r["expert_success"] for r in rows])) if rows else float("nan")
+        out["splits"][split] = {"mean": mean, "tasks": rows}
+    done = {s for p in parts for s in p.get("scenes_done", [])}
+    out["scenes_done"] = [s for s in scenes if s in done] + sorted(done - set(scenes))
+    out["complete"] = all(s in done for s in scenes)
     steps = sum(p.get("control_steps", 0) for p in parts)
     secs = sum(p.get("timed_seconds", 0.0) for p in parts)
     out["control_steps"], out["timed_seconds"] = steps, secs
@@ -126,23 +133,42 @@ def merge(parts: list[dict], scenes: list[str]) -> dict:
     return out
 
 
-def _run_workers(argv_base: list[str], groups: list[list[str]], tmpdir: str) -> list[dict]:
+def _run_workers(argv_base: list[str], groups: list[list[str]], tmpdir: str) -> tuple[list[dict], list[str]]:
+    """Run the groups in worker processes; returns (their results, failure messages).
+
+    Each worker writes its JSON after every scene, so a worker that fails or is interrupted
+    still contributes the scenes it finished."""
+    import signal
+
     procs = []
     for i, g in enumerate(groups):
         path = os.path.join(tmpdir, f"part{i}.json")
+        if os.path.exists(path):
+            os.remove(path)
         cmd = [sys.executable, "-m", "ecot_jax.sim.check", *argv_base, "--workers", "1", "--quiet",
                "--json", path, "--scenes", *g]
         procs.append((subprocess.Popen(cmd), path, g))
-    parts, failed = [], []
-    for p, path, g in procs:
-        if p.wait() != 0:
-            failed.append((p.returncode, g))
-        else:
+    failed = []
+    try:
+        for p, path, g in procs:
+            if p.wait() != 0:
+                failed.append(f"exit {p.returncode} for scenes {', '.join(g)}")
+    except KeyboardInterrupt:
+        for p, _, _ in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p, _, _ in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        failed.append("interrupted")
+    parts = []
+    for _, path, _ in procs:
+        if os.path.exists(path):
             with open(path) as f:
                 parts.append(json.load(f))
-    if failed:
-        raise UserError("worker(s) failed: " + "; ".join(f"rc {rc} for scenes {', '.join(g)}" for rc, g in failed))
-    return parts
+    return parts, failed
 
 
 def print_table(res: dict) -> None:
@@ -171,6 +197,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--scenes", nargs="*", default=None, help="only these scenes")
     p.add_argument("--workers", type=int, default=1, help="processes to spread the scenes over")
     p.add_argument("--quiet", action="store_true", help="no table (workers)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the results in --json FILE: skip the scenes it already holds")
     args = p.parse_args(argv)
     cfg = resolve_config(args, echo=False)
     suite = args.suite or cfg.sim.suite
@@ -188,21 +216,65 @@ def main(argv: Optional[list[str]] = None) -> int:
         if s not in st.scenes:
             raise UserError(f"--scenes {s!r} is not a scene of {suite}; valid: {', '.join(st.scenes)}")
 
-    if args.workers > 1 and len(scenes) > 1:
-        weights = {s: sum(1 for t in st.tasks if t.scene == s) for s in scenes}
-        base = _strip(argv, {"--json", "--scenes", "--workers"})
+    prev: list[dict] = []
+    if args.resume:
+        if not args.json:
+            raise UserError("--resume needs --json FILE (the results to continue)")
+        if os.path.exists(args.json):
+            with open(args.json) as f:
+                old = json.load(f)
+            want = {"suite": suite, "seeds": int(args.seeds), "seed_start": int(args.seed_start), "splits": splits}
+            have = {"suite": old.get("suite"), "seeds": old.get("seeds"), "seed_start": old.get("seed_start"),
+                    "splits": list(old.get("splits", {}))}
+            if have != want:
+                k = next(k for k in want if want[k] != have[k])
+                raise UserError(f"--resume: {args.json} has {k}={have[k]!r}, this run has {k}={want[k]!r}; "
+                                f"use the same settings or another --json")
+            prev = [old]
+    done = set(prev[0].get("scenes_done", [])) if prev else set()
+    todo = [s for s in scenes if s not in done]
+
+    def finish(parts: list[dict]) -> dict:
+        res = merge(parts, scenes)
+        if len(splits) == 1:
+            res["split"] = splits[0]
+            res["tasks"] = res["splits"][splits[0]]["tasks"]
+        if args.json:
+            _write_json(args.json, res)
+        return res
+
+    failed: list[str] = []
+    if not todo:
+        parts = prev
+    elif args.workers > 1 and len(todo) > 1:
+        weights = {s: sum(1 for t in st.tasks if t.scene == s) for s in todo}
+        base = _strip(argv, {"--json", "--scenes", "--workers", "--resume"})
         base += ["--suite", suite, "--split", *splits]
-        with tempfile.TemporaryDirectory(prefix="ecot_check_") as tmp:
-            res = merge(_run_workers(base, balance(scenes, weights, args.workers), tmp), scenes)
+        tmp = (args.json + ".parts") if args.json else tempfile.mkdtemp(prefix="ecot_check_")
+        os.makedirs(tmp, exist_ok=True)
+        new, failed = _run_workers(base, balance(todo, weights, args.workers), tmp)
+        parts = prev + new
+        if not failed:
+            import shutil
+
+            shutil.rmtree(tmp, ignore_errors=True)
     else:
-        res = _check(cfg, suite, splits, scenes, args.seeds, args.seed_start)
-    if len(splits) == 1:
-        res["split"] = splits[0]
-        res["tasks"] = res["splits"][splits[0]]["tasks"]
+        try:
+            parts = prev + [_check(cfg, suite, splits, todo, args.seeds, args.seed_start,
+                                   on_scene=(lambda r: finish(prev + [r])) if args.json else None)]
+        except KeyboardInterrupt:
+            if args.json:
+                print(f"interrupted: finished scenes are in {args.json}; continue with --resume", file=sys.stderr)
+            raise
+    if not parts:
+        raise UserError("no scene finished: " + "; ".join(failed))
+    res = finish(parts)
     if not args.quiet:
         print_table(res)
-    if args.json:
-        _write_json(args.json, res)
+    if failed or not res["complete"]:
+        missing = [s for s in scenes if s not in res["scenes_done"]]
+        raise UserError(f"{len(missing)} scene(s) not checked ({', '.join(missing)}): " + "; ".join(failed)
+                        + (f"; the finished ones are in {args.json}, continue with --resume" if args.json else ""))
     return 0
 
 
@@ -223,13 +295,17 @@ def _strip(argv: list[str], opts: set[str]) -> list[str]:
     return out
 
 
-def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, seed_start: int) -> dict:
+def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, seed_start: int,
+           on_scene=None) -> dict:
+    """Check `scenes`; after each one, `on_scene(results so far)` (to save partial results)."""
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
 
     seeds = np.arange(seed_start, seed_start + n_seeds)
     rows = {s: [] for s in splits}
     total_steps, total_time = 0, 0.0
+    done: list[str] = []
+    res: dict = {}
     for scene in scenes:
         t0 = time.perf_counter()
         env = make_env(suite, scene, cfg.sim)
@@ -248,12 +324,16 @@ def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, 
                                     "failed_seeds": [int(s) for s in seeds[~succ[i]]]})
         print(f"# {scene}: {len(env.tasks)} tasks x {len(seeds)} seeds x {len(splits)} split(s) in "
               f"{time.perf_counter() - t0:.1f}s", file=sys.stderr, flush=True)
-    return {"suite": suite, "seeds": int(n_seeds), "seed_start": int(seed_start),
-            "splits": {s: {"mean": float(np.mean([r["expert_success"] for r in rows[s]])), "tasks": rows[s]}
-                       for s in splits},
-            "control_steps": int(total_steps), "timed_seconds": float(total_time),
-            "control_steps_per_s": float(total_steps / total_time) if total_time > 0 else 0.0,
-            "platform": jax.devices()[0].platform}
+        done.append(scene)
+        res = {"suite": suite, "seeds": int(n_seeds), "seed_start": int(seed_start),
+               "splits": {s: {"mean": float(np.mean([r["expert_success"] for r in rows[s]])), "tasks": list(rows[s])}
+                          for s in splits},
+               "scenes_done": list(done), "control_steps": int(total_steps), "timed_seconds": float(total_time),
+               "control_steps_per_s": float(total_steps / total_time) if total_time > 0 else 0.0,
+               "platform": jax.devices()[0].platform}
+        if on_scene is not None:
+            on_scene(res)
+    return res
 
 
 def _h(s: str) -> int:

@@ -128,6 +128,13 @@ class Expert:
         ops = _Ops()
         env, cs, ix = self.env, self.env.cs, self.env.index
         ph = 0
+        # A drawer that starts pulled out reaches the gripper's home height and sits next to
+        # it: rise straight up first, or the first lateral move pushes the drawer shut.
+        drawer_joints = {p.joint for p in cs.parts.values() if p.kind == "drawer"}
+        if any(j in drawer_joints and hi < -0.02 for j, lo, hi in task.joints):
+            tallest = max([a.height for a in cs.assets.values() if a.category == "fixture"] or [0.0])
+            ops.add(0, self._point("site", "grip_site"), zabs=TABLE_TOP + tallest + 0.06, tol=0.02, max_t=15,
+                    vmax=0.6)
         for prim in task.program:
             if prim.kind == "pick_place":
                 self._pick_place(ops, ph, prim)
@@ -197,7 +204,13 @@ class Expert:
         ops.add(ph + 2, ph_, off=tuple(sign * 0.05 * u), yaw=yaw, grip=1.0, cond=cond, cond_adr=adr, thr=thr,
                 max_t=60, vmax=0.5)
         ops.add(ph + 3, ph_, yaw=yaw, grip=-1.0, cond=TIMER, thr=5, max_t=6)
-        ops.add(ph + 3, ph_, off=tuple(-sign * 0.03 * u), zabs=hz + 0.12, yaw=yaw, grip=-1.0, tol=0.03, max_t=20)
+        # Straight up to above the tallest fixture, then away from the cabinet at that height:
+        # any sideways motion with the fingers near the handle or the front panel drags the
+        # drawer (a closed drawer came open again on the way to the next object).
+        cs = self.env.cs
+        z_safe = max(hz + 0.12, TABLE_TOP + max(a.height for a in cs.assets.values() if a.category == "fixture") + 0.06)
+        ops.add(ph + 3, ph_, zabs=z_safe, yaw=yaw, grip=-1.0, tol=0.015, max_t=25)
+        ops.add(ph + 3, ph_, off=tuple(0.06 * u), zabs=z_safe, yaw=yaw, grip=-1.0, tol=0.03, max_t=15)
 
     def _door(self, ops: _Ops, ph: int, prim: Primitive):
         """Grasp the (vertical) handle bar, then pull/push it along the arc about the hinge."""
