@@ -1,4 +1,4 @@
-# libero90_gpu.yaml cut to what one short H100 call holds (about 8 minutes; the run behind
+# libero90_gpu.yaml cut down to about 15 minutes on one H100 (the run behind
 # experiments/RESULTS.md):
 #   python -m ecot_jax.data.generate --suite libero90 --demos-per-task 10 --set sim.image_size=128 \
 #       --tasks $(python -c "import yaml;print(','.join(yaml.safe_load(open('experiments/libero90_gpu_quick.yaml'))['eval']['tasks']))") \
@@ -38,6 +38,7 @@ eval:
   seeds: 10
   splits: [standard]
   max_new_tokens: 400
+  workers: 4  # the 4 scenes evaluated side by side (each compiles on its own core)
   tasks:
     - kitchen_scene1/open_the_bottom_drawer_of_the_cabinet
     - kitchen_scene1/open_the_top_drawer_of_the_cabinet

@@ -11,6 +11,8 @@
 #   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
 #   decode  tools/bench_decode.py --presets minivla
 #   train   tools/bench_train.py --presets minivla (MFU)
+#   simx    the sim benchmark at 5 substeps (physics_dt 0.01) and batch 32,768
+#   trainx  minivla MFU with remat none (batch 32) and cuDNN attention (batch 64)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
 #   checkgen  check and gen side by side
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
@@ -78,6 +80,17 @@ stage_train() {
     --steps 6 --json "$OUT/train/train.json"
 }
 
+# variants to try against the sim and MFU goals (issues 3 and 9)
+stage_simx() {
+  run simx "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
+    --steps 20 --physics-dt 0.01 --json "$OUT/simx/sim_dt01.json"
+}
+stage_trainx() {
+  run trainx "$T_TRAIN" bash -c "python3 tools/bench_train.py --presets minivla --batch 32 --seq 256 --image-size 224 \
+    --steps 6 --remat none --json $OUT/trainx/remat_none.json; python3 tools/bench_train.py --presets minivla \
+    --batch 64 --seq 256 --image-size 224 --steps 6 --attention cudnn --json $OUT/trainx/cudnn.json"
+}
+
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
@@ -90,7 +103,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|render|decode|train|gen|sweep|rollout|checkgen) "stage_$s" ;;
+    env|check|sim|simx|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
