@@ -97,16 +97,19 @@ def test_rollout_with_two_workers_covers_every_task(tmp_path):
     from ecot_jax.rollout import evaluate
     from ecot_jax.sim.tasks import get_suite
 
+    # the stove group is test_rollout's noop evaluation (same shapes: its programs come from
+    # the compilation cache); the microwave group compiles in its own worker
     suite = get_suite("core")
-    tasks = [t.name for s in ("kitchen_stove", "kitchen_microwave") for t in suite.tasks_in_scene(s)]
-    cfg = load_config(overrides=["sim.suite=core", "sim.image_size=32", "sim.max_steps=10", "eval.seeds=2",
+    tasks = ["kitchen_stove/turn_on_the_stove", "kitchen_stove/put_the_moka_pot_on_the_stove"] + \
+        [t.name for t in suite.tasks_in_scene("kitchen_microwave")]
+    cfg = load_config(overrides=["sim.suite=core", "sim.image_size=32", "sim.max_steps=30", "eval.seeds=2",
                                  "eval.workers=2", "eval.tasks=[" + ", ".join(tasks) + "]"])
     res = evaluate(cfg, policy_kind="noop", out=str(tmp_path / "ev"), progress=False)
     st = res["splits"]["standard"]
     assert sorted(st["tasks"]) == sorted(tasks)
     assert all(v == {"successes": 0, "trials": 2} for v in st["tasks"].values())
     assert res["timing"]["workers"] == 2 and res["timing"]["episodes"] == 2 * len(tasks)
-    assert json.loads((tmp_path / "ev" / "results.json").read_text())["splits"]["standard"]["episodes"] == 10
+    assert json.loads((tmp_path / "ev" / "results.json").read_text())["splits"]["standard"]["episodes"] == 8
     assert not (tmp_path / "ev" / ".parts").exists()
 
 
@@ -164,3 +167,20 @@ print("DIR", t.action_dir, t.action_codes.shape)
     assert sum(e.count("fitting the text BPE") for _, e in outs) == 1
     cache = os.path.join(data, "tokenizers")
     assert not [d for d in os.listdir(cache) if ".tmp" in d]
+
+
+def test_resume_also_reads_parts_of_stopped_workers(tmp_path):
+    """Workers stopped before the merge leave their per-scene parts: --resume counts them."""
+    env = dict(os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    f = tmp_path / "c.json"
+    (tmp_path / "c.json.parts").mkdir()
+    row = _row("kitchen_microwave", "kitchen_microwave/open_the_microwave", 1.0)
+    (tmp_path / "c.json.parts" / "part0.json").write_text(json.dumps(
+        {"suite": "core", "seeds": 2, "seed_start": 0, "scenes_done": ["kitchen_microwave"],
+         "splits": {"standard": {"mean": 1.0, "tasks": [row]}}, "control_steps": 10, "timed_seconds": 1.0}))
+    r = subprocess.run([sys.executable, "-m", "ecot_jax.sim.check", "--suite", "core", "--seeds", "2", "--json",
+                        str(f), "--scenes", "kitchen_microwave", "--resume"], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(f.read_text())
+    assert res["complete"] is True and len(res["splits"]["standard"]["tasks"]) == 1

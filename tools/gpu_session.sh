@@ -56,6 +56,9 @@ print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version
 }
 
 stage_check() {
+  # to continue a check across calls, carry the last call's JSON and name it in CHECK_JSON
+  mkdir -p "$OUT/check"
+  if [ -n "${CHECK_JSON:-}" ] && [ -f "$CHECK_JSON" ]; then cp "$CHECK_JSON" "$OUT/check/libero90_50seeds.json"; fi
   run check "$T_CHECK" python3 -m ecot_jax.sim.check --suite libero90 --seeds 50 --split all \
     --workers "$WORKERS" --json "$OUT/check/libero90_50seeds.json" --resume
 }

@@ -159,7 +159,7 @@ def _run_workers(argv_base: list[str], groups: list[list[str]], tmpdir: str) -> 
                 p.send_signal(signal.SIGINT)
         for p, _, _ in procs:
             try:
-                p.wait(timeout=20)
+                p.wait(timeout=8)
             except subprocess.TimeoutExpired:
                 p.kill()
         failed.append("interrupted")
@@ -220,17 +220,25 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.resume:
         if not args.json:
             raise UserError("--resume needs --json FILE (the results to continue)")
-        if os.path.exists(args.json):
-            with open(args.json) as f:
+        want = {"suite": suite, "seeds": int(args.seeds), "seed_start": int(args.seed_start), "splits": splits}
+        # the merged file, and the parts of workers that were stopped before their merge
+        pdir = args.json + ".parts"
+        paths = [args.json] + ([os.path.join(pdir, f) for f in sorted(os.listdir(pdir)) if f.endswith(".json")]
+                               if os.path.isdir(pdir) else [])
+        for path in paths:
+            if not os.path.exists(path):
+                continue
+            with open(path) as f:
                 old = json.load(f)
-            want = {"suite": suite, "seeds": int(args.seeds), "seed_start": int(args.seed_start), "splits": splits}
             have = {"suite": old.get("suite"), "seeds": old.get("seeds"), "seed_start": old.get("seed_start"),
                     "splits": list(old.get("splits", {}))}
             if have != want:
                 k = next(k for k in want if want[k] != have[k])
-                raise UserError(f"--resume: {args.json} has {k}={have[k]!r}, this run has {k}={want[k]!r}; "
+                raise UserError(f"--resume: {path} has {k}={have[k]!r}, this run has {k}={want[k]!r}; "
                                 f"use the same settings or another --json")
-            prev = [old]
+            prev.append(old)
+        if prev:  # one merged part: a scene in several parts counts once
+            prev = [_dedupe(merge(prev, scenes))]
     done = set(prev[0].get("scenes_done", [])) if prev else set()
     todo = [s for s in scenes if s not in done]
 
@@ -276,6 +284,19 @@ def main(argv: Optional[list[str]] = None) -> int:
         raise UserError(f"{len(missing)} scene(s) not checked ({', '.join(missing)}): " + "; ".join(failed)
                         + (f"; the finished ones are in {args.json}, continue with --resume" if args.json else ""))
     return 0
+
+
+def _dedupe(res: dict) -> dict:
+    """Keep each task's first row per split (a scene found in the merged file and in a part)."""
+    for sres in res["splits"].values():
+        seen, rows = set(), []
+        for r in sres["tasks"]:
+            if r["name"] not in seen:
+                seen.add(r["name"])
+                rows.append(r)
+        sres["tasks"] = rows
+        sres["mean"] = float(np.mean([r["expert_success"] for r in rows])) if rows else float("nan")
+    return res
 
 
 def _strip(argv: list[str], opts: set[str]) -> list[str]:
