@@ -310,17 +310,29 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             raise UserError(f"--split {s!r}: valid splits are {', '.join(SPLITS)} or all")
     if ev.workers < 1:
         raise UserError(f"eval.workers={ev.workers} must be >= 1")
-    if ev.workers > 1:
-        groups = _scene_groups(cfg, ev)
-        if len(groups) > 1:
-            return _evaluate_parallel(cfg, groups, policy_kind, checkpoint, out)
-    policy = None
-    ckpt_info: dict = {}
+    if policy_kind not in ("checkpoint", "expert", "noop"):
+        raise UserError(f"--policy {policy_kind!r}: valid policies are checkpoint, expert, noop")
+    ckpt = None
     if policy_kind == "checkpoint":
         ckpt = checkpoint or latest_run()
         if ckpt is None:
             raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
                             "or pass --checkpoint DIR")
+    suite = get_suite(cfg.sim.suite)
+    names = [t.name for t in suite.tasks]
+    wanted = set(ev.tasks) if ev.tasks else set(names)
+    unknown = wanted - set(names)
+    if unknown:
+        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: {', '.join(names)}")
+    if ev.workers > 1:
+        from ecot_jax.workers import task_groups
+
+        groups = task_groups([t for t in suite.tasks if t.name in wanted], ev.workers)
+        if len(groups) > 1:
+            return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out)
+    policy = None
+    ckpt_info: dict = {}
+    if policy_kind == "checkpoint":
         policy = CheckpointPolicy(ckpt, mode=None if ev.mode == "auto" else ev.mode, max_new_tokens=ev.max_new_tokens,
                                   temperature=ev.temperature)
         # Evaluate in the image size and physics the policy was trained with.
@@ -328,14 +340,6 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         ckpt_info = {"checkpoint": policy.run_dir, "step": policy.step, "recipe": policy.recipe, "mode": policy.mode}
     elif policy_kind == "noop":
         policy = NoopPolicy()
-    elif policy_kind != "expert":
-        raise UserError(f"--policy {policy_kind!r}: valid policies are checkpoint, expert, noop")
-    suite = get_suite(cfg.sim.suite)
-    names = [t.name for t in suite.tasks]
-    wanted = set(ev.tasks) if ev.tasks else set(names)
-    unknown = wanted - set(names)
-    if unknown:
-        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: {', '.join(names)}")
     out = out or cfg.out or (os.path.join(ckpt_info["checkpoint"], "eval") if ckpt_info else
                              os.path.join("runs", f"eval_{policy_kind}"))
     os.makedirs(out, exist_ok=True)
@@ -410,77 +414,53 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     return results
 
 
-def _scene_groups(cfg: Config, ev) -> list[list[str]]:
-    """The wanted tasks' names in at most ev.workers groups of whole scenes, about equal in size."""
-    from ecot_jax.sim.tasks import get_suite
-
-    suite = get_suite(cfg.sim.suite)
-    wanted = set(ev.tasks) if ev.tasks else {t.name for t in suite.tasks}
-    unknown = wanted - {t.name for t in suite.tasks}
-    if unknown:
-        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: "
-                        f"{', '.join(t.name for t in suite.tasks)}")
-    by_scene = {s: [t.name for t in suite.tasks_in_scene(s) if t.name in wanted] for s in suite.scenes}
-    by_scene = {s: v for s, v in by_scene.items() if v}
-    groups: list[list[str]] = [[] for _ in range(min(ev.workers, len(by_scene)))]
-    for scene in sorted(by_scene, key=lambda s: -len(by_scene[s])):
-        min(groups, key=len).extend(by_scene[scene])
-    return [g for g in groups if g]
-
-
-def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, checkpoint: Optional[str],
+def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, ckpt: Optional[str],
                        out: Optional[str]) -> dict:
     """Evaluate scene groups in separate processes (sharing the device) and merge their results.
 
     Each worker compiles its scenes' programs on its own CPU core, which is what dominates a
     many-scene evaluation's wall time; the episodes, seeds and per-episode results are the
     same as in one process (each scene's waves are seeded by the scene's own wave offsets)."""
+    import shutil
     import subprocess
     import sys
 
     import yaml
 
-    ckpt = checkpoint or (latest_run() if policy_kind == "checkpoint" else None)
-    if policy_kind == "checkpoint" and ckpt is None:
-        raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
-                        "or pass --checkpoint DIR")
+    from ecot_jax.workers import run_all
+
     out = out or cfg.out or (os.path.join(_run_dir(ckpt), "eval") if ckpt else os.path.join("runs", f"eval_{policy_kind}"))
-    parts = os.path.join(out, ".parts")
-    os.makedirs(parts, exist_ok=True)
+    parts_dir = os.path.join(out, ".parts")
+    os.makedirs(parts_dir, exist_ok=True)
     t0 = time.perf_counter()
-    procs = []
+    parts, cmds = [], []
     for k, names in enumerate(groups):
         d = cfg.to_dict()
         d["eval"].update(workers=1, tasks=list(names), video=cfg.eval.video if k == 0 else 0)
         d["out"] = None
-        cfg_path = os.path.join(parts, f"k{k:02d}.yaml")
+        cfg_path = os.path.join(parts_dir, f"k{k:02d}.yaml")
         with open(cfg_path, "w") as f:
             yaml.safe_dump(d, f, sort_keys=False)
-        part = os.path.join(parts, f"k{k:02d}")
-        cmd = [sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind, "--out", part]
-        if ckpt:
-            cmd += ["--checkpoint", ckpt]
-        log.info("worker %d: %d tasks -> %s", k, len(names), part)
-        procs.append((subprocess.Popen(cmd, stdout=subprocess.DEVNULL), part))
-    failed = [(part, p.returncode) for p, part in procs if p.wait() != 0]
+        parts.append(os.path.join(parts_dir, f"k{k:02d}"))
+        cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
+                     "--out", parts[-1]] + (["--checkpoint", ckpt] if ckpt else []))
+        log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
+    failed = run_all(cmds, stdout=subprocess.DEVNULL)
     if failed:
-        raise UserError("evaluation worker(s) failed: " + "; ".join(f"{p} (exit {rc})" for p, rc in failed))
+        raise UserError("evaluation worker(s) failed: " + "; ".join(failed))
     parts_res = []
-    for _, part in procs:
+    for part in parts:
         with open(os.path.join(part, "results.json")) as f:
             parts_res.append(json.load(f))
     results = merge_results(parts_res, wall=time.perf_counter() - t0)
     _write_results(out, results)
-    import shutil
-
-    vsrc = os.path.join(procs[0][1], "videos")  # worker 0's videos
+    vsrc = os.path.join(parts[0], "videos")  # worker 0's videos
     if os.path.isdir(vsrc):
         vdst = os.path.join(out, "videos")
         shutil.rmtree(vdst, ignore_errors=True)
         os.replace(vsrc, vdst)
-
-    shutil.rmtree(parts, ignore_errors=True)
-    log.info("results of %d workers in %s", len(procs), out)
+    shutil.rmtree(parts_dir, ignore_errors=True)
+    log.info("results of %d workers in %s", len(parts), out)
     return results
 
 

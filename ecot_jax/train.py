@@ -120,24 +120,23 @@ def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenize
 
     import jax
 
-    if jax.process_count() > 1:  # one job: its processes coordinate with barriers instead
-        return _prepare_tokenizers(cfg, ds, data_dir, out_dir)
     cache = _writable_dir(os.path.join(data_dir, "tokenizers"), os.path.join(out_dir, "tokenizers"))
+    if jax.process_count() > 1:  # one job: its processes coordinate with barriers instead
+        return _prepare_tokenizers(cfg, ds, cache)
     with open(os.path.join(cache, ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         try:
-            return _prepare_tokenizers(cfg, ds, data_dir, out_dir)
+            return _prepare_tokenizers(cfg, ds, cache)
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
-def _prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenizers:
+def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     import jax
 
     from ecot_jax.tokenize.text import TextTokenizer
 
     tc = cfg.tokenizer
-    cache = _writable_dir(os.path.join(data_dir, "tokenizers"), os.path.join(out_dir, "tokenizers"))
     first = jax.process_index() == 0
 
     # -- text ------------------------------------------------------------------------------

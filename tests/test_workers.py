@@ -14,12 +14,14 @@ from ecot_jax.sim import check as C
 
 
 def test_balance_keeps_whole_scenes_and_evens_the_load():
+    from ecot_jax.workers import balance
+
     w = {"a": 7, "b": 6, "c": 5, "d": 2, "e": 2, "f": 1}
-    groups = C.balance(list(w), w, 3)
+    groups = balance(w, 3)
     assert sorted(s for g in groups for s in g) == sorted(w)
     loads = sorted(sum(w[s] for s in g) for g in groups)
     assert loads == [7, 8, 8]
-    assert C.balance(["a", "b"], w, 8) == [["a"], ["b"]]  # never more groups than scenes
+    assert balance({"a": 7, "b": 6}, 8) == [["a"], ["b"]]  # never more groups than scenes
 
 
 def test_parse_splits():

@@ -384,17 +384,6 @@ def _scene_programs(suite: str, scene: str, sim):
     return _PROGRAMS[key]
 
 
-def _scene_groups(st, selected, n: int) -> list[list[str]]:
-    """The selected tasks' names in at most n groups of whole scenes, about equal in size."""
-    by_scene: dict[str, list[str]] = {}
-    for t in selected:
-        by_scene.setdefault(t.scene, []).append(t.name)
-    groups: list[list[str]] = [[] for _ in range(min(n, len(by_scene)))]
-    for scene in sorted(by_scene, key=lambda s: -len(by_scene[s])):
-        min(groups, key=len).extend(by_scene[scene])
-    return [g for g in groups if g]
-
-
 def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str, seed: int,
                        progress: bool, st, selected, workers: int) -> dict:
     """Generate scene groups in `workers` processes into OUT/.parts/kK, then merge them into OUT.
@@ -403,10 +392,10 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     compile side by side. Each part is an ordinary resumable dataset, and the merge skips
     episodes already in OUT, so an interrupted parallel run resumes with the same command."""
     import shutil
-    import subprocess
     import sys
 
     from ecot_jax.data.store import DatasetWriter, iter_episodes, open_dataset
+    from ecot_jax.workers import run_all, task_groups
 
     parts_dir = os.path.join(out_dir, ".parts")
     os.makedirs(parts_dir, exist_ok=True)
@@ -414,30 +403,27 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     with open(cfg_path + ".tmp", "w") as f:
         f.write(cfg.to_yaml())
     os.replace(cfg_path + ".tmp", cfg_path)
-    groups = _scene_groups(st, selected, workers)
-    procs = []
+    groups = task_groups(selected, workers)
+    parts = [os.path.join(parts_dir, f"k{k:02d}_of_{len(groups):02d}") for k in range(len(groups))]
+    cmds = []
     t0 = time.time()
-    for k, names in enumerate(groups):
-        part = os.path.join(parts_dir, f"k{k:02d}_of_{len(groups):02d}")
-        if os.path.exists(os.path.join(part, "info.json")):
-            procs.append((None, part, names))
+    for k, (names, part) in enumerate(zip(groups, parts)):
+        if os.path.exists(os.path.join(part, "info.json")):  # finished by an earlier, interrupted run
             continue
-        cmd = [sys.executable, "-m", "ecot_jax.data.generate", "--config", cfg_path, "--suite", suite,
-               "--demos-per-task", str(demos_per_task), "--split", split, "--seed", str(seed),
-               "--tasks", ",".join(names), "--out", part, "--no-progress", "--workers", "1"]
         log.info("worker %d: %d tasks -> %s", k, len(names), part)
-        procs.append((subprocess.Popen(cmd), part, names))
-    failed = [(part, p.returncode) for p, part, _ in procs if p is not None and p.wait() != 0]
+        cmds.append([sys.executable, "-m", "ecot_jax.data.generate", "--config", cfg_path, "--suite", suite,
+                     "--demos-per-task", str(demos_per_task), "--split", split, "--seed", str(seed),
+                     "--tasks", ",".join(names), "--out", part, "--no-progress", "--workers", "1"])
+    failed = run_all(cmds)
     if failed:
-        raise UserError("generation worker(s) failed: " + "; ".join(f"{p} (exit {rc})" for p, rc in failed)
-                        + "; run the same command again to resume")
-    log.info("%d workers finished in %.1f s; merging", len(procs), time.time() - t0)
+        raise UserError("generation worker(s) failed: " + "; ".join(failed) + "; run the same command again to resume")
+    log.info("%d workers finished in %.1f s; merging", len(cmds), time.time() - t0)
     writer = DatasetWriter(out_dir, image_size=cfg.sim.image_size, resume=True)
     done = writer.done_keys
     kept: dict = {}
     dropped: dict = {}
     gen0 = None
-    for _, part, _ in procs:
+    for part in parts:
         ds = open_dataset(part)
         g = ds.info["generation"]
         gen0 = gen0 or g
@@ -455,14 +441,14 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     gen = {k: v for k, v in gen0.items() if k not in ("per_task", "kept", "dropped", "kept_steps", "dropped_steps",
                                                         "demos")}
     gen.update(_summarise([t.name for t in selected], kept, dropped), demos={"kept": kept, "dropped": dropped},
-               workers=len(procs))
+               workers=len(parts))
     writer.set_info("generation", gen)
     if gen["kept"] == 0:
         raise UserError(f"no successful demonstration was generated ({gen['dropped']} dropped)")
     writer.close()
     shutil.rmtree(parts_dir, ignore_errors=True)
     log.info("generated %d demos (%d steps), dropped %d, with %d workers in %.1f s", gen["kept"], gen["kept_steps"],
-             gen["dropped"], len(procs), time.time() - t0)
+             gen["dropped"], len(parts), time.time() - t0)
     return gen
 
 

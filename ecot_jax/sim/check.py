@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -32,6 +31,7 @@ import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
 from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
+from ecot_jax.workers import balance, run_all
 
 CHUNK = 20
 
@@ -100,17 +100,6 @@ def parse_splits(values: list[str]) -> list[str]:
     return out
 
 
-def balance(scenes: list[str], weights: dict[str, int], n: int) -> list[list[str]]:
-    """Split scenes into at most n groups of about equal total weight (largest first)."""
-    groups: list[list[str]] = [[] for _ in range(min(n, len(scenes)))]
-    load = [0] * len(groups)
-    for s in sorted(scenes, key=lambda s: -weights[s]):
-        i = int(np.argmin(load))
-        groups[i].append(s)
-        load[i] += weights[s]
-    return [g for g in groups if g]
-
-
 def merge(parts: list[dict], scenes: list[str]) -> dict:
     """Merge worker results (same suite, seeds and splits) into one, rows in `scenes` order."""
     first = parts[0]
@@ -118,7 +107,11 @@ def merge(parts: list[dict], scenes: list[str]) -> dict:
     out = {k: first[k] for k in ("suite", "seeds", "seed_start")}
     out["splits"] = {}
     for split in first["splits"]:
-        rows = [r for p in parts for r in p["splits"][split]["tasks"]]
+        rows, seen = [], set()
+        for r in (r for p in parts for r in p["splits"][split]["tasks"]):
+            if r["name"] not in seen:  # a scene in the merged file and in a stopped worker's part
+                seen.add(r["name"])
+                rows.append(r)
         rows.sort(key=lambda r: order.get(r["scene"], len(order)))  # stable: task order within a scene kept
         mean = float(np.mean([r["expert_success"] for r in rows])) if rows else float("nan")
         out["splits"][split] = {"mean": mean, "tasks": rows}
@@ -138,33 +131,14 @@ def _run_workers(argv_base: list[str], groups: list[list[str]], tmpdir: str) -> 
 
     Each worker writes its JSON after every scene, so a worker that fails or is interrupted
     still contributes the scenes it finished."""
-    import signal
-
-    procs = []
-    for i, g in enumerate(groups):
-        path = os.path.join(tmpdir, f"part{i}.json")
+    paths = [os.path.join(tmpdir, f"part{i}.json") for i in range(len(groups))]
+    for path in paths:
         if os.path.exists(path):
             os.remove(path)
-        cmd = [sys.executable, "-m", "ecot_jax.sim.check", *argv_base, "--workers", "1", "--quiet",
-               "--json", path, "--scenes", *g]
-        procs.append((subprocess.Popen(cmd), path, g))
-    failed = []
-    try:
-        for p, path, g in procs:
-            if p.wait() != 0:
-                failed.append(f"exit {p.returncode} for scenes {', '.join(g)}")
-    except KeyboardInterrupt:
-        for p, _, _ in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p, _, _ in procs:
-            try:
-                p.wait(timeout=8)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        failed.append("interrupted")
+    failed = run_all([[sys.executable, "-m", "ecot_jax.sim.check", *argv_base, "--workers", "1", "--quiet",
+                       "--json", path, "--scenes", *g] for path, g in zip(paths, groups)])
     parts = []
-    for _, path, _ in procs:
+    for path in paths:
         if os.path.exists(path):
             with open(path) as f:
                 parts.append(json.load(f))
@@ -237,8 +211,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                 raise UserError(f"--resume: {path} has {k}={have[k]!r}, this run has {k}={want[k]!r}; "
                                 f"use the same settings or another --json")
             prev.append(old)
-        if prev:  # one merged part: a scene in several parts counts once
-            prev = [_dedupe(merge(prev, scenes))]
+        if prev:
+            prev = [merge(prev, scenes)]
     done = set(prev[0].get("scenes_done", [])) if prev else set()
     todo = [s for s in scenes if s not in done]
 
@@ -260,7 +234,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         base += ["--suite", suite, "--split", *splits]
         tmp = (args.json + ".parts") if args.json else tempfile.mkdtemp(prefix="ecot_check_")
         os.makedirs(tmp, exist_ok=True)
-        new, failed = _run_workers(base, balance(todo, weights, args.workers), tmp)
+        new, failed = _run_workers(base, balance(weights, args.workers), tmp)
         parts = prev + new
         if not failed:
             import shutil
@@ -284,19 +258,6 @@ def main(argv: Optional[list[str]] = None) -> int:
         raise UserError(f"{len(missing)} scene(s) not checked ({', '.join(missing)}): " + "; ".join(failed)
                         + (f"; the finished ones are in {args.json}, continue with --resume" if args.json else ""))
     return 0
-
-
-def _dedupe(res: dict) -> dict:
-    """Keep each task's first row per split (a scene found in the merged file and in a part)."""
-    for sres in res["splits"].values():
-        seen, rows = set(), []
-        for r in sres["tasks"]:
-            if r["name"] not in seen:
-                seen.add(r["name"])
-                rows.append(r)
-        sres["tasks"] = rows
-        sres["mean"] = float(np.mean([r["expert_success"] for r in rows])) if rows else float("nan")
-    return res
 
 
 def _strip(argv: list[str], opts: set[str]) -> list[str]:

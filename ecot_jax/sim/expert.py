@@ -66,6 +66,8 @@ class Expert:
         self._bodies: list[int] = []
         self._sites: list[int] = []
         self._pt: dict[tuple[str, str], int] = {}
+        # a height clear of every fixture (the tallest: the cabinet's top, 0.30 m)
+        self._z_safe = TABLE_TOP + max([a.height for a in cs.assets.values() if a.category == "fixture"] or [0.0]) + 0.06
         tables = [self._compile(t) for t in env.tasks]
         n_ops = max(len(t.rows) for t in tables)
         self.n_ops = np.array([len(t.rows) for t in tables], np.int32)
@@ -132,9 +134,7 @@ class Expert:
         # it: rise straight up first, or the first lateral move pushes the drawer shut.
         drawer_joints = {p.joint for p in cs.parts.values() if p.kind == "drawer"}
         if any(j in drawer_joints and hi < -0.02 for j, lo, hi in task.joints):
-            tallest = max([a.height for a in cs.assets.values() if a.category == "fixture"] or [0.0])
-            ops.add(0, self._point("site", "grip_site"), zabs=TABLE_TOP + tallest + 0.06, tol=0.02, max_t=15,
-                    vmax=0.6)
+            ops.add(0, self._point("site", "grip_site"), zabs=self._z_safe, tol=0.02, max_t=15, vmax=0.6)
         for prim in task.program:
             if prim.kind == "pick_place":
                 self._pick_place(ops, ph, prim)
@@ -207,8 +207,7 @@ class Expert:
         # Straight up to above the tallest fixture, then away from the cabinet at that height:
         # any sideways motion with the fingers near the handle or the front panel drags the
         # drawer (a closed drawer came open again on the way to the next object).
-        cs = self.env.cs
-        z_safe = max(hz + 0.12, TABLE_TOP + max(a.height for a in cs.assets.values() if a.category == "fixture") + 0.06)
+        z_safe = max(hz + 0.12, self._z_safe)
         ops.add(ph + 3, ph_, zabs=z_safe, yaw=yaw, grip=-1.0, tol=0.015, max_t=25)
         ops.add(ph + 3, ph_, off=tuple(0.06 * u), zabs=z_safe, yaw=yaw, grip=-1.0, tol=0.03, max_t=15)
 
