@@ -109,7 +109,7 @@ class ModelConfig:
     param_dtype: str = "float32"
     remat: str = "none"  # none | full | save_dots | save_attn_out
     scan_layers: bool = True
-    attention: str = "xla"  # xla | cudnn (jax.nn.dot_product_attention implementation)
+    attention: str = "auto"  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
     init_from: Optional[str] = None  # local HF Qwen2 checkpoint dir to load the LM from
     norm_eps: float = 1e-6  # RMSNorm epsilon (Qwen2's rms_norm_eps)
     decode_unroll: bool = True  # unroll the layer scan inside the KV-cache decode step (speed)

@@ -154,18 +154,27 @@ class CheckpointPolicy:
         return self._prefix_cache[instruction]
 
     def __call__(self, images, instructions, rng) -> PolicyOutput:
+        import jax.numpy as jnp
+
+        b = len(instructions)
+        # Round the batch up to a power of two and the prefix length likewise, so that scenes
+        # of different sizes (and a last, smaller wave) share the decoder's compilations; the
+        # padding rows repeat the first one and are dropped from the outputs.
+        bp = int(2 ** math.ceil(math.log2(max(b, 1))))
         prefixes = [self.prefix(s) for s in instructions]
+        prefixes += [prefixes[0]] * (bp - b)
         lengths = np.array([len(p) for p in prefixes], np.int32)
-        # Round the prefix length up so that compilations are shared across calls.
         plen = int(2 ** math.ceil(math.log2(max(int(lengths.max()), 8))))
-        toks = np.full((len(prefixes), plen), self.text.pad_id, np.int32)
+        toks = np.full((bp, plen), self.text.pad_id, np.int32)
         for i, p in enumerate(prefixes):
             toks[i, :len(p)] = p
+        if bp > b:
+            images = jnp.concatenate([jnp.asarray(images), jnp.repeat(jnp.asarray(images)[:1], bp - b, axis=0)])
         max_new = self.max_new if self.mode == "reason" else 8
         out = self.decoder(self.params, images, toks, lengths, rng, max_new_tokens=max_new,
                            temperature=self.temperature)
-        actions = np.asarray(self._decode_actions(out.codes))
-        info = {"tokens": np.asarray(out.num_tokens), "generated": out.tokens}
+        actions = np.asarray(self._decode_actions(out.codes))[:b]
+        info = {"tokens": np.asarray(out.num_tokens)[:b], "generated": out.tokens[:b]}
         return PolicyOutput(actions, info)
 
     def texts(self, generated, counts) -> list[str]:

@@ -96,3 +96,22 @@ def test_expert_solves_scene(env, batch):
     phases = np.stack(phases)
     assert (np.diff(phases, axis=0) >= 0).all() and phases.max() == 3
     assert ex.phases(0) == list(env.tasks[0].plan) and len(ex.phases(0)) == 4
+
+
+def test_step_keeps_state_types(env, batch):
+    """The state a step returns has the dtypes, weak types and shapes it was given, so a host loop
+    over env.step / expert.act compiles once (a weak-typed field once made every loop compile
+    twice, and the simulation benchmark timed that second compilation as steps)."""
+    import jax.tree_util as tu
+    _, s0, s1 = batch
+
+    def sig(t):
+        return [(x.dtype, x.weak_type, x.shape) for x in tu.tree_leaves(t)]
+
+    assert sig(s1) == sig(s0)  # settle ran the jitted step
+    out = jax.eval_shape(env.step, s1, jnp.zeros((s1.step.shape[0], 7)))
+    assert sig(out) == sig(s1)
+    ex = make_expert(env)
+    es = ex.init(s1)
+    es2, _, _ = jax.eval_shape(ex.act, es, s1, jax.random.PRNGKey(0))
+    assert sig(es2) == sig(es)

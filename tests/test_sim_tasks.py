@@ -76,6 +76,30 @@ def test_scene_model_rules(scene):
     mujoco.mj_forward(m, d)
     g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
     assert abs(d.geom_xpos[g][2] + m.geom_size[g][2] - 0.90) < 1e-9
+    # objects stand on an invisible plane at the table top that belongs to the table body (so a
+    # region owned by the table sees the contact); no box-box pair involves the table's box,
+    # which MJX's nearest-pairs culling would always keep at the expense of the pairs that matter
+    gp = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_plane")
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "table")
+    assert m.geom_type[gp] == mujoco.mjtGeom.mjGEOM_PLANE and m.geom_bodyid[gp] == table
+    assert abs(d.geom_xpos[gp][2] - 0.90) < 1e-9 and m.geom_group[gp] >= 3 and m.geom_rgba[gp][3] == 0
+    assert g not in set(m.pair_geom1) | set(m.pair_geom2)
+    objects = [a for a in cs.assets.values() if a.category == "object"]
+    for a in objects:
+        for bg in a.base_geoms:
+            gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, bg)
+            assert any({int(g1), int(g2)} == {gid, gp} for g1, g2 in zip(m.pair_geom1, m.pair_geom2)), bg
+    # parked objects stand on that plane, out of the camera's view (|y| >= 1 m)
+    for n, (x, y, z) in cs.park.items():
+        assert abs(z - 0.90) < 1e-9 and abs(y) >= 1.0, n
+    # closing fingers cannot pass through a 1 cm wall within one physics step: at the force
+    # limit the damping caps the pad speed (kv=12 let a pad jump 12 mm per step through a
+    # bowl's wall, so the fingers pinched one wall; the bowl slid away when released)
+    for side in ("left", "right"):
+        a = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"act_finger_{side}")
+        kv = -m.actuator_biasprm[a][2]
+        vmax = m.actuator_forcerange[a][1] / kv
+        assert vmax * m.opt.timestep < 0.005, (kv, vmax)
 
 
 def test_display_names_numbered():
@@ -117,7 +141,11 @@ def test_init_deterministic_and_splits_differ(host_env):
 
     def on_table(split, seed):
         q = e.init_qpos(0, seed, split)
-        return sum(abs(q[e.index.qadr(f"{n}_joint") + 2] - 0.9) < 0.01 for n in e.object_bodies)
+        def placed(n):  # standing on the table top, not parked beside it (|y| >= 1 m)
+            a = e.index.qadr(f"{n}_joint")
+            return abs(q[a + 2] - 0.9) < 0.01 and abs(q[a + 1]) < 0.6
+
+        return sum(placed(n) for n in e.object_bodies)
 
     n_std = on_table("standard", 0)
     n_dis = np.mean([on_table("distractors", s) for s in range(5)])

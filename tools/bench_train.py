@@ -3,6 +3,7 @@
     python tools/bench_train.py --presets tiny small --batch 16 64 --seq 256
     python tools/bench_train.py --presets minivla --batch 32 --seq 320 --mesh-fsdp -1   # FSDP over all GPUs
     python tools/bench_train.py --presets small --batch 64 --data DIR --recipe ecot     # real batches too
+    python tools/bench_train.py --presets minivla --batch 32 --profile DIR              # + top kernels
 
 Synthetic batches are random tokens of a fixed length (the model's cost alone); with `--data`
 the same step also runs on batches from the loader (tokenizers fitted or cached as the
@@ -25,7 +26,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fsdp: int, remat: str | None,
-          image_size: int, attention: str | None, data: str | None = None, recipe: str = "vla") -> dict:
+          image_size: int, attention: str | None, data: str | None = None, recipe: str = "vla",
+          profile: str | None = None, extra_sets: tuple[str, ...] = ()) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -41,6 +43,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         sets.append(f"model.remat={remat}")
     if attention:
         sets.append(f"model.attention={attention}")
+    sets += list(extra_sets)
     cfg = load_config(preset=preset, overrides=sets)
     vocab = 4096
     mesh = make_mesh(cfg.train.mesh)
@@ -56,19 +59,30 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
             "loss_mask": np.ones((batch, seq), bool), "kind": kind}
     gb = host_local_to_global(host, mesh)
     key = jax.random.PRNGKey(0)
+    from bench_util import Compiles
     for _ in range(3):
         state, m = step_fn(state, gb, key)
     jax.block_until_ready(m)
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        state, m = step_fn(state, gb, key)
-    jax.block_until_ready(m)
-    dt = (time.perf_counter() - t0) / steps
+    with Compiles() as c:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, m = step_fn(state, gb, key)
+        jax.block_until_ready(m)
+        dt = (time.perf_counter() - t0) / steps
+    c.check("the timed train steps")
+    if profile:
+        from bench_util import summarize
+        d = os.path.join(profile, f"{preset}_b{batch}")
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            for _ in range(2):
+                state, m = step_fn(state, gb, key)
+            jax.block_until_ready(m)
+        summarize(d, 2)
     n_img = (image_size // cfg.model.patch) ** 2
     tokens = batch * (seq + n_img)
     fpt = model_flops_per_token(cfg.model, seq + n_img, trainer.vocab, image_size)
     pf = peak_flops()
-    res = {"preset": preset, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
+    res = {"preset": preset, "sets": list(extra_sets), "attention": cfg.model.attention, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
            "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "devices": jax.device_count(),
            "device": jax.devices()[0].device_kind, "remat": cfg.model.remat, "step_time_s": dt,
            "tokens_per_s": tokens / dt, "tokens_per_s_per_device": tokens / dt / jax.device_count(),
@@ -119,15 +133,21 @@ def main(argv=None) -> int:
     p.add_argument("--attention", default=None, help="model.attention override (xla|cudnn)")
     p.add_argument("--data", default=None, help="dataset dir: also time real batches from the loader")
     p.add_argument("--recipe", default="vla")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other config override, e.g. model.scan_layers=false (repeatable)")
+    p.add_argument("--profile", default=None, metavar="DIR", help="trace two steps per row into DIR and summarise")
+    p.add_argument("--xla-flags", default=None, help="appended to XLA_FLAGS before jax starts")
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
+    if args.xla_flags:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
     if args.mesh_data == -1 and args.mesh_fsdp == -1:
         p.error("at most one of --mesh-data/--mesh-fsdp may be -1")
     rows = []
     for preset in args.presets:
         for b in args.batch:
             r = bench(preset, b, args.seq, args.steps, args.mesh_data, args.mesh_fsdp, args.remat, args.image_size,
-                      args.attention, args.data, args.recipe)
+                      args.attention, args.data, args.recipe, args.profile, tuple(args.set))
             rows.append(r)
             print(json.dumps(r), flush=True)
     if args.json:

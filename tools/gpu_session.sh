@@ -11,8 +11,10 @@
 #   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
 #   decode  tools/bench_decode.py --presets minivla
 #   train   tools/bench_train.py --presets minivla (MFU)
-#   simx    the sim benchmark at 5 substeps (physics_dt 0.01) and batch 32,768
-#   trainx  minivla MFU with remat none (batch 32) and cuDNN attention (batch 64)
+#   simx    the sim benchmark at 5 substeps (physics_dt 0.01), and on the smaller kitchen_stove
+#   simprof a profile of the sim step (top kernels)
+#   trainx  minivla MFU (model.attention=auto: cuDNN on the GPU): layers unrolled at batch 64, and
+#           the preset (scanned, save_dots) at batch 128
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
 #   checkgen  check and gen side by side
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
@@ -30,7 +32,7 @@ T_DECODE=${T_DECODE:-150} T_TRAIN=${T_TRAIN:-150} T_GEN=${T_GEN:-330} T_SWEEP=${
 T_ROLLOUT=${T_ROLLOUT:-540}
 SUMMARY="$OUT/summary.txt"
 
-pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz --exclude checkpoints --exclude '*.npy' --exclude '*.msgpack' . 2>/dev/null; }
+pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz --exclude checkpoints --exclude '*.npy' --exclude '*.msgpack' --exclude '*.xplane.pb' --exclude 'perfetto_trace.json.gz' . 2>/dev/null; }
 trap pack EXIT
 
 run() {  # dir seconds cmd...
@@ -85,13 +87,18 @@ stage_train() {
 
 # variants to try against the sim and MFU goals (issues 3 and 9)
 stage_simx() {
-  run simx "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
-    --steps 20 --physics-dt 0.01 --json "$OUT/simx/sim_dt01.json"
+  run simx "$T_SIM" bash -c "python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
+    --steps 20 --physics-dt 0.01 --json $OUT/simx/sim_dt01.json; python3 tools/bench_sim.py --suite core \
+    --scene kitchen_stove --batch 8192 --steps 20 --json $OUT/simx/sim_stove.json"
+}
+stage_simprof() {
+  run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
+    --profile "$OUT/simprof/prof"
 }
 stage_trainx() {
-  run trainx "$T_TRAIN" bash -c "python3 tools/bench_train.py --presets minivla --batch 32 --seq 256 --image-size 224 \
-    --steps 6 --remat none --json $OUT/trainx/remat_none.json; python3 tools/bench_train.py --presets minivla \
-    --batch 64 --seq 256 --image-size 224 --steps 6 --attention cudnn --json $OUT/trainx/cudnn.json"
+  local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6"
+  run trainx "$T_TRAIN" bash -c "$b --batch 64 --set model.scan_layers=false --json $OUT/trainx/unrolled_b64.json; \
+    $b --batch 128 --json $OUT/trainx/save_dots_b128.json"
 }
 
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
@@ -106,7 +113,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|simx|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
+    env|check|sim|simx|simprof|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

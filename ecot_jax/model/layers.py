@@ -21,7 +21,7 @@ from ecot_jax.config import ConfigError, ModelConfig
 Dtype = Any
 
 REMAT_POLICIES = ("none", "full", "save_dots", "save_attn_out")
-ATTENTION_IMPLS = ("xla", "cudnn")
+ATTENTION_IMPLS = ("auto", "xla", "cudnn")
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 # Axis names used by this package (parallel.LOGICAL_RULES maps them to mesh axes).
@@ -166,6 +166,14 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
 # ------------------------------------------------------------------------------------------
 
 
+def _cudnn_ok(q: jax.Array, k: jax.Array) -> bool:
+    """`model.attention=auto`: cuDNN's fused attention on an NVIDIA GPU for half-precision
+    activations and head sizes it supports (multiples of 8, <= 128); XLA's otherwise."""
+    d = q.shape[-1]
+    return (jax.default_backend() == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16)
+            and k.dtype == q.dtype and d % 8 == 0 and d <= 128)
+
+
 def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optional[jax.Array],
                    causal: bool, implementation: str) -> jax.Array:
     """Attention over a whole sequence: q[B,T,N,D], k/v[B,T,K,D] (GQA when K < N).
@@ -173,6 +181,8 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optiona
     `kv_lengths[B]` marks keys at index >= length as padding (padding only at the right end).
     """
     impl = None if implementation == "xla" else implementation
+    if impl == "auto":
+        impl = "cudnn" if _cudnn_ok(q, k) else None
     if impl == "cudnn":
         q, k, v = (t.astype(jnp.bfloat16) if t.dtype == jnp.float32 else t for t in (q, k, v))
     out = jax.nn.dot_product_attention(

@@ -252,7 +252,7 @@ class Env:
         step = state.step + 1
         success = state.success | succ
         done = success | (step >= cfg.max_steps)
-        return EnvState(d, step, state.task_idx, success, done, jnp.where(a[6] > 0, 1.0, -1.0))
+        return EnvState(d, step, state.task_idx, success, done, jnp.where(a[6] > 0, 1.0, -1.0).astype(jnp.float32))
 
     def settle(self, state: EnvState, n: Optional[int] = None) -> EnvState:
         """Run n (default sim.settle_steps) no-op steps, then reset step/success/done."""

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ecot_jax.sim.env import Env, EnvState, euler_to_mat, mat_to_rotvec
-from ecot_jax.sim.scenes import TABLE_TOP
+from ecot_jax.sim.scenes import PAD_HALF, TABLE_TOP
 from ecot_jax.sim.tasks import Primitive, TaskSpec
 
 REACH, TIMER, JOINT_LE, JOINT_GE = 0, 1, 2, 3
@@ -159,7 +159,11 @@ class Expert:
             ta = cs.assets[tgt]
             pd = self._point("body", tgt)
             surf = ta.support_z
-            clear = 0.012
+            # release with the pads' bottoms above the target's top: the pads collide with the
+            # grip geoms of every object, so lowering a bowl into a nesting bowl with the pads
+            # beside its walls sat them on the lower bowl's walls (the bowl tipped when pushed on)
+            pad_bottom = o.grasp_z - PAD_HALF[2]  # relative to the held object's origin
+            clear = max(0.012, ta.height + 0.006 - surf - pad_bottom)
             dest_top = TABLE_TOP + ta.height
         else:
             part = cs.parts[tgt]

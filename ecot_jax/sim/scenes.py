@@ -2,22 +2,27 @@
 
 A scene is data (`SceneSpec`: fixtures with poses, objects); `build_scene(spec, tasks)`
 writes the MJCF and compiles it. Choice (documented cost): **one model per scene holding the
-objects of every task of that scene**; a task's unused objects are parked off the table on
-the floor (beyond the table's bounding sphere, out of the camera's view) and the
-`distractors` split moves them onto the table. Cost: every parked object keeps its pairs
-(one frictionless floor contact row each, its table/finger pairs culled by
-`max_geom_pairs`), so keep scenes to <= ~8 objects.
+objects of every task of that scene**; a task's unused objects are parked at table height
+1 m or more to the side (out of the camera's view and the gripper's reach) and the
+`distractors` split moves them onto the table. Cost: every parked object keeps its
+degrees of freedom and its table contacts (4 rows each), so keep scenes to <= ~8 objects.
 
 Contacts come only from explicit `<pair>`s (all geoms have contype=conaffinity=0):
-objects' base geoms vs the table top (friction 1) and the floor (condim 1); objects' grip
-geoms and fixture handles/knobs vs the two finger pads (friction 1.5); and for every
-on/in relation a task's goal or init names, the moved object's base vs the support's geoms.
-Objects not related by a task pass through each other (placements keep them apart).
+objects' base geoms vs `table_plane`, an invisible plane at the table top (friction 1);
+objects' grip geoms and fixture handles/knobs vs the two finger pads (friction 1.5); and
+for every on/in relation a task's goal or init names, the moved object's base vs the
+support's geoms. Objects not related by a task pass through each other (placements keep
+them apart). The table is a plane for contacts, not its box, because MJX culls box-box
+pairs to the `max_geom_pairs` nearest by bounding sphere: the table box's 0.8 m sphere made
+every object-table pair "nearest" and crowded out the pairs that matter (a bowl being
+stacked lost some of its wall contacts and sank into the lower bowl); plane pairs are never
+culled and cost less than box-box ones.
 
 Robot: a parallel-jaw gripper on a Cartesian mount, Playground style: slide x, y, z and
 hinges yaw (z), pitch (y), roll (x) at the grip point, all with position actuators and
 gravity compensation; two finger slide joints with position actuators (force-limited,
-30 N each). At zero angles the gripper points down and closes along world x.
+30 N each, damped so that a closing pad moves at most ~4 mm per physics step: a faster pad
+passed through a bowl's 1 cm wall and pinched the wall instead of the bowl). At zero angles the gripper points down and closes along world x.
 
     spec = SCENES["kitchen_table"]; cs = build_scene(spec, tasks)
     cs.mj_model, cs.xml, cs.object_names, cs.object_displays, cs.parts, cs.assets
@@ -46,7 +51,7 @@ FINGER_JOINTS = ("finger_left_joint", "finger_right_joint")
 PADS = ("pad_left", "pad_right")
 CAMERA_POS = (0.5886, 0.0, 1.4904)  # LIBERO agentview (world frame, table centred at origin)
 CAMERA_QUAT = (0.6380, 0.3048, 0.3048, 0.6380)  # wxyz; looks along -x and down 39 degrees
-PARK_Y0 = 1.0  # parked objects sit on the floor at |y| >= 1 m
+PARK_Y0 = 1.0  # parked objects stand at table height at |y| >= 1 m (outside the camera's view)
 
 
 @dataclass(frozen=True)
@@ -94,8 +99,11 @@ class CompiledScene:
     n_collision_geoms: int = 0
 
 
+PAD_HALF = (0.008, 0.012, 0.025)  # finger pad box half sizes; pads are centred on the grip point in z
+
+
 def _robot_xml() -> str:
-    pad = (0.008, 0.012, 0.025)
+    pad = PAD_HALF
     link = "0.55 0.56 0.6 1"
     pads = []
     for side, sgn in (("left", 1), ("right", -1)):
@@ -134,7 +142,7 @@ def _actuators_xml() -> str:
         fr = 200 if j in ("robot_x", "robot_y", "robot_z") else 20
         out.append(f'<position name="act_{j[6:]}" joint="{j}" kp="{p}" kv="{v}" forcerange="-{fr} {fr}"/>')
     for side in ("left", "right"):
-        out.append(f'<position name="act_finger_{side}" joint="finger_{side}_joint" kp="600" kv="12"'
+        out.append(f'<position name="act_finger_{side}" joint="finger_{side}_joint" kp="600" kv="40"'
                    ' forcerange="-30 30"/>')
     return "<actuator>" + "".join(out) + "</actuator>"
 
@@ -164,7 +172,7 @@ def display_names(assets: Iterable[Asset]) -> tuple[str, ...]:
 def support_geoms_of(name: str, assets: dict[str, Asset], parts: dict[str, Part]) -> tuple[str, ...]:
     """Geoms an object put on/in entity `name` (object, region or drawer) rests on."""
     if name == "table":
-        return ("table_top",)
+        return ("table_plane",)
     if name in parts:
         return parts[name].support_geoms
     if name in assets:
@@ -192,14 +200,13 @@ def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), phys
     park: dict[str, tuple[float, float, float]] = {}
     for i, a in enumerate(objects):
         side = 1 if i % 2 == 0 else -1
-        park[a.name] = (-0.2 + 0.25 * ((i // 2) % 3), side * (PARK_Y0 + 0.25 * (i // 6)), 0.0)
+        park[a.name] = (-0.2 + 0.25 * ((i // 2) % 3), side * (PARK_Y0 + 0.25 * (i // 6)), TABLE_TOP)
         body.append(a.body_xml.replace("{pos}", _f(park[a.name])).replace("{euler}", "0 0 0"))
 
     pairs = []
     for a in objects:
         for g in a.base_geoms:
-            pairs.append(_pair(g, "table_top", OBJ_FRICTION))
-            pairs.append(_pair(g, "floor", OBJ_FRICTION, condim=1))
+            pairs.append(_pair(g, "table_plane", OBJ_FRICTION))
         for g in a.grip_geoms:
             for pad in PADS:
                 pairs.append(_pair(g, pad, PAD_FRICTION))
@@ -230,7 +237,7 @@ def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), phys
 </option>
 <custom>
   <numeric name="max_contact_points" data="{4 * (n_obj + 6)}"/>
-  <numeric name="max_geom_pairs" data="{n_obj + 10}"/>
+  <numeric name="max_geom_pairs" data="{n_obj + 12}"/>
 </custom>
 <visual><global offwidth="256" offheight="256"/><quality shadowsize="0"/></visual>
 <default><geom contype="0" conaffinity="0" solref="0.01 1"/></default>
@@ -246,6 +253,7 @@ def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), phys
   <geom name="floor" type="plane" size="3 3 0.1" material="floor_mat" group="0"/>
   <body name="table" pos="0 0 {TABLE_TOP - 0.025:.4f}">
     <geom name="table_top" type="box" size="{hx} {hy} 0.025" material="table_mat" group="0"/>
+    <geom name="table_plane" type="plane" pos="0 0 0.025" size="0 0 1" group="3" rgba="0 0 0 0"/>
     {"".join(f'<geom name="table_leg{i}" type="box" pos="{sx * (hx - 0.05):.3f} {sy * (hy - 0.05):.3f} {-(TABLE_TOP - 0.025) / 2:.4f}" size="0.025 0.025 {(TABLE_TOP - 0.05) / 2:.4f}" material="leg_mat" group="1"/>' for i, (sx, sy) in enumerate([(1, 1), (1, -1), (-1, 1), (-1, -1)]))}
   </body>
   {_robot_xml()}
