@@ -270,7 +270,8 @@ def test_every_goal_is_false_at_reset(suite):
 
 def test_expert_leaves_drawers_straight_up():
     """Regression (kitchen_scene10): with a drawer pulled out at reset the expert first rises
-    straight up, and after any drawer push or pull it retreats straight up, so no sideways move
+    straight up and reaches over the first object at that height (descending on the way, a
+    finger caught the open drawer's handle in the perturb split), and after any drawer push or pull it retreats straight up, so no sideways move
     with open fingers drags a drawer it has just closed (or opened)."""
     from ecot_jax.config import SimConfig
     from ecot_jax.sim.env import make_env
@@ -284,6 +285,9 @@ def test_expert_leaves_drawers_straight_up():
     for i, t in enumerate(env.tasks):
         assert tab["ref"][i, 0] == grip, t.name  # every task here starts with the top drawer out
         assert np.all(tab["off"][i, 0] == 0) and tab["zabs"][i, 0] >= TABLE_TOP + 0.3
+        if t.program[0].kind == "pick_place":  # then over the object at that height before descending
+            obj = ex._pt[("body", t.program[0].obj)]
+            assert tab["ref"][i, 1] == obj and tab["zabs"][i, 1] == tab["zabs"][i, 0], t.name
         handle = ex._pt.get(("site", "cabinet_1_top_drawer_handle_site"))
         rows = [k for k in range(ex.n_ops[i]) if tab["ref"][i, k] == handle]
         if any(p.kind in ("open", "close") for p in t.program):

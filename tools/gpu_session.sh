@@ -12,9 +12,10 @@
 #   decode  tools/bench_decode.py --presets minivla
 #   train   tools/bench_train.py --presets minivla (MFU)
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01), and on the smaller kitchen_stove
+#   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
-#   trainx  minivla MFU (model.attention=auto: cuDNN on the GPU): layers unrolled at batch 64, and
-#           the preset (scanned, save_dots) at batch 128
+#   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention), cuBLAS for every GEMM
+#           (no Triton GEMMs), and remat save_attn_out
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
 #   checkgen  check and gen side by side
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
@@ -91,14 +92,19 @@ stage_simx() {
     --steps 20 --physics-dt 0.01 --json $OUT/simx/sim_dt01.json; python3 tools/bench_sim.py --suite core \
     --scene kitchen_stove --batch 8192 --steps 20 --json $OUT/simx/sim_stove.json"
 }
+stage_simstove() {
+  run simstove "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_stove --batch 8192 --steps 20 \
+    --json "$OUT/simstove/sim_stove.json"
+}
 stage_simprof() {
   run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
     --profile "$OUT/simprof/prof"
 }
 stage_trainx() {
-  local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6"
-  run trainx "$T_TRAIN" bash -c "$b --batch 64 --set model.scan_layers=false --json $OUT/trainx/unrolled_b64.json; \
-    $b --batch 128 --json $OUT/trainx/save_dots_b128.json"
+  local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
+  run trainx "$T_TRAIN" bash -c "$b --json $OUT/trainx/b64.json; \
+    $b --xla-flags=--xla_gpu_enable_triton_gemm=false --json $OUT/trainx/b64_cublas.json; \
+    $b --remat save_attn_out --json $OUT/trainx/b64_save_attn_out.json"
 }
 
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
@@ -113,7 +119,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|simx|simprof|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
+    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

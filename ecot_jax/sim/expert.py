@@ -132,12 +132,15 @@ class Expert:
         ph = 0
         # A drawer that starts pulled out reaches the gripper's home height and sits next to
         # it: rise straight up first, or the first lateral move pushes the drawer shut.
+        # Then stay at that height until above the first object: descending on the way, a
+        # finger caught the pulled-out drawer's handle (kitchen_scene10, perturb split).
         drawer_joints = {p.joint for p in cs.parts.values() if p.kind == "drawer"}
-        if any(j in drawer_joints and hi < -0.02 for j, lo, hi in task.joints):
+        high = any(j in drawer_joints and hi < -0.02 for j, lo, hi in task.joints)
+        if high:
             ops.add(0, self._point("site", "grip_site"), zabs=self._z_safe, tol=0.02, max_t=15, vmax=0.6)
-        for prim in task.program:
+        for i, prim in enumerate(task.program):
             if prim.kind == "pick_place":
-                self._pick_place(ops, ph, prim)
+                self._pick_place(ops, ph, prim, approach_z=self._z_safe if high and i == 0 else None)
             elif prim.kind in ("open", "close") and self.env.cs.parts[prim.target].kind == "door":
                 self._door(ops, ph, prim)
             elif prim.kind in ("open", "close"):
@@ -150,7 +153,7 @@ class Expert:
         self._finish_points()
         return ops
 
-    def _pick_place(self, ops: _Ops, ph: int, prim: Primitive):
+    def _pick_place(self, ops: _Ops, ph: int, prim: Primitive, approach_z: float | None = None):
         cs = self.env.cs
         o = cs.assets[prim.obj]
         po = self._point("body", prim.obj)
@@ -179,6 +182,8 @@ class Expert:
         carry = max(TABLE_TOP + 0.12, dest_top + 0.05)
         yaw = (YAW_BODY, self.env.index.body(prim.obj), o.grasp_yaw)
         above = TABLE_TOP + o.grasp_z + 0.10
+        if approach_z is not None:  # over the object at this height first, then down
+            ops.add(ph, po, zabs=approach_z, yaw=yaw, tol=0.03, max_t=40)
         ops.add(ph, po, zabs=above, yaw=yaw, tol=0.02, max_t=40)
         ops.add(ph, po, off=(0, 0, o.grasp_z), yaw=yaw, tol=0.006, max_t=30, vmax=0.6)
         ops.add(ph + 1, po, off=(0, 0, o.grasp_z), yaw=yaw, grip=1.0, cond=TIMER, thr=6, max_t=7, grab=po)
