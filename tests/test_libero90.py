@@ -297,3 +297,25 @@ def test_expert_leaves_drawers_straight_up():
             assert tab["zabs"][i, away] == tab["zabs"][i, up] and abs(tab["off"][i, away][2]) < 1e-9, t.name
             assert np.linalg.norm(tab["off"][i, away][:2]) > 0.04, t.name
             assert np.all(tab["grip"][i, rows[-3:]] < 0), t.name  # fingers open throughout
+
+
+def test_expert_pulls_doors_past_the_open_threshold():
+    """Regression (kitchen_scene7): the expert let go of the microwave door at three quarters of
+    its travel (-1.2 rad) and relied on the swing to pass the predicate's -1.3 rad; a short
+    swing failed the task. Every door-opening pull now ends beyond the threshold."""
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import make_env
+    from ecot_jax.sim.expert import JOINT_LE, make_expert
+    from ecot_jax.sim.predicates import DOOR_OPEN
+
+    env = make_env("libero90", "kitchen_scene7", SimConfig())
+    ex = make_expert(env, 0.0)
+    tab = {k: np.asarray(v) for k, v in ex.tab.items()}
+    seen = 0
+    for i, t in enumerate(env.tasks):
+        if any(p.kind == "open" for p in t.program):
+            rows = [k for k in range(ex.n_ops[i]) if tab["cond"][i, k] == JOINT_LE]
+            assert rows, t.name
+            assert all(tab["thr"][i, k] <= DOOR_OPEN - 0.05 for k in rows), (t.name, tab["thr"][i, rows])
+            seen += 1
+    assert seen >= 1

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ecot_jax.sim.env import Env, EnvState, euler_to_mat, mat_to_rotvec
+from ecot_jax.sim.predicates import DOOR_OPEN
 from ecot_jax.sim.scenes import PAD_HALF, TABLE_TOP
 from ecot_jax.sim.tasks import Primitive, TaskSpec
 
@@ -236,7 +237,7 @@ class Expert:
         opening = prim.kind == "open"
         ops.add(ph + 2, ph_, off=up, yaw=yaw, grip=1.0, pivot=pv, arc=-0.3 if opening else 0.3,
                 cond=JOINT_LE if opening else JOINT_GE, cond_adr=adr,
-                thr=-(part.travel * 0.75) if opening else -0.003, max_t=80, vmax=0.5)
+                thr=-max(part.travel * 0.75, -DOOR_OPEN + 0.08) if opening else -0.003, max_t=80, vmax=0.5)
         ops.add(ph + 3, ph_, off=up, yaw=yaw, grip=-1.0, cond=TIMER, thr=5, max_t=6)
         ops.add(ph + 3, ph_, off=up, zabs=hz + 0.18, yaw=yaw, grip=-1.0, tol=0.03, max_t=20)
 
