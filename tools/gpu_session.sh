@@ -11,7 +11,7 @@
 #   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
 #   decode  tools/bench_decode.py --presets minivla
 #   train   tools/bench_train.py --presets minivla (MFU)
-#   simx    the sim benchmark at 5 substeps (physics_dt 0.01), and on the smaller kitchen_stove
+#   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
 #   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention), cuBLAS for every GEMM
@@ -88,9 +88,8 @@ stage_train() {
 
 # variants to try against the sim and MFU goals (issues 3 and 9)
 stage_simx() {
-  run simx "$T_SIM" bash -c "python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
-    --steps 20 --physics-dt 0.01 --json $OUT/simx/sim_dt01.json; python3 tools/bench_sim.py --suite core \
-    --scene kitchen_stove --batch 8192 --steps 20 --json $OUT/simx/sim_stove.json"
+  run simx "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
+    --steps 20 --physics-dt 0.01 --json "$OUT/simx/sim_dt01.json"
 }
 stage_simstove() {
   run simstove "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_stove --batch 8192 --steps 20 \
