@@ -352,13 +352,30 @@ def _plot(cols, splits, path):
     os.replace(tmp, path)
 
 
+def _longest_first(plan: dict) -> list[dict]:
+    """The plan's runs, the costliest first, so that a pool of parallel runs ends together.
+
+    Cost in units of the cheapest run's training: training samples, plus one per evaluation mode
+    (compiling and stepping the scenes) and one more per reasoning mode (decoding the reasoning).
+    Ties keep the file's order; the report keeps the file's order whatever the launch order.
+    """
+    rows = {r["name"]: r for r in estimate(plan)}
+    least = max(1, min(r["train_samples"] for r in rows.values()))
+
+    def cost(run):
+        r = rows[run["name"]]
+        return r["train_samples"] / least + len(run["modes"]) + sum(m == "reason" for m in run["modes"])
+
+    return sorted(plan["runs"], key=cost, reverse=True)
+
+
 def _spawn_parallel(plan: dict, args, out: str) -> None:
     """Run each pending run in its own subprocess, `parallel_runs` at a time, on disjoint GPUs."""
     first_cfg: Config = plan["runs"][0]["cfg"]
     par = max(1, first_cfg.sweep.parallel_runs)
     shared = first_cfg.sweep.gpus_per_run == 0  # the runs share every visible device
     gpr = 1 if shared else first_cfg.sweep.gpus_per_run
-    pending = list(plan["runs"])
+    pending = _longest_first(plan)
     active: list[tuple[subprocess.Popen, list[int]]] = []
     free = list(range(par * gpr))
     while pending or active:

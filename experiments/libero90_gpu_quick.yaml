@@ -12,9 +12,10 @@
 # - training: 1,000 steps at batch 64 (co-training 128); reasoning pre-training 500 + 1,000;
 #   the VQ tokenizer 2,000 steps;
 # - evaluation: those 20 tasks x 10 seeds, standard split (200 episodes per test mode);
-# - three runs at a time share the GPU (sweep.parallel_runs: 3, gpus_per_run: 0: 0.3 of the
-#   memory each; four ran out of memory on 2026-12-12, when a `small` train step at batch 64 and
-#   length 512+64 took about 18 GB with XLA's attention; model.attention=auto now uses cuDNN's).
+# - four runs at a time share the GPU (sweep.parallel_runs: 4, gpus_per_run: 0: each capped at
+#   0.9/4 of the memory; the costliest runs launch first). Four ran out of memory on 2026-12-12,
+#   when a `small` train step at batch 64 and length 512+64 took about 18 GB with XLA's
+#   attention; model.attention=auto now uses cuDNN's, which needs far less.
 name: libero90_gpu_quick
 preset: small
 data: data/libero90_quick
@@ -32,7 +33,7 @@ set:
   recipe.max_len: 512
   recipe.buckets: [128, 256, 512]
   tokenizer.vq_steps: 2000
-  sweep.parallel_runs: 3
+  sweep.parallel_runs: 4
   sweep.gpus_per_run: 0
 eval:
   suite: libero90

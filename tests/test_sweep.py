@@ -12,7 +12,7 @@ from test_train import FAST
 
 
 def test_plan_from_smoke_yaml():
-    from ecot_jax.sweep import estimate, load_plan
+    from ecot_jax.sweep import _longest_first, estimate, load_plan
 
     plan = load_plan(os.path.join(ROOT, "experiments", "smoke.yaml"))
     recipes = {r["recipe"] for r in plan["runs"]}
@@ -26,6 +26,11 @@ def test_plan_from_smoke_yaml():
     for f in ("libero90_paper.yaml", "libero90_gpu.yaml"):
         p = load_plan(os.path.join(ROOT, "experiments", f))
         assert {r["recipe"] for r in p["runs"]} == recipes
+    # parallel runs launch costliest first: two modes (one of them reasoning) before one cheap mode
+    order = [r["name"] for r in _longest_first(plan)]
+    assert sorted(order) == sorted(r["name"] for r in plan["runs"])
+    assert order.index("dropout") < order.index("ecot") < order.index("vla")
+    assert order.index("cotrain") < order.index("vla") and order.index("pretrain") < order.index("scaffold")
 
 
 def test_plan_errors(tmp_path):

@@ -20,6 +20,7 @@
 #   checkgen  check and gen side by side
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
 #   rollout 4,500-episode rollouts of the sweep's vla (direct) and ecot (reason) checkpoints
+#   rolld / rollr  the same, direct (vla) only / reason (ecot) only, each with its own time limit
 # Per-stage time limits (seconds) come from T_<STAGE> (defaults below). XLA's compilation cache
 # lives in $ECOT_CACHE (default ./.gpucache), so a later call on the same machine reuses it.
 set -u
@@ -109,6 +110,8 @@ stage_trainx() {
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
+stage_rolld() { run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
+stage_rollr() { run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
@@ -118,7 +121,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|gen|sweep|rollout|checkgen) "stage_$s" ;;
+    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
