@@ -188,16 +188,22 @@ def test_relative_goals_are_false_at_init(suite):
                 assert not holds, f"{t.name} [{split}, seed {seed}] starts solved"
 
 
-@pytest.fixture(scope="module")
-def rollout_kitchen_scene1():
-    """One short batched expert rollout of kitchen_scene1 (5 tasks x 1 seed, standard split)."""
+# Every test run rolls out kitchen_scene1; ECOT_ALL_SCENES=1 rolls out all 20 scenes (about 10
+# minutes on 2 CPU cores), so each of the 90 tasks is checked false at reset and solved by the
+# expert (one seed, no noise). experiments/SUITE.md has the 50-seed, 3-split table.
+ROLLOUT_SCENES = (list(get_suite("libero90").scenes) if os.environ.get("ECOT_ALL_SCENES") == "1"
+                  else ["kitchen_scene1"])
+
+
+def _expert_rollout(scene: str, steps: int):
+    """One batched expert rollout of a scene (its tasks x seed 0, standard split, no noise)."""
     import jax
 
     from ecot_jax.config import SimConfig
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
 
-    env = make_env("libero90", "kitchen_scene1", SimConfig(max_steps=260))
+    env = make_env("libero90", scene, SimConfig(max_steps=steps))
     ex = make_expert(env, noise=0.0)
     n = len(env.tasks)
     state = env.settle(env.reset(np.arange(n), np.zeros(n, np.int32), "standard"), 5)
@@ -211,15 +217,16 @@ def rollout_kitchen_scene1():
             e, a, _ = ex.act(e, st, k)
             return (env.step(st, a), e), None
 
-        (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, 260))
+        (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, steps))
         return state, es
 
     state, es = run(state, es, jax.random.PRNGKey(0))
     return env, at_reset, np.asarray(state.success)
 
 
-def test_expert_solves_a_scene(rollout_kitchen_scene1):
-    env, at_reset, success = rollout_kitchen_scene1
+@pytest.mark.parametrize("scene", ROLLOUT_SCENES)
+def test_expert_solves_a_scene(scene):
+    env, at_reset, success = _expert_rollout(scene, 260 if scene == "kitchen_scene1" else 400)
     assert not at_reset.any(), [t.instruction for t, s in zip(env.tasks, at_reset) if s]
     assert success.all(), [t.instruction for t, s in zip(env.tasks, success) if not s]
 
