@@ -169,7 +169,8 @@ class CheckpointPolicy:
         for i, p in enumerate(prefixes):
             toks[i, :len(p)] = p
         if bp > b:
-            images = jnp.concatenate([jnp.asarray(images), jnp.repeat(jnp.asarray(images)[:1], bp - b, axis=0)])
+            images = jnp.asarray(images)
+            images = jnp.concatenate([images, jnp.repeat(images[:1], bp - b, axis=0)])
         max_new = self.max_new if self.mode == "reason" else 8
         out = self.decoder(self.params, images, toks, lengths, rng, max_new_tokens=max_new,
                            temperature=self.temperature)

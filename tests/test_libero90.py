@@ -188,7 +188,7 @@ def test_relative_goals_are_false_at_init(suite):
                 assert not holds, f"{t.name} [{split}, seed {seed}] starts solved"
 
 
-# Every test run rolls out kitchen_scene1; ECOT_ALL_SCENES=1 rolls out all 20 scenes (about 10
+# Every test run rolls out kitchen_scene1; ECOT_ALL_SCENES=1 rolls out all 20 scenes (about 19
 # minutes on 2 CPU cores), so each of the 90 tasks is checked false at reset and solved by the
 # expert (one seed, no noise). experiments/SUITE.md has the 50-seed, 3-split table.
 ROLLOUT_SCENES = (list(get_suite("libero90").scenes) if os.environ.get("ECOT_ALL_SCENES") == "1"
@@ -196,10 +196,12 @@ ROLLOUT_SCENES = (list(get_suite("libero90").scenes) if os.environ.get("ECOT_ALL
 
 
 def _expert_rollout(scene: str, steps: int):
-    """One batched expert rollout of a scene (its tasks x seed 0, standard split, no noise)."""
+    """One batched expert rollout of a scene (its tasks x seed 0, standard split, no noise),
+    through the expert check's own jitted chunk of expert + env steps."""
     import jax
 
     from ecot_jax.config import SimConfig
+    from ecot_jax.sim.check import CHUNK, make_chunk
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
 
@@ -209,18 +211,11 @@ def _expert_rollout(scene: str, steps: int):
     state = env.settle(env.reset(np.arange(n), np.zeros(n, np.int32), "standard"), 5)
     at_reset = np.asarray(env.success(state))
     es = ex.init(state)
-
-    @jax.jit
-    def run(state, es, key):
-        def body(c, k):
-            st, e = c
-            e, a, _ = ex.act(e, st, k)
-            return (env.step(st, a), e), None
-
-        (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, steps))
-        return state, es
-
-    state, es = run(state, es, jax.random.PRNGKey(0))
+    chunk = make_chunk(env, ex)
+    key = jax.random.PRNGKey(0)
+    for _ in range(-(-steps // CHUNK)):
+        key, k = jax.random.split(key)
+        state, es = chunk(state, es, k)
     return env, at_reset, np.asarray(state.success)
 
 
@@ -278,8 +273,9 @@ def test_every_goal_is_false_at_reset(suite):
 def test_expert_leaves_drawers_straight_up():
     """Regression (kitchen_scene10): with a drawer pulled out at reset the expert first rises
     straight up and reaches over the first object at that height (descending on the way, a
-    finger caught the open drawer's handle in the perturb split), and after any drawer push or pull it retreats straight up, so no sideways move
-    with open fingers drags a drawer it has just closed (or opened)."""
+    finger caught the open drawer's handle in the perturb split), and after any drawer push or
+    pull it retreats straight up, so no sideways move with open fingers drags a drawer it has
+    just closed (or opened)."""
     from ecot_jax.config import SimConfig
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert

@@ -29,9 +29,8 @@ t0=$(date +%s)
 while [ ! -f "$P/done" ] && [ $(( $(date +%s) - t0 )) -lt "$WAIT" ]; do sleep 5; done
 # a fresh snapshot of everything written so far (not only the finished stages): a machine can be
 # taken back mid-pipeline, and then only what earlier calls brought back survives
-tar czf "$OUT/results.tgz" -C "$P/out" --exclude results.tgz --exclude checkpoints --exclude '*.npy' \
-  --exclude '*.msgpack' --exclude '*.xplane.pb' --exclude 'perfetto_trace.json.gz' --exclude '*.gif' \
-  --exclude '*.mp4' . 2>/dev/null
+. "$(dirname "$0")/gpu_pack.sh"
+pack_results "$P/out" "$OUT/results.tgz"
 cp "$P/out/summary.txt" "$P/daemon.log" "$OUT"/ 2>/dev/null
 echo "----- $(( $(date +%s) - $(cat "$P/started") )) s since the start"
 grep -v -E "cpu_aot_loader|pjrt_executable|warp" "$P/daemon.log" | tail -n 40

@@ -34,7 +34,8 @@ T_DECODE=${T_DECODE:-150} T_TRAIN=${T_TRAIN:-150} T_GEN=${T_GEN:-330} T_SWEEP=${
 T_ROLLOUT=${T_ROLLOUT:-540}
 SUMMARY="$OUT/summary.txt"
 
-pack() { tar czf "$OUT/results.tgz" -C "$OUT" --exclude results.tgz --exclude checkpoints --exclude '*.npy' --exclude '*.msgpack' --exclude '*.xplane.pb' --exclude 'perfetto_trace.json.gz' . 2>/dev/null; }
+. "$(dirname "$0")/gpu_pack.sh"
+pack() { pack_results "$OUT" "$OUT/results.tgz"; }
 trap pack EXIT
 
 run() {  # dir seconds cmd...

@@ -22,7 +22,8 @@ Robot: a parallel-jaw gripper on a Cartesian mount, Playground style: slide x, y
 hinges yaw (z), pitch (y), roll (x) at the grip point, all with position actuators and
 gravity compensation; two finger slide joints with position actuators (force-limited,
 30 N each, damped so that a closing pad moves at most ~4 mm per physics step: a faster pad
-passed through a bowl's 1 cm wall and pinched the wall instead of the bowl). At zero angles the gripper points down and closes along world x.
+passed through a bowl's 1 cm wall and pinched the wall instead of the bowl). At zero angles
+the gripper points down and closes along world x.
 
     spec = SCENES["kitchen_table"]; cs = build_scene(spec, tasks)
     cs.mj_model, cs.xml, cs.object_names, cs.object_displays, cs.parts, cs.assets
