@@ -209,8 +209,11 @@ def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
     return cfg
 
 
-def run_one(plan: dict, run: dict, out: str) -> dict:
-    """Train (or resume) one run, then evaluate each of its modes; skips finished parts."""
+def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict | None:
+    """Train (or resume) one run, then evaluate each of its modes; skips finished parts.
+
+    With `train_only`, stops after training (the checkpoint is what the caller wants) and writes
+    no sweep record, so a later full sweep still evaluates the run."""
     from ecot_jax.rollout import evaluate
     from ecot_jax.train import train
 
@@ -226,6 +229,8 @@ def run_one(plan: dict, run: dict, out: str) -> dict:
         resume = os.path.isdir(os.path.join(run_dir, "checkpoints"))
         summary = train(cfg, data_dir=plan.get("data"), resume=resume)
     train_time = time.time() - t0
+    if train_only:
+        return None
     evals = {}
     for mode in run["modes"]:
         eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
@@ -388,7 +393,7 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
             else:
                 env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
             cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
-                   "--no-report", "--serial"]
+                   "--no-report", "--serial"] + (["--train-only"] if args.train_only else [])
             log.info("launching %s on %s", run["name"], "the shared device(s)" if shared else f"GPU(s) {gpus}")
             logf = open(os.path.join(out, f"{run['name']}.log"), "a")
             active.append((subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT), gpus))
@@ -413,6 +418,8 @@ def main(argv=None):
     p.add_argument("--out", default=None, help="output dir (default runs/sweeps/<name>)")
     p.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--serial", action="store_true", help="ignore sweep.parallel_runs (run in this process)")
+    p.add_argument("--train-only", action="store_true",
+                   help="train the runs (or resume them) and stop: no evaluation, no report")
     args = p.parse_args(argv)
     plan = load_plan(args.experiment)
     if args.only:
@@ -444,8 +451,8 @@ def main(argv=None):
         _spawn_parallel(plan, args, out)
     else:
         for run in plan["runs"]:
-            run_one(plan, run, out)
-    if args.no_report:
+            run_one(plan, run, out, train_only=args.train_only)
+    if args.no_report or args.train_only:
         return 0
     records = []
     for run in plan["runs"]:

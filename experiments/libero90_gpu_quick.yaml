@@ -9,7 +9,8 @@
 #   living_room_scene4, study_scene1: drawers, the stove, the shelf, the tray, the caddy),
 #   10 demonstrations each (200 episodes), 128x128 images;
 # - model: `small` (~30M parameters), as in libero90_gpu.yaml;
-# - training: 1,000 steps at batch 64 (co-training 128); reasoning pre-training 500 + 1,000;
+# - training: 3,000 steps at batch 64 (co-training 128); reasoning pre-training 1,500 + 3,000
+#   (1,000 steps reached 3.8% action-token accuracy on 2026-12-12: too little to compare recipes);
 #   the VQ tokenizer 2,000 steps;
 # - evaluation: those 20 tasks x 10 seeds, standard split (200 episodes per test mode);
 # - four runs at a time share the GPU (sweep.parallel_runs: 4, gpus_per_run: 0: each capped at
@@ -22,14 +23,14 @@ data: data/libero90_quick
 set:
   sim.suite: libero90
   sim.image_size: 128
-  train.steps: 1000
+  train.steps: 3000
   train.batch_size: 64
   train.learning_rate: 5.0e-4
   train.warmup_steps: 100
   train.log_every: 50
   train.ckpt_every: 1000
   train.async_checkpoint: false
-  recipe.reasoning_steps: 500
+  recipe.reasoning_steps: 1500
   recipe.max_len: 512
   recipe.buckets: [128, 256, 512]
   tokenizer.vq_steps: 2000

@@ -76,7 +76,15 @@ def test_smoke_slice_produces_table_and_plot(tmp_path):
     exp = tmp_path / "smoke_slice.yaml"
     exp.write_text(yaml.safe_dump(spec))
     out = tmp_path / "out"
+    # --train-only trains and stops: a checkpoint, no evaluation, no record, no report...
+    assert main([str(exp), "--only", "vla", "--train-only", "--out", str(out)]) == 0
+    vla = out / "runs" / "vla"
+    assert (vla / "checkpoints").is_dir() and not (vla / "sweep_record.json").exists()
+    assert not list(vla.glob("eval_*")) and not (out / "report.md").exists()
+    trained = os.path.getmtime(vla / "train_summary.json")
+    # ...and the full sweep then evaluates that run without training it again.
     assert main([str(exp), "--only", "vla", "dropout", "--out", str(out)]) == 0
+    assert os.path.getmtime(vla / "train_summary.json") == trained
     md = (out / "report.md").read_text()
     assert "vla [direct]" in md and "dropout [reason]" in md and "paper 82.0" in md and "control Hz" in md
     assert (out / "report.csv").read_text().count("\n") == 1 + 3  # header + vla direct + dropout x2

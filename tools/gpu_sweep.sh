@@ -4,6 +4,11 @@
 #   bash tools/gpu_sweep.sh OUTDIR sweep     # experiments/libero90_gpu_quick.yaml
 #   bash tools/gpu_sweep.sh OUTDIR rollout   # 4,500-episode evaluations (90 tasks x 50 seeds):
 #                                            # rolld (vla, direct) then rollr (ecot, reason)
+# The sweep carries over between machines: runs that finished on an earlier machine (their
+# train_summary.json, eval_*/results.json and sweep_record.json, as the snapshots of
+# tools/gpu_daemon.sh bring them back) are put back from $SWEEP_SEED (default
+# .gpustate/sweep_runs.tgz, carried to the device) and skipped. The rollouts use the sweep's
+# checkpoint when this machine trained it, else train the run alone first (--train-only).
 set -u
 D=${1:?usage: gpu_sweep.sh OUTDIR PART...}; shift
 mkdir -p "$D"
@@ -19,6 +24,14 @@ for part in "$@"; do
         --tasks "$TASKS" --workers 4 --no-progress --out data/libero90_quick
       cp data/libero90_quick/info.json "$D/data_info.json" ;;
     sweep)
+      SEED=${SWEEP_SEED:-.gpustate/sweep_runs.tgz}
+      if [ -f "$SEED" ]; then
+        tmp=$(mktemp -d) && tar xzf "$SEED" -C "$tmp"
+        for r in $(find "$tmp" -name sweep_record.json -path '*/runs/*'); do
+          r=$(dirname "$r"); mkdir -p "$S/runs"; cp -rn "$r" "$S/runs/"; echo "carried over: $(basename "$r")"
+        done
+        rm -rf "$tmp"
+      fi
       python3 -m ecot_jax.sweep "$Y" --out "$S"
       for f in report.md report.csv report.png; do cp "$S/$f" "$D/" 2>/dev/null; done
       mkdir -p "$D/runs"
@@ -26,8 +39,11 @@ for part in "$@"; do
     rollout|rolld|rollr)
       case "$part" in rolld) ms="direct:vla" ;; rollr) ms="reason:ecot" ;; *) ms="direct:vla reason:ecot" ;; esac
       for m in $ms; do
-        mode=${m%%:*} run=${m##*:}
-        python3 -m ecot_jax.rollout --checkpoint "$S/runs/$run" --suite libero90 --seeds 50 --split standard \
+        mode=${m%%:*} run=${m##*:} ck=$S
+        if [ ! -d "$S/runs/$run/checkpoints" ]; then
+          ck=${S}_ckpt && python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
+        fi
+        python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
           --mode "$mode" --workers "$WORKERS" --out "$D/rollout_$mode" && \
           rm -rf "$D/rollout_$mode/videos"
       done ;;
