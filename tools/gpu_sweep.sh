@@ -8,7 +8,8 @@
 # train_summary.json, eval_*/results.json and sweep_record.json, as the snapshots of
 # tools/gpu_daemon.sh bring them back) are put back from $SWEEP_SEED (default
 # .gpustate/sweep_runs.tgz, carried to the device) and skipped. The rollouts use the sweep's
-# checkpoint when this machine trained it, else train the run alone first (--train-only).
+# checkpoint, training the run first (--train-only) when this machine has not: a later sweep
+# then evaluates that run without training it again.
 set -u
 D=${1:?usage: gpu_sweep.sh OUTDIR PART...}; shift
 mkdir -p "$D"
@@ -40,9 +41,9 @@ for part in "$@"; do
       case "$part" in rolld) ms="direct:vla" ;; rollr) ms="reason:ecot" ;; *) ms="direct:vla reason:ecot" ;; esac
       for m in $ms; do
         mode=${m%%:*} run=${m##*:} ck=$S
-        if [ ! -d "$S/runs/$run/checkpoints" ]; then
-          ck=${S}_ckpt && python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
-        fi
+        # a run carried over from another machine has its record but no checkpoint: train it apart
+        [ -f "$S/runs/$run/train_summary.json" ] && [ ! -d "$S/runs/$run/checkpoints" ] && ck=${S}_ckpt
+        python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
         python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
           --mode "$mode" --workers "$WORKERS" --out "$D/rollout_$mode" && \
           rm -rf "$D/rollout_$mode/videos"
