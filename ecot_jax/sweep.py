@@ -221,6 +221,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     cfg: Config = run["cfg"].replace(out=run_dir)
     summary_file = os.path.join(run_dir, "train_summary.json")
     t0 = time.time()
+    did_work = False
     if os.path.exists(summary_file):
         log.info("[%s] trained already: skipping training", run["name"])
         with open(summary_file) as f:
@@ -228,6 +229,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     else:
         resume = os.path.isdir(os.path.join(run_dir, "checkpoints"))
         summary = train(cfg, data_dir=plan.get("data"), resume=resume)
+        did_work = True
     train_time = time.time() - t0
     if train_only:
         return None
@@ -238,6 +240,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
         if os.path.exists(res_file):
             log.info("[%s] %s evaluated already: skipping", run["name"], mode)
         else:
+            did_work = True
             ecfg = _eval_cfg(cfg, plan, mode)
             splits = plan["splits"]
             merged = None
@@ -253,9 +256,13 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
             _write_results(eval_dir, merged)
         with open(res_file) as f:
             evals[mode] = json.load(f)
+    rec_file = os.path.join(run_dir, "sweep_record.json")
+    if not did_work and os.path.exists(rec_file):  # finished earlier: keep that run's own times
+        with open(rec_file) as f:
+            return json.load(f)
     record = {"name": run["name"], "recipe": run["recipe"], "train": summary, "evals": evals,
               "wall_time_s": time.time() - t0, "train_time_s": train_time}
-    with open(os.path.join(run_dir, "sweep_record.json"), "w") as f:
+    with open(rec_file, "w") as f:
         json.dump(record, f, indent=1, default=str)
     return record
 

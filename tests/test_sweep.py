@@ -91,5 +91,7 @@ def test_smoke_slice_produces_table_and_plot(tmp_path):
     assert (out / "report.png").stat().st_size > 1000
     # An interrupted / repeated sweep skips what is finished.
     mtime = os.path.getmtime(out / "runs" / "vla" / "train_summary.json")
+    record = (vla / "sweep_record.json").read_text()
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
+    assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
