@@ -43,6 +43,9 @@ class SimConfig:
     settle_steps: int = 10  # no-op steps before the episode starts
     max_steps: int = 400  # control steps after settling before failure
     expert_noise: float = 0.05  # std of the expert's action noise (normalised units)
+    # which action a demonstration records: "executed" (noise included) or "clean" (the same
+    # step's noiseless expert action: DART-style labels; the trajectory is the same either way)
+    expert_labels: str = "executed"
     action_pos_scale: float = 0.05  # m of end-effector target motion per unit action per step
     action_rot_scale: float = 0.5  # rad of target rotation per unit action per step
 

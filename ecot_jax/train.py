@@ -53,6 +53,13 @@ def cache_root() -> str:
 def default_dataset_dir(cfg: Config) -> str:
     d = cfg.data
     name = f"{d.suite}_d{d.demos_per_task}_img{cfg.sim.image_size}_seed{d.seed}_{cfg.sim.split}"
+    # settings that change the demonstrations themselves name their own cache (defaults keep
+    # the names that existing caches have)
+    base = type(cfg.sim)()
+    if cfg.sim.expert_noise != base.expert_noise:
+        name += f"_noise{cfg.sim.expert_noise:g}"
+    if cfg.sim.expert_labels != base.expert_labels:
+        name += f"_{cfg.sim.expert_labels}"
     return os.path.join(cache_root(), "datasets", name)
 
 

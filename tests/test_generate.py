@@ -1,6 +1,7 @@
 """Demonstration generation end to end on CPU: one scene of the core suite, 2 demos per task,
 generated with an interruption, resumed, stored, reloaded and checked step by step."""
 
+import dataclasses
 import json
 import os
 
@@ -183,3 +184,30 @@ def test_workers_give_the_same_episodes(generated, tmp_path):
         G.generate_dataset("core", 1, out, cfg, tasks=tasks, progress=False, workers=2)
     finally:
         G.rollout_wave = real
+
+
+def test_clean_labels_same_trajectory(generated, tmp_path):
+    """sim.expert_labels=clean records the noiseless expert action of each step (DART-style):
+    the episode (states, images) is the one `executed` gives, only the motion labels lose the
+    noise; bad values are refused by name."""
+    from ecot_jax.data.store import iter_episodes, open_dataset
+
+    out_dir, _, _, _, tasks, cfg = generated
+    clean_cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, expert_labels="clean"))
+    out = str(tmp_path / "clean")
+    G.generate_dataset("core", 1, out, clean_cfg, tasks=tasks[:1], progress=False)
+    ref = {(e["task"], e["demo_id"]): e for e in iter_episodes(open_dataset(out_dir))}
+    (ep,) = list(iter_episodes(open_dataset(out)))
+    r = ref[(ep["task"], ep["demo_id"])]
+    # the same episode up to float rounding (a batch of 1 here, of 3 there: other fusions)
+    assert ep["proprio"].shape == r["proprio"].shape
+    np.testing.assert_allclose(ep["proprio"], r["proprio"], atol=3e-3)
+    assert np.mean(ep["images"] != r["images"]) < 0.02
+    np.testing.assert_array_equal(ep["actions"][:, 6], r["actions"][:, 6])  # the gripper has no noise
+    diff = ep["actions"][:, :6] - r["actions"][:, :6]
+    noise = cfg.sim.expert_noise
+    assert 0.5 * noise < float(np.std(diff)) < 1.5 * noise  # the executed labels carry the noise
+    assert open_dataset(out).info["generation"]["params"]["expert_labels"] == "clean"
+    bad = cfg.replace(sim=dataclasses.replace(cfg.sim, expert_labels="noisy"))
+    with pytest.raises(ValueError, match="noisy.*executed, clean"):
+        G.generate_dataset("core", 1, str(tmp_path / "bad"), bad, tasks=tasks[:1], progress=False)

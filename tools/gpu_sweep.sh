@@ -3,7 +3,8 @@
 #   bash tools/gpu_sweep.sh OUTDIR gen       # libero90 demonstrations for the quick sweep's 20 tasks
 #   bash tools/gpu_sweep.sh OUTDIR sweep     # experiments/libero90_gpu_quick.yaml
 #   bash tools/gpu_sweep.sh OUTDIR rollout   # 4,500-episode evaluations (90 tasks x 50 seeds):
-#                                            # rolld (vla, direct) then rollr (ecot, reason)
+#                                            # rolld (vla, direct) then rollr (ecot, reason),
+#                                            # one worker per scene (ROLL_WORKERS, default 20)
 # The sweep carries over between machines: runs that finished on an earlier machine (their
 # train_summary.json, eval_*/results.json and sweep_record.json, as the snapshots of
 # tools/gpu_daemon.sh bring them back) are put back from $SWEEP_SEED (default
@@ -45,7 +46,7 @@ for part in "$@"; do
         [ -f "$S/runs/$run/train_summary.json" ] && [ ! -d "$S/runs/$run/checkpoints" ] && ck=${S}_ckpt
         python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
         python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
-          --mode "$mode" --workers "$WORKERS" --out "$D/rollout_$mode" && \
+          --mode "$mode" --workers "${ROLL_WORKERS:-20}" --out "$D/rollout_$mode" && \
           rm -rf "$D/rollout_$mode/videos"
       done ;;
     *) echo "unknown part $part" ;;

@@ -23,7 +23,9 @@ kept, as in the paper; `DIR/info.json["generation"]` counts the episodes and ste
 dropped per task.
 
 Each recorded step holds: the camera image (sim.image_size), proprioception (the env's 8
-numbers: end-effector pose and gripper opening), the 7-D action, the instruction, and one
+numbers: end-effector pose and gripper opening), the 7-D action (the executed one, with the
+expert's noise, by default; `sim.expert_labels=clean` records that step's noiseless expert
+action instead, DART-style: the same trajectory, labels without the noise), the instruction, and one
 `ReasoningRecord` made on the host by `ecot_jax.data.annotate` from privileged facts
 (gripper pixel, visible-object boxes, object positions, the expert's phase).
 
@@ -49,7 +51,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config
+from ecot_jax.config import Config, ConfigError
 from ecot_jax.data import annotate
 
 log = logging.getLogger(__name__)
@@ -218,7 +220,10 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
     box_geoms = [list(g) for g in tables.box_geoms]
     proprio = jax.vmap(env.proprio_single)
     step = jax.vmap(env.step_single)
-    act = jax.vmap(expert.act_single)
+    if env.cfg.expert_labels not in ("executed", "clean"):
+        raise ConfigError(f"sim.expert_labels={env.cfg.expert_labels!r}; valid: executed, clean")
+    clean_labels = env.cfg.expert_labels == "clean"
+    act = jax.vmap(expert.act_single_labelled)
     noop = jnp.asarray(NOOP, jnp.float32)
     S = int(settle_steps)
 
@@ -232,15 +237,16 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
         rec = {"image": obs["rgb"], "proprio": proprio(state), "boxes": boxes, "visible": visible,
                "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
         k = jnp.maximum(t - S, 0)
-        es2, action, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
+        es2, action, clean, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
         settling = t < S
         action = jnp.where(settling, noop[None], action)
+        label = jnp.where(settling, noop[None], clean) if clean_labels else action
         es = jax.tree.map(lambda a, b: jnp.where(settling, a, b), es, es2)
         state = step(state, action)
         last = t == S - 1
         state = state._replace(step=jnp.where(last, 0, state.step), success=state.success & ~last,
                                done=state.done & ~last)
-        rec.update(action=action, phase=phase, success=state.success)
+        rec.update(action=label, phase=phase, success=state.success)
         return (state, es), rec
 
     @jax.jit
@@ -497,13 +503,13 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     sim = cfg.sim
     params = {"suite": suite, "split": split, "seed": int(seed), "image_size": int(sim.image_size),
               "settle_steps": int(sim.settle_steps), "max_steps": int(sim.max_steps),
-              "expert_noise": float(sim.expert_noise), "control_hz": int(sim.control_hz),
+              "expert_noise": float(sim.expert_noise), "expert_labels": sim.expert_labels, "control_hz": int(sim.control_hz),
               "physics_dt": float(sim.physics_dt)}
 
     prev = _read_previous_generation(out_dir)
     if prev is not None:
-        diff = {k: (prev.get("params", {}).get(k), v) for k, v in params.items()
-                if prev.get("params", {}).get(k) != v}
+        pp = {"expert_labels": "executed", **prev.get("params", {})}  # older runs recorded executed actions
+        diff = {k: (pp.get(k), v) for k, v in params.items() if pp.get(k) != v}
         if diff:
             k, (old, new) = next(iter(diff.items()))
             raise UserError(f"{out_dir} holds an interrupted run with {k}={old!r}, this run has {k}={new!r}; "

@@ -266,6 +266,11 @@ class Expert:
         return ExpertState(jnp.zeros(B, jnp.int32), jnp.zeros(B, jnp.int32), jnp.zeros((B, 3), jnp.float32))
 
     def _act_single(self, es: ExpertState, state: EnvState, key):
+        es, action, _, phase = self._act_labelled(es, state, key)
+        return es, action, phase
+
+    def _act_labelled(self, es: ExpertState, state: EnvState, key):
+        """(ExpertState, executed action, the same action without the noise, phase) of one world."""
         env = self.env
         d = state.data
         ti = state.task_idx
@@ -307,6 +312,8 @@ class Expert:
         grip = jnp.where(finished, -1.0, row["grip"])
         motion = jnp.where(finished, noise * 0.0 + jnp.concatenate([a_pos, a_rot]) * 0.0, motion)
         action = jnp.clip(jnp.concatenate([motion, grip[None]]), -1.0, 1.0)
+        clean = jnp.where(finished, 0.0, jnp.concatenate([a_pos, a_rot]))
+        clean = jnp.clip(jnp.concatenate([clean, grip[None]]), -1.0, 1.0)
         # end condition
         c = row["cond"]
         qv = d.qpos[row["cond_adr"]]
@@ -319,7 +326,7 @@ class Expert:
         op = jnp.where(adv, es.op + 1, es.op)
         t = jnp.where(adv, 0, es.t + 1)
         phase = row["phase"]
-        return ExpertState(op, t, held), action, phase
+        return ExpertState(op, t, held), action, clean, phase
 
     def act(self, es: ExpertState, state: EnvState, key):
         """One control step for the batch: (ExpertState, action f32[B,7], phase int32[B])."""
@@ -329,6 +336,10 @@ class Expert:
 
     def act_single(self, es: ExpertState, state: EnvState, key):
         return self._act_single(es, state, key)
+
+    def act_single_labelled(self, es: ExpertState, state: EnvState, key):
+        """`act_single` plus the noiseless action (a DART-style label for what was executed)."""
+        return self._act_labelled(es, state, key)
 
 
 def make_expert(env: Env, noise: float | None = None) -> Expert:
