@@ -22,6 +22,7 @@ one environment; `control_hz_batch1` multiplies it by the actions executed per d
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import glob
 import json
@@ -211,7 +212,12 @@ def latest_run(root: str = "runs") -> Optional[str]:
 
 
 class SceneRunner:
-    """Env + renderer + jitted chunk executor for one scene of a suite."""
+    """Env + renderer + jitted chunk executor for one scene of a suite.
+
+    One physics program per scene and chunk length: the initial states are built on the host
+    (`env.reset_host`) and the settling no-ops run through the same chunk program as the
+    policy's actions, so a scene compiles its physics once, not three times (jitted reset,
+    single step for settling, chunk)."""
 
     def __init__(self, suite: str, scene: str, sim_cfg):
         import jax
@@ -227,25 +233,47 @@ class SceneRunner:
                                  camera="agentview")
         env = self.env
 
-        def run_chunk(state, actions, succeeded):
-            # actions [B, K, 7]; returns the state after K steps and sticky success per env.
-            def body(carry, a):
+        def run_chunk(state, actions, succeeded, n_valid):
+            # actions [B, K, 7]: the first n_valid steps run (the rest leave the state as it
+            # is, so a short last chunk or a settle of any length needs no other program);
+            # returns the state after them and sticky success per env.
+            def body(carry, xs):
                 st, ok = carry
-                st = env.step(st, a)
-                ok = ok | env.success(st)
-                return (st, ok), ok
+                a, live = xs
+                st = jax.lax.cond(live, lambda s_: env.step(s_, a), lambda s_: s_, st)
+                ok = ok | (live & env.success(st))
+                return (st, ok), None
 
-            (state, succeeded), _ = jax.lax.scan(body, (state, succeeded), jnp.swapaxes(actions, 0, 1))
+            live = jnp.arange(actions.shape[1]) < n_valid
+            (state, succeeded), _ = jax.lax.scan(body, (state, succeeded), (jnp.swapaxes(actions, 0, 1), live))
             return state, succeeded
 
-        self.run_chunk = jax.jit(run_chunk)
+        self._run_chunk = jax.jit(run_chunk)
         self.render = jax.jit(lambda st: self.renderer.render_data(st.data)["rgb"])
 
-    def reset(self, task_idx: np.ndarray, seeds: np.ndarray, split: str):
+    def run_chunk(self, state, actions, succeeded, n_valid: Optional[int] = None):
+        n = actions.shape[1] if n_valid is None else n_valid
+        return self._run_chunk(state, actions, succeeded, np.int32(n))
+
+    def reset(self, task_idx: np.ndarray, seeds: np.ndarray, split: str, chunk: int = 10):
+        """Initial states, settled by `sim.settle_steps` no-op steps run `chunk` at a time."""
         import jax.numpy as jnp
 
-        state = self.env.reset(jnp.asarray(task_idx, jnp.int32), jnp.asarray(seeds, jnp.int32), split)
-        return self.env.settle(state, self.sim_cfg.settle_steps)
+        from ecot_jax.sim.env import NOOP
+
+        state = self.env.reset_host(task_idx, seeds, split)
+        n = int(self.sim_cfg.settle_steps)
+        if n <= 0:
+            return state
+        b = len(task_idx)
+        k = max(1, int(chunk))
+        noop = jnp.broadcast_to(jnp.asarray(NOOP, jnp.float32), (b, k, 7))
+        ok = jnp.zeros((b,), bool)
+        for t in range(0, n, k):
+            state, _ = self.run_chunk(state, noop, ok, min(k, n - t))
+        z = jnp.zeros_like(state.step)
+        f = jnp.zeros_like(state.success)
+        return state._replace(step=z, success=f, done=f)
 
 
 def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,
@@ -256,7 +284,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
 
     env, sim_cfg = runner.env, runner.sim_cfg
     instructions = [env.tasks[int(t)].instruction for t in task_idx]
-    state = runner.reset(task_idx, seeds, split)
+    chunk = 1 if expert is not None else int(getattr(policy, "chunk", 1))
+    state = runner.reset(task_idx, seeds, split, chunk=chunk)
     b = len(task_idx)
     succeeded = jnp.zeros((b,), bool)
     success_step = np.full(b, -1, np.int64)
@@ -293,7 +322,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
                     overlays.append([""] * min(video, b))
         k_steps = min(acts.shape[1], sim_cfg.max_steps - t)
         before = np.asarray(succeeded)
-        state, succeeded = runner.run_chunk(state, acts[:, :k_steps], succeeded)
+        state, succeeded = runner.run_chunk(state, acts, succeeded, k_steps)
         now = np.asarray(succeeded)
         newly = now & ~before
         success_step[newly] = t + k_steps
@@ -306,8 +335,11 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
 
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
-             out: Optional[str] = None, progress: bool = True) -> dict:
-    """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`."""
+             out: Optional[str] = None, progress: bool = True, batch1_timing: bool = True) -> dict:
+    """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`.
+
+    `batch1_timing=False` skips the batch-1 latency measurement (and its decoder compilation):
+    the parallel evaluation's workers other than the first."""
     import jax
     from tqdm import tqdm
 
@@ -320,6 +352,16 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             raise UserError(f"--split {s!r}: valid splits are {', '.join(SPLITS)} or all")
     if ev.workers < 1:
         raise UserError(f"eval.workers={ev.workers} must be >= 1")
+    for name, v, lo in (("--seeds (eval.seeds)", ev.seeds, 1), ("--batch (eval.batch)", ev.batch, 0),
+                        ("--video (eval.video)", ev.video, 0), ("eval.max_new_tokens", ev.max_new_tokens, 1)):
+        if v < lo:
+            raise UserError(f"{name}={v} must be >= {lo}" + (" (0 = a whole scene at once)" if "batch" in name else ""))
+    if ev.temperature < 0:
+        raise UserError(f"eval.temperature={ev.temperature} must be >= 0 (0 = greedy)")
+    if ev.mode != "auto":
+        from ecot_jax import recipes
+
+        recipes.parse_mode(ev.mode)  # a bad --mode is an error with every policy
     if policy_kind not in ("checkpoint", "expert", "noop"):
         raise UserError(f"--policy {policy_kind!r}: valid policies are checkpoint, expert, noop")
     ckpt = None
@@ -412,7 +454,9 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9)}
     if policy_kind == "checkpoint":
         tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
-        timing.update(policy_timing(policy, cfg))
+        timing["actions_per_decision"] = policy.chunk
+        if batch1_timing:
+            timing.update(policy_timing(policy, cfg))
         timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
         timing["control_hz_batched"] = timing["decisions_per_s_batched"] * policy.chunk
         timing["generated_tokens_per_decision"] = float(tokens.mean()) if tokens.size else 0.0
@@ -453,7 +497,8 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
             yaml.safe_dump(d, f, sort_keys=False)
         parts.append(os.path.join(parts_dir, f"k{k:02d}"))
         cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
-                     "--out", parts[-1]] + (["--checkpoint", ckpt] if ckpt else []))
+                     "--out", parts[-1]] + (["--checkpoint", ckpt] if ckpt else [])
+                    + (["--no-batch1-timing"] if k > 0 else []))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
     failed = run_all(cmds, stdout=subprocess.DEVNULL)
     if failed:
@@ -492,11 +537,12 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     timing = {"wall_time_s": wall, "episodes": n, "episodes_per_min": 60 * n / max(wall, 1e-9), "workers": len(parts)}
     ts = [p["timing"] for p in parts]
     for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
-        if k in ts[0]:
-            timing[k] = float(np.median([t[k] for t in ts]))
+        vals = [t[k] for t in ts if k in t]  # batch-1 latency: measured by the first worker only
+        if vals:
+            timing[k] = float(np.median(vals))
     if "decisions_per_s_batched" in ts[0]:  # the workers shared the device: their rates add up
         timing["decisions_per_s_batched"] = float(sum(t["decisions_per_s_batched"] for t in ts))
-        timing["control_hz_batched"] = timing["decisions_per_s_batched"] * ts[0].get("actions_per_decision", 1)
+        timing["control_hz_batched"] = timing["decisions_per_s_batched"] * timing.get("actions_per_decision", 1)
         w = [t["episodes"] for t in ts]
         timing["generated_tokens_per_decision"] = float(np.average([t["generated_tokens_per_decision"] for t in ts],
                                                                    weights=w))
@@ -610,6 +656,7 @@ def build_parser():
     p.add_argument("--video", type=int, default=None, metavar="K", help="write K annotated episodes as GIFs")
     p.add_argument("--workers", type=int, default=None,
                    help="processes to spread the scenes over (default eval.workers = 1)")
+    p.add_argument("--no-batch1-timing", action="store_true", help=argparse.SUPPRESS)  # parallel workers 1..N-1
     return p
 
 
@@ -637,7 +684,8 @@ def main(argv=None):
     out = args.out
     if out is None:
         cfg = cfg.replace(out=None)
-    results = evaluate(cfg, policy_kind=args.policy, checkpoint=args.checkpoint, out=out)
+    results = evaluate(cfg, policy_kind=args.policy, checkpoint=args.checkpoint, out=out,
+                       batch1_timing=not args.no_batch1_timing)
     for split, r in results["splits"].items():
         print(f"{split:12s} success {100 * r['mean']:5.1f}% +/- {100 * r['stderr']:.1f}  ({r['episodes']} episodes)")
     return 0

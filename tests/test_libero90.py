@@ -208,14 +208,14 @@ def _expert_rollout(scene: str, steps: int):
     env = make_env("libero90", scene, SimConfig(max_steps=steps))
     ex = make_expert(env, noise=0.0)
     n = len(env.tasks)
-    state = env.settle(env.reset(np.arange(n), np.zeros(n, np.int32), "standard"), 5)
+    state = env.settle(env.reset_host(np.arange(n), np.zeros(n, np.int32), "standard"), 5)
     at_reset = np.asarray(env.success(state))
     es = ex.init(state)
     chunk = make_chunk(env, ex)
     key = jax.random.PRNGKey(0)
-    for _ in range(-(-steps // CHUNK)):
+    for i in range(-(-steps // CHUNK)):
         key, k = jax.random.split(key)
-        state, es = chunk(state, es, k)
+        state, es = chunk(state, es, k, np.int32(i * CHUNK))
     return env, at_reset, np.asarray(state.success)
 
 

@@ -129,3 +129,17 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     gifs = os.listdir(tmp_path / "a" / "videos")
     assert len(gifs) == 1 and gifs[0].endswith(".gif")
     assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7
+
+
+@pytest.mark.parametrize("override, match", [
+    ("eval.seeds=0", "eval.seeds"), ("eval.batch=-1", "eval.batch"), ("eval.video=-2", "eval.video"),
+    ("eval.max_new_tokens=0", "max_new_tokens"), ("eval.mode=sideways", "sideways"),
+    ("eval.split=upside", "upside"), ("eval.workers=0", "eval.workers"),
+])
+def test_bad_eval_settings_are_named(override, match, tmp_path):
+    from ecot_jax.cli import UserError
+    from ecot_jax.config import ConfigError
+    from ecot_jax.rollout import evaluate
+
+    with pytest.raises((UserError, ConfigError), match=match):
+        evaluate(_cfg([override]), policy_kind="noop", out=str(tmp_path), progress=False)

@@ -36,6 +36,24 @@ def test_reset_is_deterministic(env, batch):
     assert np.array_equal(np.asarray(s0.data.qpos[0]), env.init_qpos(int(ti[0]), 0, "standard"))
 
 
+def test_host_reset_matches_reset(env, batch):
+    """reset_host (no compile) gives reset's state, and the same state after a step."""
+    ti, s0, _ = batch
+    h = env.reset_host(ti, np.arange(len(ti)), "standard")
+    assert jax.tree.structure(h) == jax.tree.structure(s0)
+    for a, b in zip(jax.tree.leaves(h), jax.tree.leaves(s0)):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    for f in ("qpos", "qvel", "ctrl", "act", "qacc_warmstart", "time"):
+        assert np.array_equal(np.asarray(getattr(h.data, f)), np.asarray(getattr(s0.data, f))), f
+    for f in ("xpos", "xquat", "geom_xpos", "site_xpos"):
+        assert np.allclose(np.asarray(getattr(h.data, f)), np.asarray(getattr(s0.data, f)), atol=1e-5), f
+    a = jnp.tile(jnp.asarray(NOOP, jnp.float32), (len(ti), 1))
+    h1, r1 = env.step(h, a), env.step(s0, a)
+    for f in ("qpos", "qvel"):
+        assert np.allclose(np.asarray(getattr(h1.data, f)), np.asarray(getattr(r1.data, f)), atol=1e-5), f
+    assert np.array_equal(np.asarray(env.success(h1)), np.asarray(env.success(r1)))
+
+
 def test_settle_objects_rest(env, batch):
     ti, s0, s1 = batch
     p0 = np.asarray(env.object_positions(s0))

@@ -75,16 +75,19 @@ def test_check_cli_several_splits_one_compile(tmp_path):
 def test_rollout_merge_results():
     from ecot_jax.rollout import merge_results
 
-    def part(tasks, eps, rate):
+    def part(tasks, eps, rate, batch1=True):
+        t = {"episodes": eps, "actions_per_decision": 10, "decisions_per_s_batched": rate,
+             "generated_tokens_per_decision": 7.0}
+        if batch1:  # the parallel evaluation's first worker alone times batch 1
+            t.update(decision_hz_batch1=10.0, control_hz_batch1=100.0, decision_latency_batch1_s=0.1)
         return {"suite": "s", "policy": "checkpoint", "seeds": 2, "seed_start": 0,
-                "splits": {"standard": {"tasks": tasks}},
-                "timing": {"episodes": eps, "decision_hz_batch1": 10.0, "control_hz_batch1": 100.0,
-                           "decision_latency_batch1_s": 0.1, "actions_per_decision": 10,
-                           "decisions_per_s_batched": rate, "generated_tokens_per_decision": 7.0}}
+                "splits": {"standard": {"tasks": tasks}}, "timing": t}
 
     m = merge_results([part({"a": {"successes": 2, "trials": 2}}, 2, 50.0),
-                       part({"b": {"successes": 0, "trials": 2}, "c": {"successes": 1, "trials": 2}}, 4, 30.0)],
+                       part({"b": {"successes": 0, "trials": 2}, "c": {"successes": 1, "trials": 2}}, 4, 30.0,
+                            batch1=False)],
                       wall=60.0)
+    assert m["timing"]["decision_hz_batch1"] == pytest.approx(10.0)
     st = m["splits"]["standard"]
     assert st["episodes"] == 6 and st["mean"] == pytest.approx(0.5)
     assert st["stderr"] == pytest.approx(np.sqrt(0.25 / 6))

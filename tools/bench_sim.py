@@ -32,7 +32,7 @@ def bench(env, batch: int, steps: int, use_expert: bool, profile: str | None = N
     from ecot_jax.sim.expert import make_expert
     nt = len(env.tasks)
     ti = np.arange(batch) % nt
-    state = env.reset(ti, np.arange(batch), "standard")
+    state = env.reset_host(ti, np.arange(batch), "standard")  # no compile: the scan steps first
     ex = make_expert(env) if use_expert else None
     es = ex.init(state) if ex else None
 

@@ -11,7 +11,7 @@ object boxes + gripper pixel) is a single jitted function, and the episode loop 
 `lax.scan` over chunks of `SCAN_CHUNK` steps, so the whole rollout stays on the device (the
 accelerator when there is one, else the CPU); only each finished chunk comes to the host.
 The settling steps run inside the same scanned program and the initial states are built on
-the host (`initial_state`), so one scene costs one XLA compilation (about 1.5 min on a
+the host (`env.reset_host`), so one scene costs one XLA compilation (about 1.5 min on a
 small shared CPU; the rollout itself is a few ms per environment step).
 
 The episode: `sim.settle_steps` no-op steps (gripper open, not recorded), then the expert
@@ -155,48 +155,6 @@ def scene_tables(env, renderer) -> SceneTables:
 # --------------------------------------------------------------------------------------
 
 
-def initial_state(env, task_idx: np.ndarray, seeds: np.ndarray, split: str):
-    """The batched reset state, built on the host: `env.init_qpos` -> `mujoco.mj_forward` ->
-    `mjx.put_data`, stacked into an `EnvState`.
-
-    Same values as `env.reset` up to MuJoCo C vs MJX forward-kinematics rounding, but with no
-    compilation (env.reset's jitted vmap(make_data + forward) costs minutes of XLA compile
-    on a small CPU, more than the whole rollout). The pytree must match env.reset's exactly
-    (checked with `jax.eval_shape`, no compile); if it does not, env.reset is used."""
-    import jax
-    import jax.numpy as jnp
-    import mujoco
-    from mujoco import mjx
-
-    from ecot_jax.sim.env import EnvState
-    from ecot_jax.sim.scenes import FINGER_OPEN
-
-    m = env.mj_model
-    datas = []
-    for t, sd in zip(task_idx, seeds):
-        d = mujoco.MjData(m)
-        d.qpos[:] = env.init_qpos(int(t), int(sd), split)
-        d.ctrl[:] = 0.0
-        d.ctrl[6:8] = FINGER_OPEN  # fingers open, as env.reset
-        mujoco.mj_forward(m, d)
-        datas.append(mjx.put_data(m, d, impl="jax"))
-    data = jax.tree.map(lambda *xs: jnp.stack(xs), *datas)
-    B = len(task_idx)
-    state = EnvState(data, jnp.zeros(B, jnp.int32), jnp.asarray(task_idx, jnp.int32), jnp.zeros(B, bool),
-                     jnp.zeros(B, bool), jnp.full(B, -1.0, jnp.float32))
-    try:
-        ref = jax.eval_shape(jax.vmap(env._make_single),
-                             jnp.zeros((B, m.nq), jnp.float32), jnp.zeros(B, jnp.int32))
-        same = jax.tree.structure(ref) == jax.tree.structure(state) and all(
-            a.shape == b.shape and a.dtype == b.dtype for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(state)))
-    except Exception:  # noqa: BLE001 - any doubt: use the env's own reset
-        same = False
-    if not same:
-        log.warning("host-built reset state does not match env.reset's layout; using env.reset (slow compile)")
-        return env.reset(task_idx, seeds, split)
-    return state
-
-
 def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = SCAN_CHUNK,
                        settle_steps: int = 0):
     """A jitted fn(state, expert_state, keys, t0) -> ((state, expert_state), record) running
@@ -275,7 +233,7 @@ def rollout_wave(env, expert, run_chunk, task_idx: np.ndarray, seeds: np.ndarray
     Stops as soon as every episode has succeeded and run `POST_SUCCESS_STEPS` more steps, or
     has failed (`max_steps` steps without success). `run_chunk` must have been made with the
     same `settle_steps`."""
-    state = initial_state(env, task_idx, seeds, split)
+    state = env.reset_host(task_idx, seeds, split)
     es = expert.init(state)
     keys = episode_keys(env, task_idx, seeds)
     parts: list[dict] = []

@@ -3,7 +3,7 @@
     python -m ecot_jax.sim.check --suite core [--split standard|perturb|distractors|all ...]
         [--seeds 20] [--seed-start 0] [--scenes ...] [--workers N] [--json FILE [--resume]]
 
-For each scene, all tasks x seeds run in one batch: reset, `sim.settle_steps` no-op steps,
+For each scene, all tasks x seeds run in one batch: reset (on the host), `sim.settle_steps` no-op steps,
 then up to `sim.max_steps` expert steps (lax.scan chunks; stops when every episode is done);
 an episode succeeds as soon as its goal holds. Several splits reuse one compiled program per
 scene. `--workers N` runs the scenes in N processes (XLA compiles each scene's program on one
@@ -36,19 +36,45 @@ from ecot_jax.workers import balance, run_all
 CHUNK = 20
 
 
-def make_chunk(env, expert):
-    """One jitted program per scene: CHUNK expert+env steps."""
+def make_chunk(env, expert, settle: int = 0):
+    """One jitted program per scene: CHUNK control steps from step t0 of the episode.
+
+    Steps t < settle are the settling no-ops (`env.settle`'s semantics: action
+    [0,0,0,0,0,0,-1], the expert does not advance, and after the last one the step counter
+    and success flags are reset), run by the same program as the expert's steps, so a scene
+    compiles its physics once; the initial states come from `env.reset_host` (no compile)."""
+    import jax.numpy as jnp
+
+    from ecot_jax.sim.env import NOOP
+
+    S = int(settle)
+    noop = jnp.asarray(NOOP, jnp.float32)
 
     @jax.jit
-    def chunk(state, es, key):
-        def body(c, k):
+    def chunk(state, es, key, t0):
+        def body(c, xs):
             st, e = c
-            e, a, _ = expert.act(e, st, k)
-            return (env.step(st, a), e), None
+            k, t = xs
+            e2, a, _ = expert.act(e, st, k)
+            settling = t < S
+            a = jnp.where(settling, noop[None], a)
+            e = jax.tree.map(lambda old, new: jnp.where(settling, old, new), e, e2)
+            prev = st
+            st = env.step(st, a)
+            # an episode that is done (success, or max_steps reached) keeps its result: a chunk
+            # may run past max_steps
+            frozen = prev.done & ~settling
+            st = st._replace(success=jnp.where(frozen, prev.success, st.success),
+                             done=jnp.where(frozen, True, st.done))
+            last = t == S - 1
+            st = st._replace(step=jnp.where(last, 0, st.step), success=st.success & ~last, done=st.done & ~last)
+            return (st, e), None
 
-        (state, es), _ = jax.lax.scan(body, (state, es), jax.random.split(key, CHUNK))
+        ts = t0 + jnp.arange(CHUNK, dtype=jnp.int32)
+        (state, es), _ = jax.lax.scan(body, (state, es), (jax.random.split(key, CHUNK), ts))
         return state, es
 
+    chunk.settle = S
     return chunk
 
 
@@ -56,24 +82,25 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
     """Run every task of env x seeds; returns (success bool[n_tasks, n_seeds], control steps, seconds).
 
     The first chunk (which compiles, unless `chunk` was compiled before) is not timed."""
-    chunk = chunk or make_chunk(env, expert)
+    chunk = chunk or make_chunk(env, expert, settle)
+    if getattr(chunk, "settle", settle) != settle:
+        raise ValueError(f"chunk program was made for settle={chunk.settle}, not {settle}")
     nt = len(env.tasks)
     ti = np.repeat(np.arange(nt), len(seeds))
     sd = np.tile(seeds, nt)
-    state = env.reset(ti, sd, split)
-    state = env.settle(state, settle)
+    state = env.reset_host(ti, sd, split)
     es = expert.init(state)
-    steps, steps_timed, t0 = 0, 0, None
-    while steps < max_steps:
+    t, steps_timed, t0 = 0, 0, None
+    while t < settle + max_steps:
         key, k = jax.random.split(key)
-        state, es = chunk(state, es, k)
+        state, es = chunk(state, es, k, np.int32(t))
         done = np.asarray(state.done | state.success)
         if t0 is None:
             t0 = time.perf_counter()
         else:
             steps_timed += CHUNK
-        steps += CHUNK
-        if done.all():
+        t += CHUNK
+        if t > settle and done.all():
             break
     dt = time.perf_counter() - t0
     succ = np.asarray(state.success).reshape(nt, len(seeds))
@@ -292,7 +319,7 @@ def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, 
         t0 = time.perf_counter()
         env = make_env(suite, scene, cfg.sim)
         ex = make_expert(env)
-        chunk = make_chunk(env, ex)
+        chunk = make_chunk(env, ex, cfg.sim.settle_steps)
         for split in splits:
             # the key depends on (seed_start, scene, split) only, so any scene subset or worker
             # split reproduces the same episodes

@@ -3,6 +3,8 @@
     env = make_env("core", "kitchen_table", sim_cfg)      # one compiled model per scene
     env.mj_model, env.mjx_model, env.tasks, env.task_global_ids, env.object_names
     state = env.reset(task_idx: int32[B], seeds: int32[B], split)   # EnvState, batched
+    state = env.reset_host(task_idx, seeds, split)  # the same, built on the host (no compile;
+                                            # contacts filled in by the first step)
     state = env.settle(state, n)            # n no-op steps [0,0,0,0,0,0,-1], then counters reset
     state = env.step(state, action f32[B,7]) # one 20 Hz control step = `substeps` physics steps
     env.success(state) -> bool[B]           # goal holds now (state.success latches it)
@@ -25,6 +27,7 @@ lax.scan / vmap in callers); the batched methods are jitted vmaps of them.
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any, Callable, NamedTuple, Optional
 
@@ -39,6 +42,8 @@ from ecot_jax.sim import predicates
 from ecot_jax.sim.scenes import (FINGER_JOINTS, FINGER_OPEN, ROBOT_JOINTS, ROBOT_RANGE, TABLE_TOP, HOME,
                                  CompiledScene, build_scene, get_scene)
 from ecot_jax.sim.tasks import SPLIT_SALT, TaskSpec, check_split, get_suite
+
+log = logging.getLogger(__name__)
 
 NOOP = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 
@@ -216,13 +221,74 @@ class Env:
 
     def reset(self, task_idx, seeds, split: str) -> EnvState:
         """Batched reset: task_idx int[B] (into env.tasks), seeds int[B]."""
+        task_idx, seeds = self._reset_args(task_idx, seeds, split)
+        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
+        return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
+
+    def reset_host(self, task_idx, seeds, split: str) -> EnvState:
+        """`reset` for callers that step before they read contacts: no XLA compilation.
+
+        Built on the host: `init_qpos` -> MuJoCo C `mj_forward` -> `mjx.put_data`, stacked in
+        numpy and put on the device once. Positions, velocities, controls, kinematics and the
+        solver's warm start equal `reset`'s (up to float rounding), so the first `step` gives
+        the same state; only the contact list and constraint rows are left in MuJoCo C's form
+        (the next step recomputes them), so predicates that need contact read False until
+        then. Settling (`settle`, or the rollout's own no-op steps) does exactly that. The
+        jitted `reset` is a whole extra physics program per scene, as long to compile as the
+        step itself; falls back to it if the host-built pytree ever differs in layout."""
+        task_idx, seeds = self._reset_args(task_idx, seeds, split)
+        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
+        if self._host_reset_ok():
+            return self._host_reset(qpos, task_idx)
+        return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
+
+    @staticmethod
+    def _reset_args(task_idx, seeds, split: str):
         check_split(split)
         task_idx = np.asarray(task_idx, np.int32).reshape(-1)
         seeds = np.asarray(seeds, np.int64).reshape(-1)
         if task_idx.shape != seeds.shape:
             raise ValueError(f"task_idx {task_idx.shape} and seeds {seeds.shape} must have the same length")
-        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
-        return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
+        return task_idx, seeds
+
+    def _host_reset(self, qpos: np.ndarray, task_idx: np.ndarray) -> EnvState:
+        m = self.mj_model
+        cpu = jax.devices("cpu")[0]
+        datas = []
+        d = mujoco.MjData(m)
+        with jax.default_device(cpu):
+            for q in qpos:
+                mujoco.mj_resetData(m, d)
+                d.qpos[:] = q
+                d.ctrl[:] = 0.0
+                d.ctrl[6:8] = FINGER_OPEN  # fingers open, as _make_single
+                mujoco.mj_forward(m, d)
+                datas.append(jax.tree.map(np.asarray, mjx.put_data(m, d, impl="jax")))
+        data = jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *datas))
+        B = len(task_idx)
+        return EnvState(data, jnp.zeros(B, jnp.int32), jnp.asarray(task_idx, jnp.int32), jnp.zeros(B, bool),
+                        jnp.zeros(B, bool), jnp.full(B, -1.0, jnp.float32))
+
+    def _host_reset_ok(self) -> bool:
+        """Whether the host-built data has exactly the pytree of MJX's own (checked once, by
+        abstract evaluation only); the step programs' scan carries need the same types."""
+        if getattr(self, "_host_layout", None) is None:
+            try:
+                # make_data's layout is forward's (and step's): it only replaces leaves
+                ref = jax.eval_shape(lambda: mjx.make_data(self.mjx_model))
+                q = np.asarray(self.mj_model.qpos0, np.float32)[None]
+                got = jax.tree.map(lambda x: x[0], self._host_reset(q, np.zeros(1, np.int32)).data)
+                self._host_layout = jax.tree.structure(ref) == jax.tree.structure(got) and all(
+                    a.shape == b.shape and a.dtype == b.dtype and getattr(a, "weak_type", False) == getattr(b, "weak_type", False)
+                    for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(got)))
+            except Exception as e:  # noqa: BLE001 - any doubt: use the jitted reset
+                log.debug("host reset layout check failed: %s", e)
+                self._host_layout = False
+            if not self._host_layout:
+                log.warning(
+                    "scene %s: the host-built reset state does not match the jitted reset's layout; "
+                    "using the jitted reset (one more physics program to compile)", self.scene)
+        return bool(self._host_layout)
 
     # -- step ------------------------------------------------------------------------------
     def step_single(self, state: EnvState, action) -> EnvState:

@@ -107,7 +107,7 @@ def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_
     else:
         from ecot_jax.sim.expert import make_expert
 
-        state = env.reset(np.array([task_idx], np.int32), np.array([seed], np.int32), split)
+        state = env.reset_host(np.array([task_idx], np.int32), np.array([seed], np.int32), split)  # stepped next
         if settle:
             state = env.settle(state, settle)
         expert = make_expert(env)
