@@ -309,13 +309,13 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows + [dec, speed, toks]:
         lines.append("| " + " | ".join(row) + " |")
-    lines += ["", "| run | recipe | train steps | final action acc | train wall s | total wall s |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "| run | recipe | train steps | final action acc | level-0 action acc | train wall s | total wall s |",
+              "|---|---|---|---|---|---|---|"]
     for rec in records:
         m = rec["train"].get("metrics", {}) if isinstance(rec["train"], dict) else {}
         lines.append(f"| {rec['name']} | {rec['recipe']} | {rec['train'].get('final_step', '?')} | "
-                     f"{m.get('action_acc', float('nan')):.3f} | {rec.get('train_time_s', 0):.0f} | "
-                     f"{rec.get('wall_time_s', 0):.0f} |")
+                     f"{m.get('action_acc', float('nan')):.3f} | {m.get('action_acc_l0', float('nan')):.3f} | "
+                     f"{rec.get('train_time_s', 0):.0f} | {rec.get('wall_time_s', 0):.0f} |")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")

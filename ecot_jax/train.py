@@ -301,6 +301,16 @@ def loss_and_metrics(logits, tokens, loss_mask, kind):
         metrics[f"{name}_loss"] = (nll * m).sum() / jnp.maximum(cnt, 1.0)
         metrics[f"{name}_acc"] = (correct * m).sum() / jnp.maximum(cnt, 1.0)
         metrics[f"{name}_tokens"] = cnt
+    # Action accuracy per token position after the marker: with the VQ tokenizer the residual
+    # level (0 = coarsest; the finer levels mostly encode the demonstrations' noise), with bins
+    # the action dimension.
+    from ecot_jax.recipes import NUM_ACTION_TOKENS
+
+    is_act = kind == KIND["action"]
+    level = jnp.cumsum(is_act.astype(jnp.int32), axis=1) - 1
+    for k in range(NUM_ACTION_TOKENS):
+        m = mask * (is_act & (level == k)).astype(jnp.float32)
+        metrics[f"action_acc_l{k}"] = (correct * m).sum() / jnp.maximum(m.sum(), 1.0)
     return loss, metrics
 
 
@@ -623,9 +633,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 last_metrics = rec
                 bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
                 if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
-                    log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f reasoning acc %.3f "
-                             "| %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"], m["action_loss"],
-                             m["action_acc"], m["reasoning_acc"], rec["samples_per_s"])
+                    log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f (first token %.3f) "
+                             "reasoning acc %.3f | %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"],
+                             m["action_loss"], m["action_acc"], m["action_acc_l0"], m["reasoning_acc"],
+                             rec["samples_per_s"])
                 t_last, n_last, tok_last = time.perf_counter(), 0, 0
             if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
                 mngr.save(done, args=ocp.args.StandardSave(state))

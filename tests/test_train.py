@@ -66,6 +66,35 @@ def test_model_learns_actions(recipe, data_dir, tmp_path):
     assert recs[-1]["loss"] < recs[0]["loss"]
 
 
+def test_action_accuracy_per_level():
+    """action_acc_lK: teacher-forced accuracy of the K-th action token after the marker."""
+    import jax.numpy as jnp
+
+    from ecot_jax.recipes import KIND, NUM_ACTION_TOKENS
+    from ecot_jax.train import loss_and_metrics
+
+    B, V, n = 3, 16, NUM_ACTION_TOKENS
+    L = 4 + n
+    kind = np.full((B, L), KIND["prompt"], np.int32)
+    kind[:, 3:3 + n] = KIND["action"]
+    kind[:, -1] = KIND["eos"]
+    tokens = np.random.default_rng(0).integers(0, V, (B, L)).astype(np.int32)
+    loss_mask = (kind == KIND["action"]) | (kind == KIND["eos"])
+    logits = np.zeros((B, L, V), np.float32)
+    for t in range(L - 1):  # logits[:, t] predicts token t + 1
+        right = tokens[:, t + 1]
+        wrong = (right + 1) % V
+        level = t + 1 - 3
+        # level 0 always right, level 1 right in row 0 only, the others wrong
+        pick = right if level == 0 else np.where(np.arange(B) == 0, right, wrong) if level == 1 else wrong
+        logits[np.arange(B), t, pick] = 5.0
+    _, m = loss_and_metrics(jnp.asarray(logits), jnp.asarray(tokens), jnp.asarray(loss_mask), jnp.asarray(kind))
+    assert float(m["action_acc_l0"]) == pytest.approx(1.0)
+    assert float(m["action_acc_l1"]) == pytest.approx(1 / 3)
+    assert all(float(m[f"action_acc_l{k}"]) == 0.0 for k in range(2, n))
+    assert float(m["action_acc"]) == pytest.approx(np.mean([float(m[f"action_acc_l{k}"]) for k in range(n)]))
+
+
 def test_resume_gives_the_same_losses(data_dir, tmp_path):
     from ecot_jax.train import train
 

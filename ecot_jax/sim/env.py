@@ -252,11 +252,16 @@ class Env:
         return task_idx, seeds
 
     def _host_reset(self, qpos: np.ndarray, task_idx: np.ndarray) -> EnvState:
+        import contextlib
+
         m = self.mj_model
-        cpu = jax.devices("cpu")[0]
+        try:  # build the per-world pytrees on the host's CPU device, then transfer once
+            on_host = jax.default_device(jax.devices("cpu")[0])
+        except RuntimeError:  # JAX_PLATFORMS without cpu: the default device, one world at a time
+            on_host = contextlib.nullcontext()
         datas = []
         d = mujoco.MjData(m)
-        with jax.default_device(cpu):
+        with on_host:
             for q in qpos:
                 mujoco.mj_resetData(m, d)
                 d.qpos[:] = q
