@@ -277,8 +277,10 @@ class SceneRunner:
 
 
 def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,
-                 rng_seed: int = 0, video: int = 0, expert=None) -> dict:
-    """Run one wave of episodes to success or `max_steps`; returns per-episode results."""
+                 rng_seed: int = 0, video: int = 0, expert=None,
+                 on_chunk: Optional[Callable[[int, int], None]] = None) -> dict:
+    """Run one wave of episodes to success or `max_steps`; returns per-episode results.
+    `on_chunk(steps so far, episodes solved so far)` is called after every executed chunk."""
     import jax
     import jax.numpy as jnp
 
@@ -327,6 +329,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
         newly = now & ~before
         success_step[newly] = t + k_steps
         t += k_steps
+        if on_chunk is not None:
+            on_chunk(t, int(now.sum()))
         if now.all():
             break
     return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
@@ -427,7 +431,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                 sl = slice(w0, w0 + wave)
                 res = run_episodes(runner, policy, tix[sl], sds[sl], split, rng_seed=cfg.train.seed + w0,
                                    video=min(videos_left, len(tix[sl])) if policy_kind != "expert" else 0,
-                                   expert=expert)
+                                   expert=expert,
+                                   on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n))
                 for ti, ok in zip(tix[sl], res["success"]):
                     name = runner.env.tasks[int(ti)].name
                     rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
