@@ -251,15 +251,14 @@ class SceneRunner:
         self._run_chunk = jax.jit(run_chunk)
         self.render = jax.jit(lambda st: self.renderer.render_data(st.data)["rgb"])
 
-    def run_chunk(self, state, actions, succeeded, n_valid: Optional[int] = None):
-        n = actions.shape[1] if n_valid is None else n_valid
-        return self._run_chunk(state, actions, succeeded, np.int32(n))
+    def run_chunk(self, state, actions, succeeded, n_valid: int):
+        return self._run_chunk(state, actions, succeeded, np.int32(n_valid))
 
     def reset(self, task_idx: np.ndarray, seeds: np.ndarray, split: str, chunk: int = 10):
         """Initial states, settled by `sim.settle_steps` no-op steps run `chunk` at a time."""
         import jax.numpy as jnp
 
-        from ecot_jax.sim.env import NOOP
+        from ecot_jax.sim.env import NOOP, end_settle
 
         state = self.env.reset_host(task_idx, seeds, split)
         n = int(self.sim_cfg.settle_steps)
@@ -271,9 +270,7 @@ class SceneRunner:
         ok = jnp.zeros((b,), bool)
         for t in range(0, n, k):
             state, _ = self.run_chunk(state, noop, ok, min(k, n - t))
-        z = jnp.zeros_like(state.step)
-        f = jnp.zeros_like(state.success)
-        return state._replace(step=z, success=f, done=f)
+        return end_settle(state)
 
 
 def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,

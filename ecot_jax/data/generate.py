@@ -170,7 +170,7 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
     import jax
     import jax.numpy as jnp
 
-    from ecot_jax.sim.env import NOOP
+    from ecot_jax.sim.env import NOOP, end_settle, settle_masked
 
     use_body = jnp.asarray(tables.body_ids >= 0)
     body_ids = jnp.asarray(np.maximum(tables.body_ids, 0))
@@ -196,14 +196,9 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
                "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
         k = jnp.maximum(t - S, 0)
         es2, action, clean, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
-        settling = t < S
-        action = jnp.where(settling, noop[None], action)
+        settling, action, es = settle_masked(t, S, action, es, es2)
         label = jnp.where(settling, noop[None], clean) if clean_labels else action
-        es = jax.tree.map(lambda a, b: jnp.where(settling, a, b), es, es2)
-        state = step(state, action)
-        last = t == S - 1
-        state = state._replace(step=jnp.where(last, 0, state.step), success=state.success & ~last,
-                               done=state.done & ~last)
+        state = end_settle(step(state, action), t == S - 1)
         rec.update(action=label, phase=phase, success=state.success)
         return (state, es), rec
 

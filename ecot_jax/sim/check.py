@@ -45,10 +45,9 @@ def make_chunk(env, expert, settle: int = 0):
     compiles its physics once; the initial states come from `env.reset_host` (no compile)."""
     import jax.numpy as jnp
 
-    from ecot_jax.sim.env import NOOP
+    from ecot_jax.sim.env import end_settle, settle_masked
 
     S = int(settle)
-    noop = jnp.asarray(NOOP, jnp.float32)
 
     @jax.jit
     def chunk(state, es, key, t0):
@@ -56,9 +55,7 @@ def make_chunk(env, expert, settle: int = 0):
             st, e = c
             k, t = xs
             e2, a, _ = expert.act(e, st, k)
-            settling = t < S
-            a = jnp.where(settling, noop[None], a)
-            e = jax.tree.map(lambda old, new: jnp.where(settling, old, new), e, e2)
+            settling, a, e = settle_masked(t, S, a, e, e2)
             prev = st
             st = env.step(st, a)
             # an episode that is done (success, or max_steps reached) keeps its result: a chunk
@@ -66,9 +63,7 @@ def make_chunk(env, expert, settle: int = 0):
             frozen = prev.done & ~settling
             st = st._replace(success=jnp.where(frozen, prev.success, st.success),
                              done=jnp.where(frozen, True, st.done))
-            last = t == S - 1
-            st = st._replace(step=jnp.where(last, 0, st.step), success=st.success & ~last, done=st.done & ~last)
-            return (st, e), None
+            return (end_settle(st, t == S - 1), e), None
 
         ts = t0 + jnp.arange(CHUNK, dtype=jnp.int32)
         (state, es), _ = jax.lax.scan(body, (state, es), (jax.random.split(key, CHUNK), ts))

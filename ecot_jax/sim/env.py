@@ -57,6 +57,25 @@ class EnvState(NamedTuple):
     grip: jax.Array  # float32: last gripper command (+1 closed, -1 open)
 
 
+# ---- settling (shared by env.settle and the scanned episode programs) --------------------
+
+
+def end_settle(state: EnvState, where=True) -> EnvState:
+    """After the last settling step (where `where` holds): step counter 0, success/done cleared."""
+    w = jnp.asarray(where, bool)
+    return state._replace(step=jnp.where(w, 0, state.step).astype(state.step.dtype),
+                          success=state.success & ~w, done=state.done & ~w)
+
+
+def settle_masked(t, settle: int, action, es_old, es_new):
+    """Step t of a scanned episode whose first `settle` steps are the settling no-ops:
+    (settling?, the action to execute [B,7], the expert state to keep). While settling the
+    action is NOOP and the expert does not advance."""
+    settling = t < settle
+    action = jnp.where(settling, jnp.asarray(NOOP, jnp.float32)[None], action)
+    return settling, action, jax.tree.map(lambda a, b: jnp.where(settling, a, b), es_old, es_new)
+
+
 # ---- rotation helpers (jittable) -------------------------------------------------------
 
 
@@ -221,8 +240,7 @@ class Env:
 
     def reset(self, task_idx, seeds, split: str) -> EnvState:
         """Batched reset: task_idx int[B] (into env.tasks), seeds int[B]."""
-        task_idx, seeds = self._reset_args(task_idx, seeds, split)
-        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
+        task_idx, qpos = self._initial_qpos(task_idx, seeds, split)
         return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
 
     def reset_host(self, task_idx, seeds, split: str) -> EnvState:
@@ -236,20 +254,19 @@ class Env:
         then. Settling (`settle`, or the rollout's own no-op steps) does exactly that. The
         jitted `reset` is a whole extra physics program per scene, as long to compile as the
         step itself; falls back to it if the host-built pytree ever differs in layout."""
-        task_idx, seeds = self._reset_args(task_idx, seeds, split)
-        qpos = np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
+        task_idx, qpos = self._initial_qpos(task_idx, seeds, split)
         if self._host_reset_ok():
             return self._host_reset(qpos, task_idx)
         return self._make_jit(jnp.asarray(qpos), jnp.asarray(task_idx))
 
-    @staticmethod
-    def _reset_args(task_idx, seeds, split: str):
+    def _initial_qpos(self, task_idx, seeds, split: str) -> tuple[np.ndarray, np.ndarray]:
+        """(task_idx int32[B], initial qpos f32[B, nq]) of a batched reset."""
         check_split(split)
         task_idx = np.asarray(task_idx, np.int32).reshape(-1)
         seeds = np.asarray(seeds, np.int64).reshape(-1)
         if task_idx.shape != seeds.shape:
             raise ValueError(f"task_idx {task_idx.shape} and seeds {seeds.shape} must have the same length")
-        return task_idx, seeds
+        return task_idx, np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
 
     def _host_reset(self, qpos: np.ndarray, task_idx: np.ndarray) -> EnvState:
         import contextlib
@@ -334,9 +351,7 @@ class Env:
         act = jnp.broadcast_to(jnp.asarray(NOOP, jnp.float32), (state.step.shape[0], 7))
         for _ in range(n):
             state = self.step(state, act)
-        z = jnp.zeros_like(state.step)
-        f = jnp.zeros_like(state.success)
-        return state._replace(step=z, success=f, done=f)
+        return end_settle(state)
 
     # -- queries ---------------------------------------------------------------------------
     def success_single(self, state: EnvState):
