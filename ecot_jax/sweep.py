@@ -25,7 +25,8 @@ skipped, so an interrupted sweep resumes where it stopped (a half-trained run re
 its checkpoint). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
 given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the N
 runs share every visible device (small models on one large GPU: each gets 0.9/N of its memory,
-and XLA compiles the N runs' programs on N CPU cores at once).
+and XLA compiles the N runs' programs on N CPU cores at once; a run that fails there gets one
+more try alone, resuming from its checkpoint).
 
 Reports in OUT: `report.md` and `report.csv` (rows: splits; columns: recipe x mode; mean +/-
 standard error, the paper's LIBERO-90 number beside ours where they correspond, and each
@@ -388,8 +389,14 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     shared = first_cfg.sweep.gpus_per_run == 0  # the runs share every visible device
     gpr = 1 if shared else first_cfg.sweep.gpus_per_run
     pending = _longest_first(plan)
-    active: list[tuple[subprocess.Popen, list[int]]] = []
+    active: list[tuple[subprocess.Popen, list[int], dict]] = []
     free = list(range(par * gpr))
+    failed: list[dict] = []
+
+    def command(run):
+        return [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
+                "--no-report", "--serial"] + (["--train-only"] if args.train_only else [])
+
     while pending or active:
         while pending and len(free) >= gpr:
             run = pending.pop(0)
@@ -399,18 +406,28 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
                            XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / par:.3f}")
             else:
                 env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
-            cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
-                   "--no-report", "--serial"] + (["--train-only"] if args.train_only else [])
             log.info("launching %s on %s", run["name"], "the shared device(s)" if shared else f"GPU(s) {gpus}")
             logf = open(os.path.join(out, f"{run['name']}.log"), "a")
-            active.append((subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT), gpus))
+            active.append((subprocess.Popen(command(run), env=env, stdout=logf, stderr=subprocess.STDOUT), gpus,
+                           run))
         time.sleep(2)
-        for p, gpus in list(active):
+        for p, gpus, run in list(active):
             if p.poll() is not None:
-                active.remove((p, gpus))
+                active.remove((p, gpus, run))
                 free += gpus
                 if p.returncode != 0:
-                    log.error("a run exited with code %d (see its log in %s)", p.returncode, out)
+                    log.error("run %s exited with code %d (see %s)", run["name"], p.returncode,
+                              os.path.join(out, f"{run['name']}.log"))
+                    failed.append(run)
+    if shared:
+        # a run that failed beside others (most often out of its share of the memory) gets one more
+        # try alone, with the whole device; it resumes from its last checkpoint
+        for run in failed:
+            log.warning("retrying %s alone on the device", run["name"])
+            with open(os.path.join(out, f"{run['name']}.log"), "a") as logf:
+                rc = subprocess.call(command(run), stdout=logf, stderr=subprocess.STDOUT)
+            if rc != 0:
+                log.error("run %s failed again alone (code %d)", run["name"], rc)
 
 
 @main_wrapper

@@ -95,3 +95,41 @@ def test_smoke_slice_produces_table_and_plot(tmp_path):
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
+
+
+def test_parallel_run_that_fails_is_retried_alone(tmp_path, monkeypatch):
+    """A run that fails while sharing the device (say, out of its memory share) gets one more try
+    alone, without the memory cap; a run that succeeded is not run again."""
+    import subprocess
+
+    from ecot_jax import sweep
+
+    plan = sweep.load_plan(os.path.join(ROOT, "experiments", "smoke.yaml"))
+    plan["runs"] = [r for r in plan["runs"] if r["name"] in ("vla", "ecot")]
+    from ecot_jax.config import apply_override
+
+    for r in plan["runs"]:
+        r["cfg"] = apply_override(apply_override(r["cfg"], "sweep.parallel_runs=2"), "sweep.gpus_per_run=0")
+    launched, retried = [], []
+
+    class FakePopen:
+        def __init__(self, cmd, env=None, **kw):
+            self.name = cmd[cmd.index("--only") + 1]
+            launched.append((self.name, env.get("XLA_PYTHON_CLIENT_MEM_FRACTION")))
+            self.returncode = 1 if self.name == "ecot" else 0
+
+        def poll(self):
+            return self.returncode
+
+    def fake_call(cmd, **kw):
+        retried.append(cmd[cmd.index("--only") + 1])
+        return 0
+
+    monkeypatch.setattr(subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(subprocess, "call", fake_call)
+    monkeypatch.setattr(sweep.time, "sleep", lambda s: None)
+    args = type("A", (), {"train_only": False})()
+    sweep._spawn_parallel(plan, args, str(tmp_path))
+    assert sorted(n for n, _ in launched) == ["ecot", "vla"]
+    assert all(frac == "0.450" for _, frac in launched)
+    assert retried == ["ecot"]
