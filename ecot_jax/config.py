@@ -327,7 +327,70 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
         cfg = Config.from_dict(merged)
     for ov in overrides or []:
         cfg = apply_override(cfg, ov)
+    check_values(cfg)
     return cfg
+
+
+# Bounds on the values of numeric keys: (key, lower, inclusive?). Sizes and counts are >= 1,
+# rates and scales > 0; keys whose 0 means "off" or "all" are >= 0.
+_AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_per_task", "data.gen_batch",
+               "data.chunk", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
+               "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
+               "recipe.max_len", "train.steps", "train.batch_size", "train.grad_accum", "train.log_every",
+               "train.ckpt_every", "train.keep_checkpoints", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs")
+_AT_LEAST_0 = ("sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
+               "train.weight_decay", "train.grad_clip", "train.mesh.shard_threshold", "eval.seed_start",
+               "eval.batch", "eval.temperature", "eval.video", "sweep.gpus_per_run", "tokenizer.vq_commitment",
+               "tokenizer.vq_dead_threshold", "recipe.think_min")
+_POSITIVE = ("sim.physics_dt", "sim.action_pos_scale", "sim.action_rot_scale", "train.learning_rate",
+             "tokenizer.vq_lr")
+_FRACTIONS = {"train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay": (0.0, 1.0, False),
+              "tokenizer.vq_holdout": (0.0, 1.0, False)}  # [lo, hi] or [lo, hi)
+_CHOICES = {"sim.split": ("standard", "perturb", "distractors"), "sim.expert_labels": ("executed", "clean"),
+            "tokenizer.action": ("vq", "bins"), "tokenizer.vq_commit_to": ("each_level", "final"),
+            "train.schedule": ("cosine", "constant"),
+            "eval.split": ("standard", "perturb", "distractors", "all")}
+
+
+def _get(cfg: Config, key: str) -> Any:
+    v: Any = cfg
+    for part in key.split("."):
+        v = getattr(v, part)
+    return v
+
+
+def check_values(cfg: Config) -> None:
+    """Raise `ConfigError` naming the first key whose value is out of range or not a valid choice.
+
+    Run on every loaded config, so a bad `--set` fails before any data is generated or any
+    program compiled; the model's sizes and the recipe's knobs are checked where they are
+    built (`model.layers.validate_model_config`, `recipes.validate_recipe_config`) and the mesh's
+    sizes against the devices there are (`parallel.resolve_mesh_shape`).
+    """
+    for key in _AT_LEAST_1:
+        if _get(cfg, key) < 1:
+            raise ConfigError(f"{key}={_get(cfg, key)!r} must be >= 1")
+    for key in _AT_LEAST_0:
+        if _get(cfg, key) < 0:
+            raise ConfigError(f"{key}={_get(cfg, key)!r} must be >= 0")
+    for key in _POSITIVE:
+        if not _get(cfg, key) > 0:
+            raise ConfigError(f"{key}={_get(cfg, key)!r} must be > 0")
+    for key, (lo, hi, closed) in _FRACTIONS.items():
+        v = _get(cfg, key)
+        if not (lo <= v <= hi if closed else lo <= v < hi):
+            raise ConfigError(f"{key}={v!r} must lie in [{lo:g}, {hi:g}{']' if closed else ')'}")
+    for key, valid in _CHOICES.items():
+        if _get(cfg, key) not in valid:
+            v = _get(cfg, key)
+            raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
+    if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
+        raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
+                          f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
+    sub = 1.0 / (cfg.sim.control_hz * cfg.sim.physics_dt)
+    if abs(sub - round(sub)) > 1e-6 or round(sub) < 1:
+        raise ConfigError(f"sim.physics_dt={cfg.sim.physics_dt:g} must divide the control period "
+                          f"1/sim.control_hz={1.0 / cfg.sim.control_hz:.4g} s into whole substeps")
 
 
 def apply_override(cfg: Config, override: str) -> Config:

@@ -60,6 +60,12 @@ def default_dataset_dir(cfg: Config) -> str:
         name += f"_noise{cfg.sim.expert_noise:g}"
     if cfg.sim.expert_labels != base.expert_labels:
         name += f"_{cfg.sim.expert_labels}"
+    # the other settings that shape a demonstration (rates, episode lengths, action scales)
+    changed = {k: getattr(cfg.sim, k) for k in ("control_hz", "physics_dt", "settle_steps", "max_steps",
+                                                "action_pos_scale", "action_rot_scale")
+               if getattr(cfg.sim, k) != getattr(base, k)}
+    if changed:
+        name += f"_sim{_hash(changed)}"
     return os.path.join(cache_root(), "datasets", name)
 
 
@@ -519,6 +525,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     from ecot_jax.model.vla import model_flops_per_token
     from ecot_jax.parallel import batch_divisor, describe_mesh, host_local_to_global, make_mesh
 
+    t_start = time.time()
     rname = cfg.recipe.name
     if rname not in RECIPES:
         raise UserError(f"recipe {rname!r} is not one of {', '.join(RECIPES)}")
@@ -651,6 +658,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary["final_step"] = int(state["step"]) if state is not None else start_step
     summary["metrics"] = last_metrics
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
+    summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
     if is_main:
         _atomic_write(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
     return summary

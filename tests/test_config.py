@@ -1,5 +1,7 @@
 """Config: presets, YAML round trip, override parsing and every error message."""
 
+import os
+
 import pytest
 
 from ecot_jax.config import (MODEL_PRESETS, PRESETS, Config, ConfigError, apply_override, load_config,
@@ -79,3 +81,40 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     cfg = load_config(yaml_file=str(p))
     assert cfg.train.steps == 5 and cfg.model.width == MODEL_PRESETS["small"]["width"]
     assert cfg.train.batch_size == preset_config("tiny").train.batch_size
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("train.learning_rate=-1", "train.learning_rate=-1.0 must be > 0"),
+    ("train.batch_size=0", "train.batch_size=0 must be >= 1"),
+    ("train.grad_accum=0", "train.grad_accum=0 must be >= 1"),
+    ("train.warmup_steps=-1", "train.warmup_steps=-1 must be >= 0"),
+    ("train.end_lr_fraction=1.5", "train.end_lr_fraction=1.5 must lie in [0, 1]"),
+    ("tokenizer.vq_holdout=1", "tokenizer.vq_holdout=1.0 must lie in [0, 1)"),
+    ("sim.expert_labels=noisy", "valid: executed, clean"),
+    ("sim.split=standrd", "(nearest: standard)"),
+    ("sim.physics_dt=0.03", "into whole substeps"),
+    ("sim.control_hz=0", "sim.control_hz=0 must be >= 1"),
+    ("sim.image_size=100", "multiple of model.patch=16"),
+    ("eval.temperature=-0.5", "eval.temperature=-0.5 must be >= 0"),
+])
+def test_out_of_range_values_are_named(override, needle):
+    """load_config checks every value up front: a bad --set fails before any work starts."""
+    from ecot_jax.config import load_config
+
+    with pytest.raises(ConfigError) as e:
+        load_config(overrides=[override])
+    assert needle in str(e.value)
+    load_config(overrides=["sim.physics_dt=0.01", "sim.image_size=32", "train.mesh.fsdp=-1", "train.mesh.data=1"])  # valid ones pass
+
+
+def test_demonstration_settings_name_their_own_cache():
+    from ecot_jax.config import load_config
+    from ecot_jax.train import default_dataset_dir
+
+    base = default_dataset_dir(load_config())
+    assert os.path.basename(base) == "core_d4_img64_seed0_standard"  # existing caches keep their names
+    names = {base}
+    for ov in ("sim.physics_dt=0.01", "sim.max_steps=200", "sim.action_pos_scale=0.1", "sim.expert_noise=0.1"):
+        names.add(default_dataset_dir(load_config(overrides=[ov])))
+    assert len(names) == 5
+    assert default_dataset_dir(load_config(overrides=["train.steps=7"])) == base  # training keys do not

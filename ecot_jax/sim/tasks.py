@@ -26,6 +26,7 @@ import zlib
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
+from ecot_jax.config import ConfigError
 from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
                                  Item)
 from ecot_jax.sim.scenes import SceneSpec, display_names, get_scene, register_scene
@@ -238,12 +239,18 @@ def register_suite(name: str, tasks: Iterable[TaskSpec]) -> Suite:
     return s
 
 
+class UnknownSuiteError(ConfigError, KeyError):
+    """An unknown suite name: a user error at the command line (and a KeyError for callers)."""
+
+    __str__ = ConfigError.__str__  # the message as is, without KeyError's quotes
+
+
 def get_suite(name: str) -> Suite:
     if name not in _SUITES and name in _LAZY_SUITES:
         importlib.import_module(_LAZY_SUITES[name])
     if name not in _SUITES:
         valid = sorted(set(_SUITES) | set(_LAZY_SUITES))
-        raise KeyError(f"unknown suite {name!r}; valid suites: {', '.join(valid)}")
+        raise UnknownSuiteError(f"unknown suite {name!r}; valid suites: {', '.join(valid)}")
     return _SUITES[name]
 
 
