@@ -23,10 +23,10 @@ Each run trains (`ecot_jax.train.train`) into OUT/runs/NAME and is then evaluate
 its modes and the listed splits into OUT/runs/NAME/eval_MODE. A run whose outputs exist is
 skipped, so an interrupted sweep resumes where it stopped (a half-trained run resumes from
 its checkpoint). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
-given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the N
-runs share every visible device (small models on one large GPU: each gets 0.9/N of its memory,
-and XLA compiles the N runs' programs on N CPU cores at once; a run that fails there gets one
-more try alone, resuming from its checkpoint).
+given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the runs
+share every visible device: one trains at a time, with the device to itself, while up to N-1
+finished runs are evaluated beside it (evaluation is mostly the host's work). A run that fails
+gets one more try alone, resuming from its checkpoint.
 
 Reports in OUT: `report.md` and `report.csv` (rows: splits; columns: recipe x mode; mean +/-
 standard error, the paper's LIBERO-90 number beside ours where they correspond, and each
@@ -152,8 +152,32 @@ def load_plan(path: str) -> dict:
     for s in splits:
         if s not in ("standard", "perturb", "distractors"):
             raise UserError(f"{path}: eval.splits: {s!r} is not one of standard, perturb, distractors")
-    return {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
+    plan = {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
             "data": spec.get("data"), "runs": runs, "path": path}
+    _check_evaluations(plan)
+    return plan
+
+
+def _check_evaluations(plan: dict) -> None:
+    """Every run's evaluation settings, checked before anything trains: a bad seed count, suite
+    or task name would otherwise surface only after the first run's training."""
+    from ecot_jax.config import check_values
+    from ecot_jax.sim.tasks import get_suite
+
+    path = plan["path"]
+    for run in plan["runs"]:
+        for mode in run["modes"]:
+            try:
+                ecfg = _eval_cfg(run["cfg"], plan, mode)
+                check_values(ecfg)
+                suite = get_suite(ecfg.sim.suite)
+            except ConfigError as e:
+                raise UserError(f"{path}: run {run['name']}: evaluation: {e}") from None
+            names = [t.name for t in suite.tasks]
+            bad = [t for t in ecfg.eval.tasks if t not in names]
+            if bad:
+                raise UserError(f"{path}: eval.tasks: {bad} not in the suite {suite.name}; its tasks: "
+                                f"{', '.join(names)}")
 
 
 def estimate(plan: dict) -> list[dict]:
@@ -227,13 +251,15 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
         log.info("[%s] trained already: skipping training", run["name"])
         with open(summary_file) as f:
             summary = json.load(f)
+        train_time = float(summary.get("wall_time_s", 0.0))  # as long as it took where it trained
     else:
         resume = os.path.isdir(os.path.join(run_dir, "checkpoints"))
         summary = train(cfg, data_dir=plan.get("data"), resume=resume)
         did_work = True
-    train_time = time.time() - t0
+        train_time = time.time() - t0
     if train_only:
         return None
+    t_eval = time.time()
     evals = {}
     for mode in run["modes"]:
         eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
@@ -261,8 +287,9 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     if not did_work and os.path.exists(rec_file):  # finished earlier: keep that run's own times
         with open(rec_file) as f:
             return json.load(f)
+    eval_time = time.time() - t_eval
     record = {"name": run["name"], "recipe": run["recipe"], "train": summary, "evals": evals,
-              "wall_time_s": time.time() - t0, "train_time_s": train_time}
+              "wall_time_s": train_time + eval_time, "train_time_s": train_time, "eval_time_s": eval_time}
     with open(rec_file, "w") as f:
         json.dump(record, f, indent=1, default=str)
     return record
@@ -383,51 +410,96 @@ def _longest_first(plan: dict) -> list[dict]:
 
 
 def _spawn_parallel(plan: dict, args, out: str) -> None:
-    """Run each pending run in its own subprocess, `parallel_runs` at a time, on disjoint GPUs."""
+    """Run the pending runs in subprocesses, `sweep.parallel_runs` at a time.
+
+    On disjoint GPUs (`sweep.gpus_per_run` >= 1) each subprocess trains and evaluates one run.
+    On one shared device (`gpus_per_run: 0`) the runs train one at a time, each with the device
+    to itself, while up to `parallel_runs - 1` finished runs are evaluated beside it. Four runs
+    training side by side on one H200 got about 1,800 samples/s between them (2026-12-15), where
+    one alone gets about 4,200; an evaluation spends most of its time compiling its scenes on the
+    host's cores, so it overlaps a training better than another training does (the card still
+    time-slices between the processes while they step). A run that fails gets one more try
+    alone at the end, resuming from its checkpoint.
+    """
     first_cfg: Config = plan["runs"][0]["cfg"]
     par = max(1, first_cfg.sweep.parallel_runs)
-    shared = first_cfg.sweep.gpus_per_run == 0  # the runs share every visible device
-    gpr = 1 if shared else first_cfg.sweep.gpus_per_run
+    shared = first_cfg.sweep.gpus_per_run == 0
     pending = _longest_first(plan)
-    active: list[tuple[subprocess.Popen, list[int], dict]] = []
-    free = list(range(par * gpr))
     failed: list[dict] = []
 
-    def command(run):
-        return [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
-                "--no-report", "--serial"] + (["--train-only"] if args.train_only else [])
+    def launch(run, env, train_only=False):
+        cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
+               "--no-report", "--serial"] + (["--train-only"] if train_only else [])
+        logf = open(os.path.join(out, f"{run['name']}.log"), "a")
+        return subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT)
 
-    while pending or active:
-        while pending and len(free) >= gpr:
-            run = pending.pop(0)
-            gpus, free = free[:gpr], free[gpr:]
-            if shared:  # small models side by side on one device: split its memory between them
-                env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
-                           XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.9 / par:.3f}")
-            else:
-                env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
-            log.info("launching %s on %s", run["name"], "the shared device(s)" if shared else f"GPU(s) {gpus}")
-            logf = open(os.path.join(out, f"{run['name']}.log"), "a")
-            active.append((subprocess.Popen(command(run), env=env, stdout=logf, stderr=subprocess.STDOUT), gpus,
-                           run))
-        time.sleep(2)
-        for p, gpus, run in list(active):
-            if p.poll() is not None:
-                active.remove((p, gpus, run))
-                free += gpus
-                if p.returncode != 0:
-                    log.error("run %s exited with code %d (see %s)", run["name"], p.returncode,
-                              os.path.join(out, f"{run['name']}.log"))
-                    failed.append(run)
+    def finished(p, run, what):
+        if p.returncode != 0:
+            log.error("run %s: %s exited with code %d (see %s)", run["name"], what, p.returncode,
+                      os.path.join(out, f"{run['name']}.log"))
+            failed.append(run)
+            return False
+        return True
+
     if shared:
-        # a run that failed beside others (most often out of its share of the memory) gets one more
-        # try alone, with the whole device; it resumes from its last checkpoint
-        for run in failed:
-            log.warning("retrying %s alone on the device", run["name"])
-            with open(os.path.join(out, f"{run['name']}.log"), "a") as logf:
-                rc = subprocess.call(command(run), stdout=logf, stderr=subprocess.STDOUT)
-            if rc != 0:
-                log.error("run %s failed again alone (code %d)", run["name"], rc)
+        n_eval = max(1, par - 1)
+        train_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.5")
+        eval_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
+                        XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.4 / n_eval:.3f}")
+        training: Optional[tuple] = None
+        to_eval: list[dict] = []
+        evaluating: list[tuple] = []
+        while pending or training or to_eval or evaluating:
+            if training is None and pending:
+                run = pending.pop(0)
+                if os.path.exists(os.path.join(out, "runs", run["name"], "train_summary.json")):
+                    to_eval.append(run)  # trained earlier: straight to evaluation
+                else:
+                    log.info("training %s (alone on the device)", run["name"])
+                    training = (launch(run, train_env, train_only=True), run)
+            if not args.train_only:
+                while to_eval and len(evaluating) < n_eval:
+                    run = to_eval.pop(0)
+                    log.info("evaluating %s beside the training", run["name"])
+                    evaluating.append((launch(run, eval_env), run))
+            else:
+                to_eval.clear()
+            time.sleep(2)
+            if training is not None and training[0].poll() is not None:
+                if finished(training[0], training[1], "training"):
+                    to_eval.append(training[1])
+                training = None
+            for item in list(evaluating):
+                if item[0].poll() is not None:
+                    evaluating.remove(item)
+                    finished(item[0], item[1], "evaluation")
+    else:
+        gpr = first_cfg.sweep.gpus_per_run
+        active: list[tuple] = []
+        free = list(range(par * gpr))
+        while pending or active:
+            while pending and len(free) >= gpr:
+                run = pending.pop(0)
+                gpus, free = free[:gpr], free[gpr:]
+                log.info("launching %s on GPU(s) %s", run["name"], gpus)
+                env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
+                active.append((launch(run, env, train_only=args.train_only), gpus, run))
+            time.sleep(2)
+            for p, gpus, run in list(active):
+                if p.poll() is not None:
+                    active.remove((p, gpus, run))
+                    free += gpus
+                    finished(p, run, "the run")
+    # one more try for each failed run, alone, with the whole device; it resumes where it stopped
+    for run in failed:
+        log.warning("retrying %s alone", run["name"])
+        with open(os.path.join(out, f"{run['name']}.log"), "a") as logf:
+            rc = subprocess.call([sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"],
+                                  "--out", out, "--no-report", "--serial"]
+                                 + (["--train-only"] if args.train_only else []),
+                                 stdout=logf, stderr=subprocess.STDOUT)
+        if rc != 0:
+            log.error("run %s failed again alone (code %d)", run["name"], rc)
 
 
 @main_wrapper
@@ -466,6 +538,10 @@ def main(argv=None):
           f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
     if args.dry_run:
         return 0
+    if plan.get("data") and not os.path.isdir(plan["data"]):
+        raise UserError(f"{args.experiment}: data: {plan['data']} is not a directory; generate it first "
+                        f"(python -m ecot_jax.data.generate --out {plan['data']} ...; see the file's comments) "
+                        f"or set data: null for the built-in default")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "experiment.yaml"), "w") as f:
         with open(args.experiment) as src:

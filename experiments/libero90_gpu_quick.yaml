@@ -1,5 +1,5 @@
-# libero90_gpu.yaml cut down to about 15 minutes on one H100 (the run behind
-# experiments/RESULTS.md):
+# libero90_gpu.yaml cut down to fit, we expect, about 15-20 minutes on one H100 (estimated from
+# one run alone; not yet measured end to end). The run behind experiments/RESULTS.md:
 #   python -m ecot_jax.data.generate --suite libero90 --demos-per-task 10 --set sim.image_size=128 \
 #       --tasks $(python -c "import yaml;print(','.join(yaml.safe_load(open('experiments/libero90_gpu_quick.yaml'))['eval']['tasks']))") \
 #       --workers 4 --out data/libero90_quick
@@ -13,10 +13,11 @@
 #   (1,000 steps reached 3.8% action-token accuracy on 2026-12-12: too little to compare recipes);
 #   the VQ tokenizer 2,000 steps;
 # - evaluation: those 20 tasks x 10 seeds, standard split (200 episodes per test mode);
-# - four runs at a time share the GPU (sweep.parallel_runs: 4, gpus_per_run: 0: each capped at
-#   0.9/4 of the memory; the costliest runs launch first). Four ran out of memory on 2026-12-12,
-#   when a `small` train step at batch 64 and length 512+64 took about 18 GB with XLA's
-#   attention; model.attention=auto now uses cuDNN's, which needs far less.
+# - the runs share the GPU (sweep.parallel_runs: 4, gpus_per_run: 0): one trains at a time with
+#   the card to itself while up to three finished runs are evaluated beside it. On 2026-12-15
+#   four runs trained side by side (the earlier schedule) got ~400-500 samples/s each on an
+#   H200, ~1,800 together, against ~4,200 for one alone; after 14 minutes three of the seven
+#   had trained and none had finished its evaluation.
 name: libero90_gpu_quick
 preset: small
 data: data/libero90_quick

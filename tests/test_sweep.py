@@ -48,6 +48,12 @@ def test_plan_errors(tmp_path):
     p.write_text(yaml.safe_dump({"runs": [{"recipe": "vla", "modes": ["sideways"]}]}))
     with pytest.raises(UserError, match="sideways"):
         load_plan(str(p))
+    # evaluation settings are checked up front, not after the first run has trained
+    for ev, needle in (({"seeds": 0}, "eval.seeds=0"), ({"suite": "nosuch"}, "unknown suite 'nosuch'"),
+                       ({"tasks": ["kitchen_stove/fly"]}, "kitchen_stove/fly")):
+        p.write_text(yaml.safe_dump({"runs": [{"recipe": "vla"}], "eval": ev}))
+        with pytest.raises(UserError, match=needle):
+            load_plan(str(p))
     p.write_text(yaml.safe_dump({"grid": {"recipe": ["vla", "ecot"], "train.seed": [0, 1]}}))
     assert len(load_plan(str(p))["runs"]) == 4
 
@@ -97,28 +103,34 @@ def test_smoke_slice_produces_table_and_plot(tmp_path):
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
 
 
-def test_parallel_run_that_fails_is_retried_alone(tmp_path, monkeypatch):
-    """A run that fails while sharing the device (say, out of its memory share) gets one more try
-    alone, without the memory cap; a run that succeeded is not run again."""
+def test_shared_device_schedule(tmp_path, monkeypatch):
+    """On one shared device the runs train one at a time (each with the device to itself) while
+    finished runs are evaluated beside the training; a run that fails gets one more try alone."""
     import subprocess
 
     from ecot_jax import sweep
-
-    plan = sweep.load_plan(os.path.join(ROOT, "experiments", "smoke.yaml"))
-    plan["runs"] = [r for r in plan["runs"] if r["name"] in ("vla", "ecot")]
     from ecot_jax.config import apply_override
 
+    plan = sweep.load_plan(os.path.join(ROOT, "experiments", "smoke.yaml"))
+    plan["runs"] = [r for r in plan["runs"] if r["name"] in ("vla", "ecot", "dropout")]
     for r in plan["runs"]:
-        r["cfg"] = apply_override(apply_override(r["cfg"], "sweep.parallel_runs=2"), "sweep.gpus_per_run=0")
-    launched, retried = [], []
+        r["cfg"] = apply_override(apply_override(r["cfg"], "sweep.parallel_runs=3"), "sweep.gpus_per_run=0")
+    live, events, retried = [], [], []
 
-    class FakePopen:
+    class FakePopen:  # a subprocess that finishes after three polls
         def __init__(self, cmd, env=None, **kw):
             self.name = cmd[cmd.index("--only") + 1]
-            launched.append((self.name, env.get("XLA_PYTHON_CLIENT_MEM_FRACTION")))
-            self.returncode = 1 if self.name == "ecot" else 0
+            self.kind = "train" if "--train-only" in cmd else "eval"
+            self.polls, self.returncode = 0, None
+            events.append((self.kind, self.name, [(p.kind, p.name) for p in live]))
+            assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == ("0.5" if self.kind == "train" else "0.200")
+            live.append(self)
 
         def poll(self):
+            self.polls += 1
+            if self.polls >= 3 and self.returncode is None:
+                self.returncode = 1 if (self.name, self.kind) == ("ecot", "eval") else 0
+                live.remove(self)
             return self.returncode
 
     def fake_call(cmd, **kw):
@@ -128,8 +140,11 @@ def test_parallel_run_that_fails_is_retried_alone(tmp_path, monkeypatch):
     monkeypatch.setattr(subprocess, "Popen", FakePopen)
     monkeypatch.setattr(subprocess, "call", fake_call)
     monkeypatch.setattr(sweep.time, "sleep", lambda s: None)
-    args = type("A", (), {"train_only": False})()
-    sweep._spawn_parallel(plan, args, str(tmp_path))
-    assert sorted(n for n, _ in launched) == ["ecot", "vla"]
-    assert all(frac == "0.450" for _, frac in launched)
+    sweep._spawn_parallel(plan, type("A", (), {"train_only": False})(), str(tmp_path))
+    trains = [e for e in events if e[0] == "train"]
+    assert [e[1] for e in trains] == [r["name"] for r in sweep._longest_first(plan)]
+    assert all(not any(k == "train" for k, _ in e[2]) for e in trains)  # never two trainings at once
+    evals = [e for e in events if e[0] == "eval"]
+    assert sorted(e[1] for e in evals) == ["dropout", "ecot", "vla"]
+    assert any(any(k == "train" for k, _ in e[2]) for e in evals)  # evaluation beside a training
     assert retried == ["ecot"]

@@ -21,7 +21,7 @@ if [ ! -f "$P/started" ]; then
   rm -rf /tmp/ecot_work && cp -r . /tmp/ecot_work
   date +%s > "$P/started"
   # detached, a stage is not bound by one remote command's 10 minutes: roomier stage limits
-  # (the quick sweep takes about 15 minutes, a reasoning-mode 4,500-episode rollout up to 15)
+  # (the quick sweep needs 15-20 minutes or more, a reasoning-mode 4,500-episode rollout up to 15)
   export T_GEN=${T_GEN:-600} T_SWEEP=${T_SWEEP:-1800} T_ROLLOUT=${T_ROLLOUT:-1080}
   (cd /tmp/ecot_work && OUT="$P/out" ECOT_CACHE="$P/cache" SWEEP_OUT="$P/out/sweep_runs" \
      setsid nohup bash -c 'bash tools/gpu_session.sh "$@"; touch "'"$P"'/done"' _ "$@" \
