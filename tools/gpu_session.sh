@@ -17,6 +17,8 @@
 #   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention), cuBLAS for every GEMM
 #           (no Triton GEMMs), and remat save_attn_out
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
+#   trainrec  small-model step time on real batches of that data (after gen): vla, ecot, thinking,
+#           and a profile of thinking's step
 #   checkgen  check and gen side by side
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
 #   rollout 4,500-episode rollouts of the sweep's vla (direct) and ecot (reason) checkpoints
@@ -108,6 +110,15 @@ stage_trainx() {
     $b --remat save_attn_out --json $OUT/trainx/b64_save_attn_out.json"
 }
 
+# real batches of the quick sweep's data (after gen), alone on the card: vla, ecot and thinking at
+# the sweep's shapes (thinking trained ~5x slower per step than ecot while sharing the card)
+stage_trainrec() {
+  local b="python3 tools/bench_train.py --presets small --batch 64 --seq 512 --image-size 128 --steps 20 \
+    --data data/libero90_quick --set recipe.max_len=512 --set recipe.buckets=[128,256,512]"
+  run trainrec "$T_TRAIN" bash -c "for r in vla ecot thinking; do $b --recipe \$r --json $OUT/trainrec/\$r.json; done; \
+    $b --recipe thinking --profile $OUT/trainrec/prof_thinking --steps 4"
+}
+
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
@@ -122,7 +133,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
+    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
