@@ -460,7 +460,7 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
             if not args.train_only:
                 while to_eval and len(evaluating) < n_eval:
                     run = to_eval.pop(0)
-                    log.info("evaluating %s beside the training", run["name"])
+                    log.info("evaluating %s%s", run["name"], " beside the training" if training else "")
                     evaluating.append((launch(run, eval_env), run))
             else:
                 to_eval.clear()

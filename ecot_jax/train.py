@@ -60,18 +60,31 @@ def default_dataset_dir(cfg: Config) -> str:
         name += f"_noise{cfg.sim.expert_noise:g}"
     if cfg.sim.expert_labels != base.expert_labels:
         name += f"_{cfg.sim.expert_labels}"
-    # the other settings that shape a demonstration (rates, episode lengths, action scales)
-    changed = {k: getattr(cfg.sim, k) for k in ("control_hz", "physics_dt", "settle_steps", "max_steps",
-                                                "action_pos_scale", "action_rot_scale")
-               if getattr(cfg.sim, k) != getattr(base, k)}
+    # the other settings that shape a demonstration (rates, settling, action scales, and an
+    # episode limit above the default: see _generation_cfg)
+    sim = _generation_cfg(cfg).sim
+    changed = {k: getattr(sim, k) for k in ("control_hz", "physics_dt", "settle_steps", "max_steps",
+                                            "action_pos_scale", "action_rot_scale")
+               if getattr(sim, k) != getattr(base, k)}
     if changed:
         name += f"_sim{_hash(changed)}"
     return os.path.join(cache_root(), "datasets", name)
 
 
+def _generation_cfg(cfg: Config) -> Config:
+    """The config the default dataset is generated with: the episode limit is at least the
+    default's, so that short evaluation episodes (`sim.max_steps=40` in experiments/smoke.yaml)
+    do not cut the demonstrations short; a longer limit gives longer demonstrations."""
+    base = type(cfg.sim)().max_steps
+    if cfg.sim.max_steps >= base:
+        return cfg
+    return cfg.replace(sim=dataclasses.replace(cfg.sim, max_steps=base))
+
+
 def ensure_default_dataset(cfg: Config) -> str:
     """Generate the built-in default dataset once; later runs reuse it."""
     path = default_dataset_dir(cfg)
+    cfg = _generation_cfg(cfg)
     if os.path.exists(os.path.join(path, "info.json")):  # info.json is written last
         return path
     import jax

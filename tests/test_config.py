@@ -114,7 +114,13 @@ def test_demonstration_settings_name_their_own_cache():
     base = default_dataset_dir(load_config())
     assert os.path.basename(base) == "core_d4_img64_seed0_standard"  # existing caches keep their names
     names = {base}
-    for ov in ("sim.physics_dt=0.01", "sim.max_steps=200", "sim.action_pos_scale=0.1", "sim.expert_noise=0.1"):
+    for ov in ("sim.physics_dt=0.01", "sim.max_steps=600", "sim.action_pos_scale=0.1", "sim.expert_noise=0.1"):
         names.add(default_dataset_dir(load_config(overrides=[ov])))
     assert len(names) == 5
     assert default_dataset_dir(load_config(overrides=["train.steps=7"])) == base  # training keys do not
+    # short evaluation episodes keep the default demonstrations (generated with the default limit)
+    assert default_dataset_dir(load_config(overrides=["sim.max_steps=40"])) == base
+    from ecot_jax.train import _generation_cfg
+
+    assert _generation_cfg(load_config(overrides=["sim.max_steps=40"])).sim.max_steps == 400
+    assert _generation_cfg(load_config(overrides=["sim.max_steps=600"])).sim.max_steps == 600
