@@ -26,6 +26,9 @@ class ConfigError(ValueError):
     """A user error in a config file or override (exit code 2 at the command line)."""
 
 
+SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
+
+
 # --------------------------------------------------------------------------------------
 # Sections
 # --------------------------------------------------------------------------------------
@@ -331,8 +334,8 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
     return cfg
 
 
-# Bounds on the values of numeric keys: (key, lower, inclusive?). Sizes and counts are >= 1,
-# rates and scales > 0; keys whose 0 means "off" or "all" are >= 0.
+# Bounds on the values of numeric keys, checked by check_values: sizes and counts are >= 1, rates
+# and scales > 0, keys whose 0 means "off" or "all" >= 0; fractions lie in [lo, hi] or [lo, hi).
 _AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_per_task", "data.gen_batch",
                "data.chunk", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
                "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
@@ -345,11 +348,11 @@ _AT_LEAST_0 = ("sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.w
 _POSITIVE = ("sim.physics_dt", "sim.action_pos_scale", "sim.action_rot_scale", "train.learning_rate",
              "tokenizer.vq_lr")
 _FRACTIONS = {"train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay": (0.0, 1.0, False),
-              "tokenizer.vq_holdout": (0.0, 1.0, False)}  # [lo, hi] or [lo, hi)
-_CHOICES = {"sim.split": ("standard", "perturb", "distractors"), "sim.expert_labels": ("executed", "clean"),
+              "tokenizer.vq_holdout": (0.0, 1.0, False)}
+_CHOICES = {"sim.split": SPLITS, "sim.expert_labels": ("executed", "clean"),
             "tokenizer.action": ("vq", "bins"), "tokenizer.vq_commit_to": ("each_level", "final"),
             "train.schedule": ("cosine", "constant"),
-            "eval.split": ("standard", "perturb", "distractors", "all")}
+            "eval.split": SPLITS + ("all",)}
 
 
 def _get(cfg: Config, key: str) -> Any:
@@ -381,16 +384,22 @@ def check_values(cfg: Config) -> None:
         if not (lo <= v <= hi if closed else lo <= v < hi):
             raise ConfigError(f"{key}={v!r} must lie in [{lo:g}, {hi:g}{']' if closed else ')'}")
     for key, valid in _CHOICES.items():
-        if _get(cfg, key) not in valid:
-            v = _get(cfg, key)
+        v = _get(cfg, key)
+        if v not in valid:
             raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
     if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
         raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
                           f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
-    sub = 1.0 / (cfg.sim.control_hz * cfg.sim.physics_dt)
-    if abs(sub - round(sub)) > 1e-6 or round(sub) < 1:
-        raise ConfigError(f"sim.physics_dt={cfg.sim.physics_dt:g} must divide the control period "
-                          f"1/sim.control_hz={1.0 / cfg.sim.control_hz:.4g} s into whole substeps")
+    control_substeps(cfg.sim)
+
+
+def control_substeps(sim: SimConfig) -> int:
+    """Physics steps per control step; ConfigError unless sim.physics_dt divides the control period."""
+    sub = 1.0 / (max(sim.control_hz, 1e-9) * sim.physics_dt) if sim.physics_dt > 0 else 0.0
+    if sim.control_hz <= 0 or abs(sub - round(sub)) > 1e-6 or round(sub) < 1:
+        raise ConfigError(f"sim.physics_dt={sim.physics_dt:g} must divide the control period "
+                          f"1/sim.control_hz={1.0 / max(sim.control_hz, 1):.4g} s into whole substeps")
+    return int(round(sub))
 
 
 def apply_override(cfg: Config, override: str) -> Config:

@@ -35,12 +35,11 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config
+from ecot_jax.config import SPLITS, Config
 
 log = logging.getLogger("ecot_jax.rollout")
 
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)
-SPLITS = ("standard", "perturb", "distractors")
 
 
 # ----------------------------------------------------------------------------------------

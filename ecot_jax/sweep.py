@@ -49,7 +49,7 @@ from typing import Any, Optional
 import yaml
 
 from ecot_jax.cli import UserError, main_wrapper
-from ecot_jax.config import Config, ConfigError, load_config
+from ecot_jax.config import SPLITS, Config, ConfigError, load_config
 
 log = logging.getLogger("ecot_jax.sweep")
 
@@ -150,8 +150,8 @@ def load_plan(path: str) -> dict:
         runs.append({"name": name, "recipe": r["recipe"], "modes": modes, "cfg": cfg})
     splits = ev.get("splits", ["standard"])
     for s in splits:
-        if s not in ("standard", "perturb", "distractors"):
-            raise UserError(f"{path}: eval.splits: {s!r} is not one of standard, perturb, distractors")
+        if s not in SPLITS:
+            raise UserError(f"{path}: eval.splits: {s!r} is not one of {', '.join(SPLITS)}")
     plan = {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
             "data": spec.get("data"), "runs": runs, "path": path}
     _check_evaluations(plan)
@@ -427,11 +427,16 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     pending = _longest_first(plan)
     failed: list[dict] = []
 
+    def command(run, train_only):
+        return [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
+                "--no-report", "--serial"] + (["--train-only"] if train_only else [])
+
+    def logfile(run):
+        return open(os.path.join(out, f"{run['name']}.log"), "a")
+
     def launch(run, env, train_only=False):
-        cmd = [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
-               "--no-report", "--serial"] + (["--train-only"] if train_only else [])
-        logf = open(os.path.join(out, f"{run['name']}.log"), "a")
-        return subprocess.Popen(cmd, env=env, stdout=logf, stderr=subprocess.STDOUT)
+        with logfile(run) as logf:  # the child keeps its own copy of the descriptor
+            return subprocess.Popen(command(run, train_only), env=env, stdout=logf, stderr=subprocess.STDOUT)
 
     def finished(p, run, what):
         if p.returncode != 0:
@@ -493,11 +498,8 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     # one more try for each failed run, alone, with the whole device; it resumes where it stopped
     for run in failed:
         log.warning("retrying %s alone", run["name"])
-        with open(os.path.join(out, f"{run['name']}.log"), "a") as logf:
-            rc = subprocess.call([sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"],
-                                  "--out", out, "--no-report", "--serial"]
-                                 + (["--train-only"] if args.train_only else []),
-                                 stdout=logf, stderr=subprocess.STDOUT)
+        with logfile(run) as logf:
+            rc = subprocess.call(command(run, args.train_only), stdout=logf, stderr=subprocess.STDOUT)
         if rc != 0:
             log.error("run %s failed again alone (code %d)", run["name"], rc)
 

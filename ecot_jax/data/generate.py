@@ -51,7 +51,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config, ConfigError
+from ecot_jax.config import SPLITS, Config, ConfigError
 from ecot_jax.data import annotate
 
 log = logging.getLogger(__name__)
@@ -60,7 +60,6 @@ DEMO_SEED_OFFSET = 1_000_000  # demo seeds live at and above this; evaluation se
 MAX_DEMOS_PER_TASK = 100_000  # seed stride between runs with different --seed
 POST_SUCCESS_STEPS = 8  # steps recorded after the success step (release visible)
 SCAN_CHUNK = 40  # control steps per on-device lax.scan chunk
-SPLITS = ("standard", "perturb", "distractors")
 
 
 def demo_seed(seed: int, demo: int) -> int:

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from ecot_jax.config import SimConfig
+from ecot_jax.config import SimConfig, control_substeps
 from ecot_jax.sim import predicates
 from ecot_jax.sim.scenes import (FINGER_JOINTS, FINGER_OPEN, ROBOT_JOINTS, ROBOT_RANGE, TABLE_TOP, HOME,
                                  CompiledScene, build_scene, get_scene)
@@ -133,11 +133,7 @@ class Env:
             raise KeyError(f"suite {suite!r} has no scene {scene!r}; its scenes: {', '.join(st.scenes)}")
         self.tasks: tuple[TaskSpec, ...] = st.tasks_in_scene(scene)
         self.task_global_ids = tuple(st.tasks.index(t) for t in self.tasks)
-        sub = 1.0 / (sim_cfg.control_hz * sim_cfg.physics_dt)
-        if sim_cfg.control_hz <= 0 or abs(sub - round(sub)) > 1e-6 or round(sub) < 1:
-            raise ValueError(f"sim.physics_dt={sim_cfg.physics_dt} must divide 1/control_hz="
-                             f"{1.0 / max(sim_cfg.control_hz, 1):.4g} s into whole substeps")
-        self.substeps = int(round(sub))
+        self.substeps = control_substeps(sim_cfg)
         rel = []
         for t in self.tasks:
             for a in t.goal:

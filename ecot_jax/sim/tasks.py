@@ -26,12 +26,11 @@ import zlib
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
-from ecot_jax.config import ConfigError
+from ecot_jax.config import SPLITS, ConfigError
 from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
                                  Item)
 from ecot_jax.sim.scenes import SceneSpec, display_names, get_scene, register_scene
 
-SPLITS = ("standard", "perturb", "distractors")
 PERTURB_XY = 0.04  # m added to each side of an init region in perturb / distractors
 PERTURB_YAW = 0.3  # rad added to each side of an init yaw range
 PERTURB_JOINT = 0.02  # joint units added to each side of a fixture joint's init range
