@@ -169,3 +169,35 @@ def test_presets_cli_prints_counts():
     lines = buf.getvalue().strip().splitlines()
     assert [ln.split()[0] for ln in lines[1:]] == ["tiny", "small", "base", "minivla"]
     assert main([]) == 2  # nothing to do -> user error
+
+
+def test_embedding_gradient_sums_repeated_ids_like_a_gather():
+    # embed_lookup's backward pass sums each row's repeated ids before its scatter (padding and
+    # thinking tokens repeat one id hundreds of times); it must equal the gather's gradient
+    from ecot_jax.model.layers import embed_lookup, summed_scatter
+    rng = np.random.RandomState(0)
+    vocab, width = 41, 6
+    table = jnp.asarray(rng.randn(vocab, width), jnp.float32)
+    ids = rng.randint(0, vocab, (5, 64))
+    ids[:, 8:50] = 7          # one id repeated in every row
+    ids[2] = 40               # a row of a single id, the last row of the table
+    ids = jnp.asarray(ids, jnp.int32)
+    w = jnp.asarray(rng.randn(5, 64, width), jnp.float32)
+
+    def loss(t, lookup):
+        return jnp.sum(jnp.sin(lookup(t, ids)) * w)
+
+    want = jax.grad(loss)(table, lambda t, i: jnp.take(t, i, axis=0))
+    got = jax.jit(jax.grad(loss), static_argnums=1)(table, embed_lookup)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(embed_lookup(table, ids)), np.asarray(table[ids]))
+    # the accelerators' path (a CPU keeps the plain scatter), called directly
+    g = jnp.asarray(rng.randn(5, 64, width), jnp.float32)
+    plain = jnp.zeros((vocab, width)).at[ids.reshape(-1)].add(g.reshape(-1, width))
+    np.testing.assert_allclose(np.asarray(jax.jit(summed_scatter, static_argnums=2)(ids, g, vocab)),
+                               np.asarray(plain), rtol=1e-5, atol=1e-5)
+    # bf16 tables get bf16 gradients, summed in float32: 5 * 42 + 64 ones for id 7 and 40
+    g16 = jax.grad(lambda t: jnp.sum(embed_lookup(t, ids).astype(jnp.float32)))(table.astype(jnp.bfloat16))
+    assert g16.dtype == jnp.bfloat16
+    assert float(g16[7, 0]) == float(np.sum(np.asarray(ids) == 7))
+    assert float(g16[40, 0]) == float(np.sum(np.asarray(ids) == 40))

@@ -16,6 +16,8 @@
 #   simprof a profile of the sim step (top kernels)
 #   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention), cuBLAS for every GEMM
 #           (no Triton GEMMs), and remat save_attn_out
+#   embed   tools/bench_embed.py: the embedding gradient under repeated ids, plain scatter-add
+#           against embed_lookup's (thinking tokens and padding repeat one id)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
 #   trainrec  small-model step time on real batches of that data (after gen): vla, ecot, thinking,
 #           and a profile of thinking's step
@@ -119,6 +121,11 @@ stage_trainrec() {
     $b --recipe thinking --profile $OUT/trainrec/prof_thinking --steps 4"
 }
 
+stage_embed() {
+  run embed "$T_TRAIN" python3 tools/bench_embed.py --batch 64 --length 512 --width 384 --repeat 200 \
+    --json "$OUT/embed/embed.json"
+}
+
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
@@ -133,7 +140,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|check|sim|simx|simstove|simprof|render|decode|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simx|simstove|simprof|render|decode|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

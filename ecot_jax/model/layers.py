@@ -36,6 +36,74 @@ def to_dtype(name: str) -> Dtype:
     return DTYPES[name]
 
 
+def _segment_sums_per_row(ids: jax.Array, g: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per row of `ids` [B, L]: sort the ids and sum `g` [B, L, D] over each run of equal ids
+    (a segmented scan). Returns the sorted ids, a mask of each run's last position, and the
+    running sums, which hold each run's total at its last position."""
+    order = jnp.argsort(ids, axis=1)
+    s = jnp.take_along_axis(ids, order, axis=1)
+    x = jnp.take_along_axis(g, order[..., None], axis=1)
+    starts = jnp.concatenate([jnp.ones_like(s[:, :1], bool), s[:, 1:] != s[:, :-1]], axis=1)
+    ends = jnp.concatenate([s[:, 1:] != s[:, :-1], jnp.ones_like(s[:, :1], bool)], axis=1)
+
+    def combine(a, b):
+        fa, va = a
+        fb, vb = b
+        return fa | fb, jnp.where(fb[..., None], vb, va + vb)
+
+    _, runs = jax.lax.associative_scan(combine, (starts, x), axis=1)
+    return s, ends, runs
+
+
+@jax.custom_vjp
+def embed_lookup(table: jax.Array, ids: jax.Array) -> jax.Array:
+    """`table[ids]` (ids [B, L]) whose gradient avoids a contended scatter-add.
+
+    The gradient of a gather is a scatter-add into the table, one update per token. XLA:GPU
+    emits it as an atomic compare-and-swap loop (bf16 always; f32 too since jaxlib 0.10.2,
+    openxla/xla#46225), which serialises when many tokens share an id: padding, and the
+    `thinking` recipe's 50-350 identical thinking tokens per sample, made its train step ~5x
+    slower than `ecot`'s at the same shape. Here each row's repeats are summed first (sort and
+    segmented scan, in float32), so the scatter receives at most one update per distinct id
+    and row, and other positions are dropped as out of range. On a CPU the plain scatter is
+    kept (it is a serial loop there, unslowed by repeats).
+    """
+    return jnp.take(table, ids, axis=0)
+
+
+def _embed_fwd(table, ids):
+    # the empty array carries the table's size and dtype into the backward pass
+    return jnp.take(table, ids, axis=0), (ids, jnp.zeros((table.shape[0], 0), table.dtype))
+
+
+def summed_scatter(ids: jax.Array, g: jax.Array, vocab: int) -> jax.Array:
+    """sum over positions p of g[p] into row ids[p] of a [vocab, D] float32 table, summing each
+    row's repeated ids before the scatter (ids [B, L], g [B, L, D])."""
+    s, ends, runs = _segment_sums_per_row(ids, g.astype(jnp.float32))
+    target = jnp.where(ends, s, vocab)  # out of range: dropped
+    return jnp.zeros((vocab, g.shape[-1]), jnp.float32).at[target.reshape(-1)].add(
+        runs.reshape(-1, g.shape[-1]), mode="drop")
+
+
+def _plain_scatter(ids: jax.Array, g: jax.Array, vocab: int) -> jax.Array:
+    return jnp.zeros((vocab, g.shape[-1]), jnp.float32).at[ids.reshape(-1)].add(
+        g.reshape(-1, g.shape[-1]).astype(jnp.float32))
+
+
+def _embed_bwd(res, g):
+    ids, like = res
+    vocab = like.shape[0]
+    ids2 = ids.reshape(-1, ids.shape[-1]) if ids.ndim > 1 else ids[None]
+    g2 = g.reshape(ids2.shape + g.shape[-1:])
+    # a CPU's scatter is a serial loop that repeats do not slow: it keeps the plain one
+    grad = jax.lax.platform_dependent(ids2, g2, cpu=lambda i, x: _plain_scatter(i, x, vocab),
+                                      default=lambda i, x: summed_scatter(i, x, vocab))
+    return grad.astype(like.dtype), None
+
+
+embed_lookup.defvjp(_embed_fwd, _embed_bwd)
+
+
 def validate_model_config(cfg: ModelConfig) -> None:
     """Raise `ConfigError` naming the bad field when sizes or names are inconsistent."""
     to_dtype(cfg.dtype)

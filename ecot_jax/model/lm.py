@@ -24,7 +24,7 @@ import flax.linen as nn
 
 from ecot_jax.config import ModelConfig
 from ecot_jax.model.layers import (
-    BATCH, EMBED, HEAD_DIM, HEADS, KV_HEADS, LENGTH, MLP, VOCAB, DenseGeneral, RMSNorm, apply_rope,
+    BATCH, EMBED, HEAD_DIM, HEADS, KV_HEADS, LENGTH, MLP, VOCAB, DenseGeneral, RMSNorm, apply_rope, embed_lookup,
     cached_attention, constrain, full_attention, remat_policy, rope_cos_sin, tag, to_dtype)
 
 MODES = ("train", "prefill", "decode")
@@ -124,7 +124,7 @@ class LM(nn.Module):
         embedding = self.param("embed_tokens", nn.with_logical_partitioning(nn.initializers.normal(0.02),
                                                                             (VOCAB, EMBED)),
                                (self.vocab_size, cfg.width), pdt)
-        x = jnp.take(embedding.astype(dt), tokens, axis=0)
+        x = embed_lookup(embedding, tokens.astype(jnp.int32)).astype(dt)
         n_prefix = 0
         if prefix_embeds is not None:
             n_prefix = prefix_embeds.shape[1]

@@ -178,8 +178,12 @@ def _ema_update(state: dict, codes: jax.Array, residuals: jax.Array, key: jax.Ar
     """
     levels, k, _ = state["params"]["codebooks"].shape
     decay = cfg.vq_ema_decay
-    counts = jax.vmap(lambda c: jnp.bincount(c, length=k))(codes.T).astype(jnp.float32)  # [L, K]
-    sums = jax.vmap(lambda c, r: jax.ops.segment_sum(r, c, num_segments=k))(codes.T, residuals.transpose(1, 0, 2))
+    # per-code counts and sums as one-hot contractions rather than scatter-adds: XLA:GPU's
+    # scatter-add serialises on codes that many inputs share (openxla/xla#46225)
+    onehot = jax.nn.one_hot(codes, k, dtype=jnp.float32)  # [N, L, K]
+    counts = jnp.sum(onehot, axis=0)  # [L, K]
+    sums = jnp.einsum("nlk,nld->lkd", onehot, residuals.astype(jnp.float32),
+                      precision=jax.lax.Precision.HIGHEST)
     cluster = decay * state["ema_count"] + (1.0 - decay) * counts
     embed_sum = decay * state["ema_sum"] + (1.0 - decay) * sums
     total = jnp.sum(cluster, -1, keepdims=True)
