@@ -65,6 +65,9 @@ class DataConfig:
     chunk: int = 10  # action chunk length (steps)
     prefetch: int = 2  # batches prepared ahead on a background thread
     drop_no_reasoning: bool = False  # drop steps that carry no reasoning annotation
+    # pool this many steps' batches, sort the pool by layout length and batch neighbours
+    # together (1: off). Less padding for mixed-length recipes; see ecot_jax/data/loader.py
+    group_by_length: int = 1
     # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
     reasoning_generator: Optional[str] = None
 
@@ -337,7 +340,7 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
 # Bounds on the values of numeric keys, checked by check_values: sizes and counts are >= 1, rates
 # and scales > 0, keys whose 0 means "off" or "all" >= 0; fractions lie in [lo, hi] or [lo, hi).
 _AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_per_task", "data.gen_batch",
-               "data.chunk", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
+               "data.chunk", "data.group_by_length", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
                "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
                "recipe.max_len", "train.steps", "train.batch_size", "train.grad_accum", "train.log_every",
                "train.ckpt_every", "train.keep_checkpoints", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs")

@@ -622,6 +622,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                         process_index=jax.process_index(), process_count=jax.process_count(),
                         prefetch=cfg.data.prefetch, start_step=local_start,
                         drop_no_reasoning=cfg.data.drop_no_reasoning, pad_id=toks.text.pad_id,
+                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                         bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
         remaining = stage_steps - local_start
         if stop_after is not None:

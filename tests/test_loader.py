@@ -261,3 +261,43 @@ def test_with_the_real_recipe_layouts(ds, codes):
         if name == "ecot":
             has = ds.has_reasoning[loader.last_info["indices"]]
             assert ((kinds == recipes.KIND["reasoning"]).any(1) == has).all()
+
+
+def test_group_by_length_pools_steps_sorts_and_resumes(ds, codes):
+    g, n_steps = 4, 8
+    plain = take(make(ds, codes), n_steps)
+    grouped_loader = make(ds, codes, group_steps=g)
+    grouped = take(grouped_loader, n_steps)
+
+    def rows(batches, steps):
+        out = []
+        for s in steps:
+            b = batches[s][1]
+            for r in range(len(b["tokens"])):
+                n = int(np.sum(b["kind"][r] != 0))
+                out.append((tuple(b["tokens"][r, :n]), tuple(b["loss_mask"][r, :n]), b["images"][r].tobytes()))
+        return sorted(out)
+
+    # every pool holds exactly the samples (and layout draws) of the same steps ungrouped
+    for q in range(n_steps // g):
+        steps = range(q * g, (q + 1) * g)
+        assert rows(grouped, steps) == rows(plain, steps)
+    # and pads less: batches of neighbouring lengths
+    def pad(batches):
+        return sum(int(np.sum(b["kind"] == 0)) for _, b, _ in batches)
+    assert pad(grouped) < pad(plain)
+    lengths = [[int(np.sum(k != 0)) for k in b["kind"]] for _, b, _ in grouped[:g]]
+    spans = sorted((min(x), max(x)) for x in lengths)
+    assert all(hi1 <= lo2 for (_, hi1), (lo2, _) in zip(spans, spans[1:]))  # disjoint length ranges
+    # resuming mid-pool gives the same batches
+    resumed = take(make(ds, codes, group_steps=g, start_step=g + 1), n_steps - g - 1)
+    assert len(resumed) == n_steps - g - 1
+    for a, b in zip(resumed, grouped[g + 1:]):
+        same(a, b)
+    # processes still take disjoint slices of the same global batch
+    parts = [take(make(ds, codes, group_steps=g, process_index=p, process_count=2), 2) for p in range(2)]
+    for s in range(2):
+        both = np.concatenate([parts[0][s][1]["tokens"][:, :8], parts[1][s][1]["tokens"][:, :8]])
+        np.testing.assert_array_equal(both, grouped[s][1]["tokens"][:, :8])
+    with pytest.raises(ValueError, match="group_steps"):
+        make(ds, codes, group_steps=0)

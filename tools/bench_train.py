@@ -100,7 +100,8 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2))
         layout = recipes.make_layout_fn(recipe, toks.text, cfg.recipe, stage="action" if recipe == "pretrain" else None)
         loader = Loader(ds, layout, batch_size=batch, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
-                        action_codes=toks.action_codes, prefetch=4, pad_id=toks.text.pad_id)
+                        action_codes=toks.action_codes, prefetch=4, pad_id=toks.text.pad_id,
+                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length)
         it = iter(loader)
         for _ in range(3):
             _, b = next(it)

@@ -16,6 +16,15 @@ exactly the batches `s, s+1, ...` of an uninterrupted run, whatever the prefetch
 `normalized_chunks` defaults to the dataset's 10-step chunks (`ds.action_chunks`) normalised
 with `store.normalize` and `ds.stats["action"]` (q01/q99 on all dims but the gripper).
 
+With `group_steps=G > 1` (`data.group_by_length`), the G global batches of steps
+`[qG, (q+1)G)` are pooled: the same samples with the same layout draws, sorted by layout length
+(stably), cut into G batches of neighbouring lengths, and handed out in an order drawn from
+`default_rng([seed, q, G])`. Each step then pads far less when a recipe mixes long and short
+layouts (dropout, scaffold, cotrain); every sample is still seen exactly once per pool, so over
+G steps the data are those of the ungrouped run, but each batch now averages its loss over
+samples of similar length, which weighs short (action-only) samples' tokens more than a mixed
+batch does. A pool is still a pure function of (seed, q): resuming mid-pool is exact.
+
 Each layout is cut to `max_len` (dropping reasoning tokens from the end of the reasoning
 part, then thinking tokens) and the batch is padded (token 0, kind "pad", no loss) to the
 smallest bucket that holds its longest row. Batches are prepared `prefetch` ahead on a
@@ -94,8 +103,11 @@ class Loader:
                  process_index: int = 0, process_count: int = 1, prefetch: int = 2, start_step: int = 0,
                  drop_no_reasoning: bool = False, chunk: int = 10, pad_id: int = 0,
                  bucket_sync: Optional[Callable[[int], int]] = None,
-                 device_put: Optional[Callable[[dict], dict]] = None, stop_step: Optional[int] = None):
+                 device_put: Optional[Callable[[dict], dict]] = None, stop_step: Optional[int] = None,
+                 group_steps: int = 1):
         n = len(dataset)
+        if int(group_steps) < 1:
+            raise ValueError(f"group_steps (data.group_by_length) must be >= 1 (1: no grouping), got {group_steps}")
         if batch_size < 1 or process_count < 1 or not 0 <= process_index < process_count:
             raise ValueError(f"need batch_size >= 1 and 0 <= process_index < process_count, got batch_size="
                              f"{batch_size}, process_index={process_index}, process_count={process_count}")
@@ -137,6 +149,8 @@ class Loader:
         self.start_step = int(start_step)
         self.stop_step = stop_step
         self.prefetch = max(0, int(prefetch))
+        self.group_steps = int(group_steps)
+        self._pool_cache: tuple[int, list] = (-1, [])
         # padding accounting over the batches handed out so far
         self._pad_tokens = 0
         self._all_tokens = 0
@@ -167,11 +181,53 @@ class Loader:
                 "action_codes": self.action_codes[i], "action_chunk": self.normalized_chunks[i],
                 "episode": int(ds.step_episode[i]), "step": int(ds.step_in_episode[i])}
 
+    def _layout(self, i: int, src_step: int, row: int, image, episode: Optional[int] = None,
+                step_in: Optional[int] = None, codes=None, chunk=None):
+        """Sample `i` laid out with the draw of global row `row` of batch `src_step`, cut to
+        max_len: (tokens, loss_mask, kind, truncated?)."""
+        ds = self.dataset
+        ep = int(ds.step_episode[i]) if episode is None else episode
+        sample = {"image": image, "instruction": self._instructions[ep], "reasoning": ds.reasoning(i),
+                  "action_codes": self.action_codes[i] if codes is None else codes,
+                  "action_chunk": self.normalized_chunks[i] if chunk is None else chunk, "episode": ep,
+                  "step": int(ds.step_in_episode[i]) if step_in is None else step_in}
+        lay = self.layout_fn(sample, np.random.default_rng([self.seed, int(src_step), int(row)]))
+        tok, lm, kd = lay.tokens, lay.loss_mask, lay.kind
+        if not (len(tok) == len(lm) == len(kd)):
+            raise ValueError(f"layout of step {i}: tokens/loss_mask/kind lengths differ "
+                             f"({len(tok)}, {len(lm)}, {len(kd)})")
+        cut = False
+        if len(tok) > self.max_len:
+            tok, lm, kd, n_cut = fit_length(np.asarray(tok), np.asarray(lm), np.asarray(kd), self.max_len)
+            cut = n_cut > 0
+        return tok, lm, kd, cut
+
+    def _pool(self, q: int) -> list:
+        """The G global batches of pool q (see the module docstring): per batch, its rows as
+        (dataset index, laid-out sample)."""
+        if self._pool_cache[0] == q:
+            return self._pool_cache[1]
+        g, b = self.group_steps, self.batch_size
+        entries = []
+        for s in range(q * g, (q + 1) * g):
+            for j, i in enumerate(self.global_indices(s).tolist()):
+                entries.append((i, self._layout(i, s, j, self.dataset.images[i])))
+        order = sorted(range(len(entries)), key=lambda e: len(entries[e][1][0]))  # stable
+        batches = [[entries[e] for e in order[k * b:(k + 1) * b]] for k in range(g)]
+        perm = np.random.default_rng([self.seed, int(q), g]).permutation(g)
+        pool = [batches[k] for k in perm]
+        self._pool_cache = (q, pool)
+        return pool
+
     def make_batch(self, step: int) -> tuple[dict, dict]:
         """This process's host batch for global step `step`, and its info (lengths, padding)."""
-        idx = self.global_indices(step)
         rows = self.local_rows()
-        local = idx[rows.start:rows.stop]
+        grouped = None
+        if self.group_steps > 1:
+            grouped = self._pool(step // self.group_steps)[step % self.group_steps][rows.start:rows.stop]
+            local = np.asarray([i for i, _ in grouped], np.int64)
+        else:
+            local = self.global_indices(step)[rows.start:rows.stop]
         ds = self.dataset
         b = len(local)
         order = np.argsort(local, kind="stable")  # gather images in file order (memmap friendly)
@@ -184,17 +240,12 @@ class Loader:
         layouts = []
         truncated = 0
         for r, i in enumerate(local.tolist()):
-            sample = {"image": images[r], "instruction": self._instructions[episodes[r]],
-                      "reasoning": ds.reasoning(i), "action_codes": codes[r], "action_chunk": chunks[r],
-                      "episode": episodes[r], "step": steps_in[r]}
-            lay = self.layout_fn(sample, np.random.default_rng([self.seed, int(step), rows.start + r]))
-            tok, lm, kd = lay.tokens, lay.loss_mask, lay.kind
-            if not (len(tok) == len(lm) == len(kd)):
-                raise ValueError(f"layout of step {i}: tokens/loss_mask/kind lengths differ "
-                                 f"({len(tok)}, {len(lm)}, {len(kd)})")
-            if len(tok) > self.max_len:
-                tok, lm, kd, cut = fit_length(np.asarray(tok), np.asarray(lm), np.asarray(kd), self.max_len)
-                truncated += cut > 0
+            if grouped is not None:
+                tok, lm, kd, cut = grouped[r][1]
+            else:
+                tok, lm, kd, cut = self._layout(i, step, rows.start + r, images[r], episodes[r], steps_in[r],
+                                                codes[r], chunks[r])
+            truncated += cut
             layouts.append((tok, lm, kd))
         longest = max(len(t) for t, _, _ in layouts)
         length = pick_bucket(longest, self.buckets)
@@ -303,14 +354,3 @@ class Loader:
             self._stop.set()
         except Exception:
             pass
-
-
-def make_loader(cfg, dataset: Dataset, layout_fn, action_codes: np.ndarray, batch_size: int,
-                normalized_chunks: Optional[np.ndarray] = None, start_step: int = 0,
-                process_index: int = 0, process_count: int = 1, **kw) -> Loader:
-    """A Loader from a `Config` (data.seed, data.prefetch, data.chunk, data.drop_no_reasoning,
-    recipe.buckets, recipe.max_len); `batch_size` is the global batch (already doubled for cotrain)."""
-    return Loader(dataset, layout_fn, batch_size=batch_size, seed=cfg.data.seed, buckets=cfg.recipe.buckets,
-                  max_len=cfg.recipe.max_len, action_codes=action_codes, normalized_chunks=normalized_chunks,
-                  process_index=process_index, process_count=process_count, prefetch=cfg.data.prefetch,
-                  start_step=start_step, drop_no_reasoning=cfg.data.drop_no_reasoning, chunk=cfg.data.chunk, **kw)
