@@ -113,7 +113,8 @@ stage_trainx() {
 }
 
 # real batches of the quick sweep's data (after gen), alone on the card: vla, ecot and thinking at
-# the sweep's shapes (thinking trained ~5x slower per step than ecot while sharing the card)
+# the sweep's shapes (thinking trained ~5x slower per step than ecot in session 7, before
+# embed_lookup: this checks the fix; the profile shows what remains)
 stage_trainrec() {
   local b="python3 tools/bench_train.py --presets small --batch 64 --seq 512 --image-size 128 --steps 20 \
     --data data/libero90_quick --set recipe.max_len=512 --set recipe.buckets=[128,256,512]"

@@ -62,8 +62,9 @@ def embed_lookup(table: jax.Array, ids: jax.Array) -> jax.Array:
     The gradient of a gather is a scatter-add into the table, one update per token. XLA:GPU
     emits it as an atomic compare-and-swap loop (bf16 always; f32 too since jaxlib 0.10.2,
     openxla/xla#46225), which serialises when many tokens share an id: padding, and the
-    `thinking` recipe's 50-350 identical thinking tokens per sample, made its train step ~5x
-    slower than `ecot`'s at the same shape. Here each row's repeats are summed first (sort and
+    `thinking` recipe's 50-350 identical thinking tokens per sample: the likely reason its train
+    step ran ~5x slower than `ecot`'s at the same shape on a GPU (tools/BENCHMARKS.md; not yet
+    measured after this change). Here each row's repeats are summed first (sort and
     segmented scan, in float32), so the scatter receives at most one update per distinct id
     and row, and other positions are dropped as out of range. On a CPU the plain scatter is
     kept (it is a serial loop there, unslowed by repeats).
