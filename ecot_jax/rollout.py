@@ -35,7 +35,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import SPLITS, Config
+from ecot_jax.config import SPLITS, Config, ConfigError
 
 log = logging.getLogger("ecot_jax.rollout")
 
@@ -371,11 +371,11 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
                             "or pass --checkpoint DIR")
     suite = get_suite(cfg.sim.suite)
-    names = [t.name for t in suite.tasks]
-    wanted = set(ev.tasks) if ev.tasks else set(names)
-    unknown = wanted - set(names)
-    if unknown:
-        raise UserError(f"--tasks: unknown task(s) {sorted(unknown)}; the suite {suite.name} has: {', '.join(names)}")
+    try:
+        suite.check_task_names(ev.tasks)
+    except ConfigError as e:
+        raise UserError(f"--tasks: {e}") from None
+    wanted = set(ev.tasks) if ev.tasks else {t.name for t in suite.tasks}
     if ev.workers > 1:
         from ecot_jax.workers import task_groups
 

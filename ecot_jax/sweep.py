@@ -170,14 +170,9 @@ def _check_evaluations(plan: dict) -> None:
             try:
                 ecfg = _eval_cfg(run["cfg"], plan, mode)
                 check_values(ecfg)
-                suite = get_suite(ecfg.sim.suite)
+                get_suite(ecfg.sim.suite).check_task_names(ecfg.eval.tasks)
             except ConfigError as e:
                 raise UserError(f"{path}: run {run['name']}: evaluation: {e}") from None
-            names = [t.name for t in suite.tasks]
-            bad = [t for t in ecfg.eval.tasks if t not in names]
-            if bad:
-                raise UserError(f"{path}: eval.tasks: {bad} not in the suite {suite.name}; its tasks: "
-                                f"{', '.join(names)}")
 
 
 def estimate(plan: dict) -> list[dict]:

@@ -135,6 +135,7 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     ("eval.seeds=0", "eval.seeds"), ("eval.batch=-1", "eval.batch"), ("eval.video=-2", "eval.video"),
     ("eval.max_new_tokens=0", "max_new_tokens"), ("eval.mode=sideways", "sideways"),
     ("eval.split=upside", "upside"), ("eval.workers=0", "eval.workers"),
+    ("eval.tasks=[kitchen_stove/fly]", r"--tasks: unknown task\(s\) \['kitchen_stove/fly'\] in the suite core"),
 ])
 def test_bad_eval_settings_are_named(override, match, tmp_path):
     from ecot_jax.cli import UserError

@@ -440,11 +440,11 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
         generator = annotate.load_generator(cfg.data.reasoning_generator)
     except ValueError as e:
         raise UserError(str(e)) from None
-    all_names = [t.name for t in st.tasks]
     if tasks is not None:
-        unknown = [t for t in tasks if t not in all_names]
-        if unknown:
-            raise UserError(f"unknown task {unknown[0]!r} in suite {suite!r}; valid: {', '.join(all_names)}")
+        try:
+            st.check_task_names(tasks)
+        except ConfigError as e:
+            raise UserError(str(e)) from None
     selected = [t for t in st.tasks if tasks is None or t.name in tasks]
     if not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers {workers!r} must be an integer >= 1")

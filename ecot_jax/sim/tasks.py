@@ -215,6 +215,13 @@ class Suite:
                 seen.append(t.scene)
         return tuple(seen)
 
+    def check_task_names(self, names: Iterable[str]) -> None:
+        """Raise `ConfigError` naming every name that is not a task of this suite, and its tasks."""
+        known = [t.name for t in self.tasks]
+        bad = [n for n in names if n not in known]
+        if bad:
+            raise ConfigError(f"unknown task(s) {bad} in the suite {self.name}; its tasks: {', '.join(known)}")
+
     def tasks_in_scene(self, scene: str) -> tuple[TaskSpec, ...]:
         out = tuple(t for t in self.tasks if t.scene == scene)
         if not out:
