@@ -181,21 +181,14 @@ class Loader:
                 "action_codes": self.action_codes[i], "action_chunk": self.normalized_chunks[i],
                 "episode": int(ds.step_episode[i]), "step": int(ds.step_in_episode[i])}
 
-    def _layout(self, i: int, src_step: int, row: int, image, episode: Optional[int] = None,
-                step_in: Optional[int] = None, codes=None, chunk=None):
-        """Sample `i` laid out with the draw of global row `row` of batch `src_step`, cut to
+    def _layout(self, sample: dict, src_step: int, row: int):
+        """`sample` laid out with the draw of global row `row` of batch `src_step`, cut to
         max_len: (tokens, loss_mask, kind, truncated?)."""
-        ds = self.dataset
-        ep = int(ds.step_episode[i]) if episode is None else episode
-        sample = {"image": image, "instruction": self._instructions[ep], "reasoning": ds.reasoning(i),
-                  "action_codes": self.action_codes[i] if codes is None else codes,
-                  "action_chunk": self.normalized_chunks[i] if chunk is None else chunk, "episode": ep,
-                  "step": int(ds.step_in_episode[i]) if step_in is None else step_in}
         lay = self.layout_fn(sample, np.random.default_rng([self.seed, int(src_step), int(row)]))
         tok, lm, kd = lay.tokens, lay.loss_mask, lay.kind
         if not (len(tok) == len(lm) == len(kd)):
-            raise ValueError(f"layout of step {i}: tokens/loss_mask/kind lengths differ "
-                             f"({len(tok)}, {len(lm)}, {len(kd)})")
+            raise ValueError(f"layout of episode {sample['episode']}, step {sample['step']}: tokens/loss_mask/kind "
+                             f"lengths differ ({len(tok)}, {len(lm)}, {len(kd)})")
         cut = False
         if len(tok) > self.max_len:
             tok, lm, kd, n_cut = fit_length(np.asarray(tok), np.asarray(lm), np.asarray(kd), self.max_len)
@@ -211,7 +204,7 @@ class Loader:
         entries = []
         for s in range(q * g, (q + 1) * g):
             for j, i in enumerate(self.global_indices(s).tolist()):
-                entries.append((i, self._layout(i, s, j, self.dataset.images[i])))
+                entries.append((i, self._layout(self.sample(i), s, j)))  # images stay unread
         order = sorted(range(len(entries)), key=lambda e: len(entries[e][1][0]))  # stable
         batches = [[entries[e] for e in order[k * b:(k + 1) * b]] for k in range(g)]
         perm = np.random.default_rng([self.seed, int(q), g]).permutation(g)
@@ -233,20 +226,19 @@ class Loader:
         order = np.argsort(local, kind="stable")  # gather images in file order (memmap friendly)
         images = np.empty((b,) + tuple(ds.images.shape[1:]), np.uint8)
         images[order] = ds.images[local[order]]
-        codes = self.action_codes[local]
-        chunks = self.normalized_chunks[local]
-        episodes = ds.step_episode[local].tolist()
-        steps_in = ds.step_in_episode[local].tolist()
-        layouts = []
-        truncated = 0
-        for r, i in enumerate(local.tolist()):
-            if grouped is not None:
-                tok, lm, kd, cut = grouped[r][1]
-            else:
-                tok, lm, kd, cut = self._layout(i, step, rows.start + r, images[r], episodes[r], steps_in[r],
-                                                codes[r], chunks[r])
-            truncated += cut
-            layouts.append((tok, lm, kd))
+        if grouped is not None:  # laid out when the pool was sorted
+            laid = [lay for _, lay in grouped]
+        else:
+            codes = self.action_codes[local]
+            chunks = self.normalized_chunks[local]
+            episodes = ds.step_episode[local].tolist()
+            steps_in = ds.step_in_episode[local].tolist()
+            laid = [self._layout({"image": images[r], "instruction": self._instructions[episodes[r]],
+                                  "reasoning": ds.reasoning(i), "action_codes": codes[r], "action_chunk": chunks[r],
+                                  "episode": episodes[r], "step": steps_in[r]}, step, rows.start + r)
+                    for r, i in enumerate(local.tolist())]
+        truncated = sum(cut for *_, cut in laid)
+        layouts = [(tok, lm, kd) for tok, lm, kd, _ in laid]
         longest = max(len(t) for t, _, _ in layouts)
         length = pick_bucket(longest, self.buckets)
         tokens = np.full((b, length), self.pad_id, np.int32)

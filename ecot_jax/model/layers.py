@@ -94,7 +94,7 @@ def _plain_scatter(ids: jax.Array, g: jax.Array, vocab: int) -> jax.Array:
 def _embed_bwd(res, g):
     ids, like = res
     vocab = like.shape[0]
-    ids2 = ids.reshape(-1, ids.shape[-1]) if ids.ndim > 1 else ids[None]
+    ids2 = ids.reshape(-1, ids.shape[-1])  # rows of tokens ([L] -> [1, L])
     g2 = g.reshape(ids2.shape + g.shape[-1:])
     # a CPU's scatter is a serial loop that repeats do not slow: it keeps the plain one
     grad = jax.lax.platform_dependent(ids2, g2, cpu=lambda i, x: _plain_scatter(i, x, vocab),
