@@ -2,8 +2,9 @@
 
 Each tool builds its parser with `make_parser`, which adds `--config FILE`, `--preset NAME`,
 repeated `--set a.b.c=value` and `--out DIR`; `resolve_config` turns them into a `Config`
-and prints it. `main_wrapper` turns `UserError`/`ConfigError` into a one-line message and
-exit code 2 (no traceback); any other exception is a bug and keeps its traceback.
+and prints it. `main_wrapper` turns `UserError`/`ConfigError`, an unreadable dataset and the
+operating system's refusals on a path into a one-line message and exit code 2 (no traceback;
+ECOT_DEBUG=1 shows it); any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -104,6 +105,26 @@ def die(msg: str, code: int = 2) -> None:
     raise SystemExit(code)
 
 
+def user_message(e: BaseException) -> Optional[str]:
+    """The one-line message for an error caused by the user's files, else None (a bug).
+
+    Covers unreadable datasets (`DatasetError`) and the operating system's refusals on a path
+    (no such file, not a directory, is a directory, exists, permission denied)."""
+    from ecot_jax.data.store import DatasetError
+
+    if isinstance(e, DatasetError):
+        return str(e)
+    if isinstance(e, (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)):
+        if e.filename is not None:
+            what = {FileNotFoundError: "no such file or directory", NotADirectoryError: "not a directory (a file "
+                    "stands where a directory is needed)", IsADirectoryError: "is a directory, not a file",
+                    FileExistsError: "already exists", PermissionError: "permission denied"}
+            kind = next((v for k, v in what.items() if isinstance(e, k)), e.strerror)
+            return f"{e.filename}: {kind}"
+        return str(e)
+    return None
+
+
 def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[Optional[list[str]]], int]:
     """Run a CLI main: user errors -> one line + exit 2; bugs keep their traceback."""
 
@@ -115,6 +136,12 @@ def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[O
             rc = fn(argv)
         except (UserError, ConfigError) as e:
             print(f"error: {e}", file=sys.stderr)
+            return 2
+        except Exception as e:  # a bad dataset or path given by the user: one line, no traceback
+            msg = user_message(e)
+            if msg is None or os.environ.get("ECOT_DEBUG") == "1":
+                raise
+            print(f"error: {msg}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)

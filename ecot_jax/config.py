@@ -286,9 +286,9 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 
 def preset_config(name: str) -> Config:
     """The `Config` of a named preset."""
-    if name not in PRESETS:
+    if not isinstance(name, str) or name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}"
-                          + _nearest_hint(name, PRESETS))
+                          + _nearest_hint(str(name), PRESETS))
     d: dict[str, Any] = {"preset": name}
     for section, vals in PRESETS[name].items():
         d[section] = dict(vals)
@@ -314,6 +314,11 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
                 file_dict = yaml.safe_load(f) or {}
         except FileNotFoundError:
             raise ConfigError(f"config file not found: {yaml_file}") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config file {yaml_file} is a directory; give a YAML file") from None
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"config file {yaml_file} is not UTF-8 text ({e.reason} at byte {e.start}); "
+                              f"give a YAML file") from None
         except yaml.YAMLError as e:
             raise ConfigError(f"config file {yaml_file} is not valid YAML: {e}") from None
         if not isinstance(file_dict, dict):
@@ -324,7 +329,7 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
         base = cfg.to_dict()
         model_preset = (file_dict.get("model") or {}).get("preset") if isinstance(file_dict.get("model"), dict) else None
         if model_preset is not None:
-            if model_preset not in MODEL_PRESETS:
+            if not isinstance(model_preset, str) or model_preset not in MODEL_PRESETS:
                 raise ConfigError(f"model.preset: unknown model preset {model_preset!r}; valid: "
                                   f"{', '.join(MODEL_PRESETS)}" + _nearest_hint(str(model_preset), MODEL_PRESETS))
             base["model"].update(MODEL_PRESETS[model_preset])
@@ -343,7 +348,12 @@ _AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_
                "data.chunk", "data.group_by_length", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
                "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
                "recipe.max_len", "train.steps", "train.batch_size", "train.grad_accum", "train.log_every",
-               "train.ckpt_every", "train.keep_checkpoints", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs")
+               "train.ckpt_every", "train.keep_checkpoints", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs",
+               "tokenizer.bins", "model.patch", "model.vit_width", "model.vit_depth", "model.vit_heads", "model.vit_mlp",
+               "model.width", "model.depth", "model.heads", "model.kv_heads", "model.mlp")
+_AT_MOST = {"tokenizer.vq_codes": 4096, "tokenizer.bins": 4096}
+_AT_MOST_WHY = {"tokenizer.vq_codes": "each code is a token of the vocabulary; MiniVLA uses 256",
+                "tokenizer.bins": "each bin is a token of the vocabulary; OpenVLA uses 256"}
 _AT_LEAST_0 = ("sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
                "train.weight_decay", "train.grad_clip", "train.mesh.shard_threshold", "eval.seed_start",
                "eval.batch", "eval.temperature", "eval.video", "sweep.gpus_per_run", "tokenizer.vq_commitment",
@@ -373,6 +383,10 @@ def check_values(cfg: Config) -> None:
     built (`model.layers.validate_model_config`, `recipes.validate_recipe_config`) and the mesh's
     sizes against the devices there are (`parallel.resolve_mesh_shape`).
     """
+    _check_finite(cfg.to_dict(), "")
+    for key, hi in _AT_MOST.items():
+        if _get(cfg, key) > hi:
+            raise ConfigError(f"{key}={_get(cfg, key)!r} must be <= {hi} ({_AT_MOST_WHY[key]})")
     for key in _AT_LEAST_1:
         if _get(cfg, key) < 1:
             raise ConfigError(f"{key}={_get(cfg, key)!r} must be >= 1")
@@ -394,6 +408,17 @@ def check_values(cfg: Config) -> None:
         raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
                           f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
     control_substeps(cfg.sim)
+
+
+def _check_finite(d: dict, prefix: str) -> None:
+    """NaN or infinity in any float setting is an error (every bound check would pass NaN)."""
+    import math
+
+    for k, v in d.items():
+        if isinstance(v, dict):
+            _check_finite(v, f"{prefix}{k}.")
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{prefix}{k}={v!r} must be a finite number")
 
 
 def control_substeps(sim: SimConfig) -> int:

@@ -408,7 +408,7 @@ def parse_mode(mode: str | Mode) -> Mode:
         return Mode(m, 0)
     if m.startswith("thinking:"):
         n = m[len("thinking:"):]
-        if n.isdigit() and int(n) >= 1:
+        if n.isascii() and n.isdigit() and int(n) >= 1:
             return Mode("thinking", int(n))
         raise ConfigError(f"decoding mode {mode!r}: N in thinking:N must be a positive integer, e.g. thinking:200")
     raise ConfigError(f"unknown decoding mode {mode!r}; valid: direct, reason, thinking:N (e.g. thinking:200)")
@@ -506,23 +506,33 @@ def _load_tokenizer(args, ds, cfg):
     from ecot_jax.tokenize.text import TextTokenizer
     from ecot_jax.cli import UserError
 
-    path = args.tokenizer or os.path.join(args.data, "tokenizers", "text")
-    if args.tokenizer or os.path.isdir(path):
+    from ecot_jax.train import tokenizer_cache_paths
+
+    trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
+    path = args.tokenizer or trained
+    if args.tokenizer or os.path.isfile(os.path.join(path, "tokenizer.json")) or cfg.tokenizer.text_path:
         try:
             return TextTokenizer.load(path)
         except (FileNotFoundError, ValueError) as e:
             raise UserError(f"--tokenizer {path}: {e}") from None
-    log.info("no tokenizer given or cached in %s: training a BPE of %d on the dataset's texts",
-             path, cfg.tokenizer.text_vocab)
-    return TextTokenizer.train(ds.texts(), cfg.tokenizer.text_vocab)
+    log.warning("no text tokenizer for these settings in %s (training fits and caches it there): fitting a BPE "
+                "of %d on the dataset's texts, as training would", path, cfg.tokenizer.text_vocab)
+    n_codes = cfg.tokenizer.vq_codes if cfg.tokenizer.action == "vq" else cfg.tokenizer.bins
+    return TextTokenizer.train(ds.texts(), cfg.tokenizer.text_vocab, num_action_codes=n_codes)
 
 
-def _action_codes_fn(args, ds, tokenizer):
-    """step index -> 7 codes: the dataset's precomputed codes, else 256-bin codes of the action."""
+def _action_codes_fn(args, ds, tokenizer, cfg):
+    """step index -> 7 codes: the codes training uses (the VQ's, cached in DATA/tokenizers by the
+    trainer; or the bin tokenizer's), else, before any VQ was fitted, 7 bins of the step's action."""
     from ecot_jax.cli import UserError
+    from ecot_jax.train import tokenizer_cache_paths
 
-    path = os.path.join(args.data, "tokenizers", "action_codes.npy")
-    if os.path.isfile(path):
+    _, vq_dir = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
+    path = os.path.join(vq_dir, "action_codes.npy") if vq_dir else ""
+    if vq_dir and not os.path.isfile(path):
+        log.warning("no VQ action tokenizer for these settings in %s yet (training fits it): showing each "
+                    "step's action as 7 bin codes instead of the VQ's codes", vq_dir)
+    if path and os.path.isfile(path):
         codes = np.load(path, mmap_mode="r")
         if codes.ndim != 2 or codes.shape[1] != NUM_ACTION_TOKENS or len(codes) != len(ds):
             raise UserError(f"{path} has shape {codes.shape}; expected ({len(ds)}, {NUM_ACTION_TOKENS})")
@@ -555,6 +565,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     recipe = check_recipe_name(cfg.recipe.name)
     if args.n < 1:
         raise UserError(f"--n must be >= 1, got {args.n}")
+    if args.json:  # checked before any layout is printed
+        parent = os.path.dirname(os.path.abspath(args.json))
+        if os.path.isdir(args.json) or not os.path.isdir(parent) or not os.access(parent, os.W_OK):
+            raise UserError(f"--json {args.json}: cannot write a file there (give a file path in an existing, "
+                            f"writable directory)")
     stage = args.stage
     if recipe == "pretrain" and stage is None:
         stage = "reasoning"
@@ -575,7 +590,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if len(ds) == 0:
         raise UserError(f"--data {args.data}: the dataset has no steps")
     tokenizer = _load_tokenizer(args, ds, cfg)
-    codes_of = _action_codes_fn(args, ds, tokenizer)
+    codes_of = _action_codes_fn(args, ds, tokenizer, cfg)
     layout_fn = make_layout_fn(recipe, tokenizer, cfg.recipe, stage=stage, with_info=True)
     buckets = effective_buckets(cfg.recipe)
     rng = np.random.default_rng(args.seed)

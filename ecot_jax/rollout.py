@@ -83,7 +83,8 @@ class CheckpointPolicy:
         from ecot_jax.parallel import make_mesh
         from ecot_jax.config import MeshConfig
 
-        run_dir = _run_dir(ckpt_dir)
+        run_dir, path_step = _split_checkpoint(ckpt_dir)
+        step = path_step if step is None else step
         assets = os.path.join(run_dir, "assets")
         if not os.path.isdir(assets):
             raise UserError(f"--checkpoint {ckpt_dir}: no assets/ directory (not a checkpoint written by ecot_jax.train)")
@@ -113,6 +114,9 @@ class CheckpointPolicy:
         mesh = make_mesh(cfg.train.mesh)
         trainer = Trainer(cfg, self.text.vocab_size, max(cfg.train.steps, 1), mesh)
         mngr = checkpoint_manager(run_dir, cfg)
+        if step is not None and step not in mngr.all_steps():
+            raise UserError(f"--checkpoint {ckpt_dir}: no step {step} in {run_dir}/checkpoints; steps there: "
+                            f"{', '.join(map(str, sorted(mngr.all_steps()))) or 'none'}")
         step = step if step is not None else mngr.latest_step()
         if step is None:
             raise UserError(f"--checkpoint {ckpt_dir}: no checkpoint steps in {run_dir}/checkpoints")
@@ -185,12 +189,21 @@ class CheckpointPolicy:
 
 
 def _run_dir(path: str) -> str:
+    return _split_checkpoint(path)[0]
+
+
+def _split_checkpoint(path: str) -> tuple[str, Optional[int]]:
+    """--checkpoint RUN | RUN/checkpoints | RUN/checkpoints/STEP -> (RUN, STEP or None: the latest)."""
     path = os.path.abspath(path)
     if os.path.basename(path) == "checkpoints":
-        return os.path.dirname(path)
+        return os.path.dirname(path), None
     if os.path.basename(os.path.dirname(path)) == "checkpoints":
-        return os.path.dirname(os.path.dirname(path))
-    return path
+        step = os.path.basename(path)
+        if not step.isdigit():
+            raise UserError(f"--checkpoint {path}: {step!r} is not a checkpoint step; give the run directory, "
+                            f"its checkpoints/ or checkpoints/STEP")
+        return os.path.dirname(os.path.dirname(path)), int(step)
+    return path, None
 
 
 def latest_run(root: str = "runs") -> Optional[str]:
@@ -650,7 +663,7 @@ def build_parser():
     p.add_argument("--seeds", type=int, default=None, help="trials per task (default eval.seeds = 50)")
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default 0)")
     p.add_argument("--split", default=None, help="standard | perturb | distractors | all")
-    p.add_argument("--tasks", nargs="*", default=None, help="task names (default: all)")
+    p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="task names (default: all)")
     p.add_argument("--mode", default=None, help="direct | reason | thinking:N (default: the recipe's own)")
     p.add_argument("--policy", default="checkpoint", choices=("checkpoint", "expert", "noop"))
     p.add_argument("--batch", type=int, default=None, help="environments per wave (default: a whole scene)")

@@ -41,6 +41,7 @@ import json
 import logging
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -93,6 +94,34 @@ def _overrides(d: Optional[dict]) -> list[str]:
     return out
 
 
+def _mapping(value: Any, where: str) -> dict:
+    """`value` as a dict (None -> {}); UserError if the YAML gave something else."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise UserError(f"{where} must be a mapping (key: value lines), got {type(value).__name__} {value!r}")
+    return dict(value)
+
+
+def _str_list(value: Any, where: str) -> Optional[list[str]]:
+    """A list of strings; a single string is a one-item list (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        return [value]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, (str, int, float)) for v in value):
+        raise UserError(f"{where} must be a list of names, e.g. [a, b], got {value!r}")
+    return [str(v) for v in value]
+
+
+_NAME_OK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.,:=+-]*$")
+
+
+def _safe_name(name: str) -> str:
+    """A generated run name as a directory name: characters other than [A-Za-z0-9_.,:=+-] become '-'."""
+    return re.sub(r"[^A-Za-z0-9_.,:=+-]+", "-", name).strip("-.") or "run"
+
+
 def load_plan(path: str) -> dict:
     """Parse an experiment file into {name, eval, data, runs: [{name, recipe, modes, cfg}]}."""
     try:
@@ -100,13 +129,34 @@ def load_plan(path: str) -> dict:
             spec = yaml.safe_load(f) or {}
     except FileNotFoundError:
         raise UserError(f"experiment file not found: {path}") from None
+    except IsADirectoryError:
+        raise UserError(f"experiment file {path} is a directory; give a YAML file (see experiments/)") from None
+    except UnicodeDecodeError as e:
+        raise UserError(f"experiment file {path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+    except yaml.YAMLError as e:
+        raise UserError(f"experiment file {path} is not valid YAML: {e}") from None
     if not isinstance(spec, dict):
         raise UserError(f"{path}: expected a mapping at the top level")
     _check_keys(spec, TOP_KEYS, path)
-    ev = dict(spec.get("eval") or {})
+    for key in ("set", "sweep"):
+        spec[key] = _mapping(spec.get(key), f"{path}: {key}")
+    ev = _mapping(spec.get("eval"), f"{path}: eval")
     _check_keys(ev, EVAL_KEYS, f"{path}: eval")
-    runs_spec = list(spec.get("runs") or [])
-    grid = spec.get("grid")
+    for key in ("splits", "tasks"):
+        if key in ev:
+            ev[key] = _str_list(ev[key], f"{path}: eval.{key}")
+    runs_spec = spec.get("runs")
+    if runs_spec is None:
+        runs_spec = []
+    if not isinstance(runs_spec, list):
+        raise UserError(f"{path}: runs must be a list of runs (lines starting with '- '), each a mapping "
+                        f"like {{name: vla, recipe: vla, modes: [direct]}}; got {type(runs_spec).__name__}")
+    for i, r in enumerate(runs_spec):
+        if not isinstance(r, dict):
+            raise UserError(f"{path}: runs[{i}] must be a mapping like {{name: vla, recipe: vla, modes: [direct]}}, "
+                            f"got {r!r}")
+    runs_spec = [dict(r) for r in runs_spec]
+    grid = _mapping(spec.get("grid"), f"{path}: grid")
     if grid:
         keys = list(grid)
         for combo in itertools.product(*[grid[k] if isinstance(grid[k], list) else [grid[k]] for k in keys]):
@@ -118,7 +168,9 @@ def load_plan(path: str) -> dict:
                     run["set"][k] = v
             if "name" not in run:
                 parts = [str(run.get("recipe", "run"))] + [f"{k.split('.')[-1]}{v}" for k, v in run["set"].items()]
-                run["name"] = "_".join(parts)
+                if "modes" in grid:  # a grid over modes: the mode tells the runs apart
+                    parts += [str(m) for m in (_str_list(run.get("modes"), f"{path}: grid.modes") or [])]
+                run["name"] = _safe_name("_".join(parts))
             runs_spec.append(run)
     if not runs_spec:
         raise UserError(f"{path}: no runs (give 'runs:' and/or 'grid:')")
@@ -129,9 +181,13 @@ def load_plan(path: str) -> dict:
         if "recipe" not in r:
             raise UserError(f"{path}: run {r.get('name', '?')} has no recipe")
         name = str(r.get("name") or r["recipe"])
+        if not _NAME_OK.match(name) or ".." in name:
+            raise UserError(f"{path}: run name {name!r}: a run's name is its directory under OUT/runs; use "
+                            f"letters, digits and _ . , : = + - (no '/' or '..'), starting with a letter or digit")
         if name in seen:
             raise UserError(f"{path}: two runs are named {name!r}; names must be unique")
         seen.add(name)
+        r["set"] = _mapping(r.get("set"), f"{path}: run {name}: set")
         try:
             cfg = load_config(preset=r.get("preset") or spec.get("preset") or "tiny",
                               overrides=_overrides(spec.get("set")) + _overrides(spec.get("sweep") and
@@ -141,14 +197,14 @@ def load_plan(path: str) -> dict:
             raise UserError(f"{path}: run {name}: {e}") from None
         from ecot_jax import recipes
 
-        modes = [str(m) for m in (r.get("modes") or [recipes.default_mode(r["recipe"])])]
+        modes = _str_list(r.get("modes"), f"{path}: run {name}: modes") or [recipes.default_mode(r["recipe"])]
         for m in modes:
             try:
                 recipes.parse_mode(m)
             except ValueError as e:
                 raise UserError(f"{path}: run {name}: {e}") from None
         runs.append({"name": name, "recipe": r["recipe"], "modes": modes, "cfg": cfg})
-    splits = ev.get("splits", ["standard"])
+    splits = ev.get("splits") or ["standard"]
     for s in splits:
         if s not in SPLITS:
             raise UserError(f"{path}: eval.splits: {s!r} is not one of {', '.join(SPLITS)}")
@@ -242,6 +298,18 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     summary_file = os.path.join(run_dir, "train_summary.json")
     t0 = time.time()
     did_work = False
+    if os.path.isdir(os.path.join(run_dir, "assets")):  # trained (or begun) earlier: with these settings?
+        from ecot_jax.train import ConfigMismatch, check_resume_config
+
+        try:
+            data = plan.get("data")
+            check_resume_config(run_dir, cfg if not data else cfg.replace(
+                data=__import__("dataclasses").replace(cfg.data, path=os.path.abspath(data))),
+                ignore_data_path=not data, strict=True)
+        except ConfigMismatch as e:
+            raise UserError(f"{plan['path']}: run {run['name']}: {run_dir} holds a run trained with other "
+                            f"settings than the file's ({e.diffs}); delete {run_dir} to train it again, or "
+                            f"use another --out") from None
     if os.path.exists(summary_file):
         log.info("[%s] trained already: skipping training", run["name"])
         with open(summary_file) as f:
@@ -259,7 +327,10 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     for mode in run["modes"]:
         eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
         res_file = os.path.join(eval_dir, "results.json")
-        if os.path.exists(res_file):
+        stale = os.path.exists(res_file) and _stale_eval(res_file, _eval_cfg(cfg, plan, mode), plan)
+        if stale:
+            log.info("[%s] %s was evaluated with other settings (%s): evaluating again", run["name"], mode, stale)
+        if os.path.exists(res_file) and not stale:
             log.info("[%s] %s evaluated already: skipping", run["name"], mode)
         else:
             did_work = True
@@ -288,6 +359,23 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     with open(rec_file, "w") as f:
         json.dump(record, f, indent=1, default=str)
     return record
+
+
+def _stale_eval(res_file: str, ecfg: Config, plan: dict) -> str:
+    """'' if the results in `res_file` were produced with the evaluation settings `ecfg` and the
+    plan's splits ask for, else what differs."""
+    with open(res_file) as f:
+        res = json.load(f)
+    want = {"suite": ecfg.sim.suite, "mode": ecfg.eval.mode, "seeds": ecfg.eval.seeds,
+            "seed_start": ecfg.eval.seed_start}
+    diff = [f"{k} {res.get(k)!r} -> {v!r}" for k, v in want.items() if k in res and res.get(k) != v]
+    if set(res.get("splits", {})) != set(plan["splits"]):
+        diff.append(f"splits {sorted(res.get('splits', {}))} -> {sorted(plan['splits'])}")
+    if ecfg.eval.tasks:
+        done = {t for sp in res.get("splits", {}).values() for t in sp.get("tasks", {})}
+        if done != set(ecfg.eval.tasks):
+            diff.append(f"{len(done)} tasks -> {len(ecfg.eval.tasks)} other tasks")
+    return "; ".join(diff)
 
 
 def _fmt(mean, se):
@@ -506,7 +594,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m ecot_jax.sweep", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("experiment", help="experiment YAML file (see experiments/)")
-    p.add_argument("--only", nargs="*", default=None, help="run only these run names")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME", help="run only these run names")
     p.add_argument("--dry-run", action="store_true", help="print the plan and estimated cost, run nothing")
     p.add_argument("--out", default=None, help="output dir (default runs/sweeps/<name>)")
     p.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)

@@ -125,6 +125,17 @@ def _hash(obj: Any) -> str:
     return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
+def tokenizer_cache_paths(cfg: Config, cache: str) -> tuple[str, str]:
+    """(text tokenizer dir, VQ dir or '') that `cfg` trains with, cached under `cache`
+    (DATA/tokenizers): keyed by the tokenizer settings, so runs with the same settings share them."""
+    tc = cfg.tokenizer
+    text_dir = tc.text_path or os.path.join(cache, f"text-v{tc.text_vocab}-c{tc.vq_codes if tc.action == 'vq' else tc.bins}")
+    if tc.action != "vq":
+        return text_dir, ""
+    vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
+    return text_dir, tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
+
+
 @dataclasses.dataclass
 class Tokenizers:
     text: Any  # TextTokenizer
@@ -166,11 +177,10 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     first = jax.process_index() == 0
 
     # -- text ------------------------------------------------------------------------------
+    text_dir, action_dir = tokenizer_cache_paths(cfg, cache)
     if tc.text_path:
-        text_dir = tc.text_path
         text = TextTokenizer.load(text_dir)
     else:
-        text_dir = os.path.join(cache, f"text-v{tc.text_vocab}-c{tc.vq_codes if tc.action == 'vq' else tc.bins}")
         if not os.path.exists(os.path.join(text_dir, "tokenizer.json")) and first:
             log.info("fitting the text BPE (vocab %d) on the dataset's instructions and reasoning", tc.text_vocab)
             num_codes = tc.vq_codes if tc.action == "vq" else tc.bins
@@ -189,8 +199,6 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
         from ecot_jax.tokenize.bins import normalize
         from ecot_jax.tokenize.vq import VQTokenizer
 
-        vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
-        action_dir = tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
         codes_file = os.path.join(action_dir, "action_codes.npy")
         if not os.path.exists(codes_file):
             # Every process takes part: orbax saves are collective in multi-process runs, and the
@@ -224,7 +232,6 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
         from ecot_jax.tokenize.bins import BinTokenizer
 
         action = BinTokenizer(ds.stats, n_bins=tc.bins)
-        action_dir = ""
         action_codes = np.asarray(action.encode(np.asarray(ds.actions)), np.int32)
     else:
         raise UserError(f"tokenizer.action={tc.action!r}: valid values are 'vq' and 'bins'")
@@ -278,13 +285,14 @@ def make_optimizer(cfg: Config, steps: int):
     import optax
 
     t = cfg.train
-    warmup = min(t.warmup_steps, max(steps - 1, 0))
+    # warmup of at least one step, and a decay of at least one step after it (a 1-step stage too)
+    warmup = max(1, min(t.warmup_steps, max(steps - 1, 0)))
     if t.schedule == "cosine":
-        sched = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, max(warmup, 1), max(steps, warmup + 1),
+        sched = optax.warmup_cosine_decay_schedule(0.0, t.learning_rate, warmup, max(steps, warmup + 1),
                                                    end_value=t.learning_rate * t.end_lr_fraction)
     elif t.schedule == "constant":
-        sched = optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, max(warmup, 1)),
-                                      optax.constant_schedule(t.learning_rate)], [max(warmup, 1)])
+        sched = optax.join_schedules([optax.linear_schedule(0.0, t.learning_rate, warmup),
+                                      optax.constant_schedule(t.learning_rate)], [warmup])
     else:
         raise UserError(f"train.schedule={t.schedule!r}: valid values are 'cosine' and 'constant'")
     import jax
@@ -363,14 +371,33 @@ class Trainer:
         self._step_fns: dict = {}
 
     # -- state -------------------------------------------------------------------------------
-    def init_params(self, seed: int):
+    def init_params(self, seed: int, keep_rows: Optional[int] = None):
+        """Fresh parameters; with `model.init_from`, the LM's come from that Hugging Face
+        checkpoint (embedding rows [0, keep_rows) copied, the rest new; see model.weights)."""
         import jax
         import flax.linen as nn
 
         def init(key):
             return nn.meta.unbox(self.model.init(key, *self._init_args))["params"]
 
-        return jax.jit(init, out_shardings=self.param_shardings)(jax.random.PRNGKey(seed))
+        params = jax.jit(init, out_shardings=self.param_shardings)(jax.random.PRNGKey(seed))
+        src = self.cfg.model.init_from
+        if not src:
+            return params
+        from ecot_jax.model.weights import load_hf_lm, merge_lm_params, read_hf_config
+
+        v_hf = int(read_hf_config(src).get("vocab_size") or self.vocab)
+        keep = min(self.vocab, v_hf) if keep_rows is None else min(int(keep_rows), self.vocab, v_hf)
+        lm = load_hf_lm(src, self.cfg.model, self.vocab, keep_rows=keep, seed=seed)
+        merged = merge_lm_params({"params": params}, lm)["params"]  # LM leaves now host numpy (checked)
+
+        def place(value, sharding):  # every process holds the whole checkpoint: take its shards
+            if isinstance(value, np.ndarray):
+                return jax.make_array_from_callback(value.shape, sharding, lambda idx: value[idx])
+            return value
+
+        log.info("model.init_from: LM parameters loaded from %s (%d embedding rows kept)", src, keep)
+        return jax.tree_util.tree_map(place, merged, self.param_shardings)
 
     def init_state(self, params):
         import jax
@@ -543,6 +570,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     if rname not in RECIPES:
         raise UserError(f"recipe {rname!r} is not one of {', '.join(RECIPES)}")
     out = cfg.out or os.path.join("runs", rname)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserError(f"--out {out} is a file; give a directory for the run")
     cfg = cfg.replace(out=out)
     is_main = jax.process_index() == 0
     os.makedirs(out, exist_ok=True)
@@ -559,7 +588,40 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     if cfg.sim.image_size != img_h:
         log.info("dataset images are %dx%d: setting sim.image_size=%d", img_h, img_w, img_h)
         cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=img_h))
-    toks = prepare_tokenizers(cfg, ds, data_dir, out)
+    if cfg.model.init_from:
+        from ecot_jax.model.weights import apply_hf_config
+
+        cfg = cfg.replace(model=apply_hf_config(cfg.model, cfg.model.init_from))
+        log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
+                 cfg.model.init_from, cfg.model.width, cfg.model.depth, cfg.model.heads, cfg.model.kv_heads,
+                 cfg.model.mlp)
+        if not cfg.tokenizer.text_path:
+            log.warning("model.init_from without tokenizer.text_path: the checkpoint's embedding rows are kept "
+                        "for the ids of a BPE fitted on this dataset, which are not the checkpoint's tokens; set "
+                        "tokenizer.text_path to the checkpoint's tokenizer.json to keep its vocabulary")
+
+    # Everything that can refuse the run is checked before OUT is written to: a refused or
+    # mismatched resume leaves an existing run's assets and config as they were.
+    mngr = checkpoint_manager(out, cfg)
+    start_step = 0
+    latest = mngr.latest_step()
+    if not resume and latest is not None:
+        raise UserError(f"{out}/checkpoints already holds step {latest}; pass --resume to continue "
+                        f"or choose another --out")
+    if resume and latest is None:
+        log.info("--resume: no checkpoint in %s/checkpoints, starting from scratch", out)
+    if resume and latest is not None:
+        start_step = int(latest)
+        check_resume_config(out, cfg)
+
+    try:
+        toks = prepare_tokenizers(cfg, ds, data_dir, out)
+    except FileNotFoundError as e:  # tokenizer.text_path / vq_path naming no tokenizer
+        raise UserError(f"tokenizer: {e}") from None
+    except ValueError as e:
+        if not (cfg.tokenizer.text_path or cfg.tokenizer.vq_path):
+            raise
+        raise UserError(f"tokenizer (tokenizer.text_path / tokenizer.vq_path): {e}") from None
     if is_main:
         write_assets(out, cfg, toks, ds)
         log.info("dataset %s (%d steps, %d episodes); config saved to %s", data_dir, len(ds), ds.num_episodes,
@@ -576,16 +638,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     total_steps = sum(s for _, s in stages)
     log.info("recipe %s: stages %s; global batch %d; mesh %s", rname, stages, global_batch, describe_mesh(mesh))
 
-    mngr = checkpoint_manager(out, cfg)
-    start_step = 0
-    latest = mngr.latest_step() if resume else None
-    if resume and latest is None:
-        log.info("--resume: no checkpoint in %s/checkpoints, starting from scratch", out)
-    if latest is not None:
-        start_step = int(latest)
-    elif not resume and mngr.latest_step() is not None:
-        raise UserError(f"{out}/checkpoints already holds step {mngr.latest_step()}; pass --resume to continue "
-                        f"or choose another --out")
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main)
     pf = peak_flops()
     n_img = (cfg.sim.image_size // cfg.model.patch) ** 2
@@ -607,7 +659,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 log.info("resuming from step %d", start_step)
                 state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
             else:
-                state = trainer.init_state(trainer.init_params(cfg.train.seed))
+                state = trainer.init_state(trainer.init_params(cfg.train.seed, keep_rows=toks.text.bpe_vocab_size))
         if int(state["step"]) == stage_start and stage_idx > 0:
             # New stage (pretrain stage 2): parameters carry over, the optimiser starts fresh.
             log.info("stage %s: fresh optimiser from the previous stage's parameters", stage_name)
@@ -670,12 +722,94 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     mngr.wait_until_finished()
     mlog.close()
     summary["final_step"] = int(state["step"]) if state is not None else start_step
-    summary["metrics"] = last_metrics
+    # a resumed run that had already finished logs nothing new: report its last logged metrics
+    summary["metrics"] = last_metrics or last_logged_metrics(out, summary["final_step"])
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
     summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
     if is_main:
         _atomic_write(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
     return summary
+
+
+# Keys that may differ between a run's checkpoints and a --resume of it: output, logging,
+# checkpointing, device layout, padding and evaluation settings (the default dataset's settings
+# are covered by data.path). The optimisation and batching keys may change with a warning (e.g.
+# more steps); anything else (the model, the recipe, the tokenizers, the data) would continue
+# the checkpoint as another run, so it is refused.
+_RESUME_FREE = ("out", "preset", "eval.", "sweep.", "sim.", "train.log_every", "train.ckpt_every",
+                "train.keep_checkpoints", "train.async_checkpoint", "train.tensorboard", "train.mesh.",
+                "data.prefetch", "data.suite", "data.demos_per_task", "data.gen_batch", "data.seed",
+                "data.reasoning_generator", "model.attention", "model.remat", "model.decode_unroll",
+                "model.init_from", "recipe.buckets")
+_RESUME_WARN = ("train.", "data.group_by_length", "data.drop_no_reasoning")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+class ConfigMismatch(UserError):
+    """A run directory's checkpoints were trained with a different config; `diffs` says how."""
+
+    def __init__(self, msg: str, diffs: str):
+        super().__init__(msg)
+        self.diffs = diffs
+
+
+def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, strict: bool = False) -> None:
+    """Refuse a --resume whose config would continue OUT's checkpoints as a different run
+    (`ConfigMismatch` naming each differing key); warn about changed optimisation settings
+    (`strict`: refuse those too). `ignore_data_path`: `cfg` names no dataset (the built-in
+    default is resolved later)."""
+    path = os.path.join(out, "assets", "config.yaml")
+    if not os.path.exists(path):
+        return  # a run from before the assets were written: nothing to compare with
+    with open(path) as f:
+        saved = _flat(Config.from_yaml(f.read()).to_dict())
+    now = _flat(cfg.to_dict())
+    if ignore_data_path:
+        now["data.path"] = saved.get("data.path")
+    if cfg.model.init_from:  # the saved config holds the sizes the checkpoint gave
+        from ecot_jax.model.weights import lm_config_from_hf
+
+        now.update({f"model.{k}": v for k, v in lm_config_from_hf(cfg.model.init_from).items()})
+    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    def matches(k, keys):
+        return any(k == f or (f.endswith(".") and k.startswith(f)) for f in keys)
+
+    changed = [k for k in changed if not matches(k, _RESUME_FREE)]
+    bad = [k for k in changed if strict or not matches(k, _RESUME_WARN)]
+    if bad:
+        diffs = "; ".join(f"{k}: {saved.get(k)!r} in the run, {now.get(k)!r} now" for k in bad)
+        raise ConfigMismatch(f"--resume: {out} was trained with another config ({diffs}); resume with the run's "
+                             f"own settings ({path}) or train into another --out", diffs)
+    warn = [k for k in changed if matches(k, _RESUME_WARN)]
+    if warn:
+        log.warning("--resume with changed training settings (the loss curve will differ from an "
+                    "uninterrupted run): %s", "; ".join(f"{k} {saved.get(k)!r} -> {now.get(k)!r}" for k in warn))
+
+
+def last_logged_metrics(out: str, step: int) -> dict:
+    """The last record of OUT/metrics.jsonl at or before `step` ({} if none)."""
+    last: dict = {}
+    try:
+        with open(os.path.join(out, "metrics.jsonl")) as f:
+            for line in f:
+                try:
+                    rec = json.loads(line)
+                except ValueError:
+                    continue
+                if int(rec.get("step", -1)) <= step:
+                    last = rec
+    except FileNotFoundError:
+        pass
+    return last
 
 
 def _bucket_sync(local_len: int) -> int:

@@ -2,6 +2,8 @@
 
 import os
 
+import re
+
 import pytest
 
 from ecot_jax.config import (MODEL_PRESETS, PRESETS, Config, ConfigError, apply_override, load_config,
@@ -96,6 +98,10 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     ("sim.control_hz=0", "sim.control_hz=0 must be >= 1"),
     ("sim.image_size=100", "multiple of model.patch=16"),
     ("eval.temperature=-0.5", "eval.temperature=-0.5 must be >= 0"),
+    ("train.weight_decay=nan", "train.weight_decay=nan must be a finite number"),
+    ("train.grad_clip=inf", "train.grad_clip=inf must be a finite number"),
+    ("tokenizer.vq_codes=100000", "tokenizer.vq_codes=100000 must be <= 4096"),
+    ("model.patch=0", "model.patch=0 must be >= 1"),
 ])
 def test_out_of_range_values_are_named(override, needle):
     """load_config checks every value up front: a bad --set fails before any work starts."""
@@ -124,3 +130,19 @@ def test_demonstration_settings_name_their_own_cache():
 
     assert _generation_cfg(load_config(overrides=["sim.max_steps=40"])).sim.max_steps == 400
     assert _generation_cfg(load_config(overrides=["sim.max_steps=600"])).sim.max_steps == 600
+
+
+def test_bad_config_files_are_named(tmp_path):
+    from ecot_jax.config import load_config
+
+    for text, needle in (("preset: 5\n", "unknown preset 5"), ("preset: [a]\n", "unknown preset ['a']"),
+                         ("model: {preset: [a]}\n", "unknown model preset ['a']")):
+        f = tmp_path / "c.yaml"
+        f.write_text(text)
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            load_config(yaml_file=str(f))
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(yaml_file=str(tmp_path))
+    (tmp_path / "b.yaml").write_bytes(b"train:\n  steps: \xff\xfe\n")
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_config(yaml_file=str(tmp_path / "b.yaml"))

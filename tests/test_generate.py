@@ -157,6 +157,15 @@ def test_cli_user_errors(tmp_path, capsys):
     assert G.main(["--suite", "core", "--demos-per-task", "0", "--out", str(tmp_path / "z")]) == 2
     assert G.main(["--suite", "core", "--tasks", "no/such", "--out", str(tmp_path / "w")]) == 2
     assert "no/such" in capsys.readouterr().err
+    # an unrelated, non-empty directory is not written into
+    other = tmp_path / "mine"
+    other.mkdir()
+    (other / "notes.txt").write_text("keep")
+    assert G.main(["--suite", "core", "--demos-per-task", "1", "--out", str(other)]) == 2
+    assert "not empty and holds no dataset (notes.txt)" in capsys.readouterr().err
+    assert sorted(os.listdir(other)) == ["notes.txt"]
+    assert G.main(["--suite", "core", "--demos-per-task", "1", "--out", str(other / "notes.txt")]) == 2
+    assert "is a file" in capsys.readouterr().err
 
 
 def test_workers_give_the_same_episodes(generated, tmp_path):

@@ -323,7 +323,12 @@ def test_cli_inspect(tmp_path, tok, capsys):
                                           "gripper": (3, 4)}) if t % 2 == 0 else None for t in range(T)],
                       file_path=f"f{e}", demo_id=e)
     w.close()
-    tok.save(os.path.join(d, "tokenizers", "text"))
+    # the tokenizers where training caches them for the CLI's (tiny preset) settings
+    from ecot_jax.config import load_config
+    from ecot_jax.train import tokenizer_cache_paths
+
+    text_dir, vq_dir = tokenizer_cache_paths(load_config("tiny"), os.path.join(d, "tokenizers"))
+    tok.save(text_dir)
     out = str(tmp_path / "layouts.json")
     rc = recipes.main(["--recipe", "cotrain", "--data", d, "--n", "3", "--seed", "1", "--json", out])
     assert rc == 0
@@ -343,8 +348,9 @@ def test_cli_inspect(tmp_path, tok, capsys):
     objs = json.load(open(out))
     assert rc == 0 and all(50 <= o["thinking_tokens"] <= 350 for o in objs)
     assert all(o["tokens_by_kind"]["thinking"] == o["thinking_tokens"] for o in objs)
-    # Precomputed codes (the VQ's) are used when the dataset holds them.
-    np.save(os.path.join(d, "tokenizers", "action_codes.npy"), np.full((12, 7), 5, np.int32))
+    # The VQ's codes are used once training has fitted them.
+    os.makedirs(vq_dir)
+    np.save(os.path.join(vq_dir, "action_codes.npy"), np.full((12, 7), 5, np.int32))
     capsys.readouterr()
     assert recipes.main(["--recipe", "vla", "--data", d, "--n", "2"]) == 0
     assert "<a5>" * 7 in capsys.readouterr().out

@@ -117,6 +117,18 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
     assert parsed >= 3, texts
 
 
+def test_checkpoint_path_may_name_a_step(ecot_ckpt):
+    from ecot_jax.cli import UserError
+    from ecot_jax.rollout import CheckpointPolicy
+
+    run, _ = ecot_ckpt
+    assert CheckpointPolicy(os.path.join(run, "checkpoints", "150"), mode="direct").step == 150
+    with pytest.raises(UserError, match="no step 7 in .*; steps there: 150"):
+        CheckpointPolicy(os.path.join(run, "checkpoints", "7"), mode="direct")
+    with pytest.raises(UserError, match="'latest' is not a checkpoint step"):
+        CheckpointPolicy(os.path.join(run, "checkpoints", "latest"), mode="direct")
+
+
 def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     from ecot_jax.rollout import evaluate
 

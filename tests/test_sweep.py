@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 
 import pytest
@@ -58,6 +59,69 @@ def test_plan_errors(tmp_path):
     assert len(load_plan(str(p))["runs"]) == 4
 
 
+@pytest.mark.parametrize("text, needle", [
+    ("runs: {a: 1}\n", "runs must be a list"),
+    ("runs: [vla, ecot]\n", "runs[0] must be a mapping"),
+    ("runs:\n  - null\n", "runs[0] must be a mapping"),
+    ("grid: [1, 2]\n", "grid must be a mapping"),
+    ("set: [train.steps]\nruns: [{recipe: vla}]\n", "set must be a mapping"),
+    ("sweep: 4\nruns: [{recipe: vla}]\n", "sweep must be a mapping"),
+    ("eval: [1]\nruns: [{recipe: vla}]\n", "eval must be a mapping"),
+    ("runs: [{recipe: vla, set: [1]}]\n", "run vla: set must be a mapping"),
+    ("runs: [{recipe: vla, modes: [{a: 1}]}]\n", "modes must be a list of names"),
+    ("runs: [{name: ../../escape, recipe: vla}]\n", "run name '../../escape'"),
+    ("runs: [{recipe: vla\n", "not valid YAML"),
+])
+def test_malformed_experiment_files_are_named(tmp_path, text, needle):
+    from ecot_jax.cli import UserError
+    from ecot_jax.sweep import load_plan
+
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    with pytest.raises(UserError, match=re.escape(needle)):
+        load_plan(str(p))
+
+
+def test_single_names_where_lists_are_expected(tmp_path):
+    """`modes: direct`, `splits: standard`, `tasks: one/task` mean one-item lists; a grid over
+    modes names its runs by mode."""
+    from ecot_jax.cli import UserError
+    from ecot_jax.sweep import load_plan, main
+
+    p = tmp_path / "one.yaml"
+    p.write_text("eval: {splits: standard, tasks: kitchen_stove/turn_on_the_stove}\n"
+                 "runs: [{recipe: dropout, modes: reason}]\n")
+    plan = load_plan(str(p))
+    assert plan["runs"][0]["modes"] == ["reason"] and plan["splits"] == ["standard"]
+    assert plan["eval"]["tasks"] == ["kitchen_stove/turn_on_the_stove"]
+    p.write_text("grid: {recipe: [dropout], modes: [direct, reason]}\n")
+    runs = load_plan(str(p))["runs"]
+    assert [(r["name"], r["modes"]) for r in runs] == [("dropout_direct", ["direct"]), ("dropout_reason", ["reason"])]
+    with pytest.raises(SystemExit):  # --only needs at least one name
+        main([str(p), "--only"])
+    with pytest.raises(UserError, match="is a directory"):
+        load_plan(str(tmp_path))
+
+
+def test_stale_evaluations_are_detected(tmp_path):
+    import json
+
+    from ecot_jax.config import load_config
+    from ecot_jax.sweep import _stale_eval
+
+    plan = {"splits": ["standard"]}
+    cfg = load_config(overrides=["eval.seeds=3", "eval.mode=direct", "eval.tasks=[kitchen_stove/turn_on_the_stove]"])
+    res = {"suite": "core", "mode": "direct", "seeds": 3, "seed_start": 0,
+           "splits": {"standard": {"tasks": {"kitchen_stove/turn_on_the_stove": {"successes": 1, "trials": 3}}}}}
+    f = tmp_path / "results.json"
+    f.write_text(json.dumps(res))
+    assert _stale_eval(str(f), cfg, plan) == ""
+    f.write_text(json.dumps(dict(res, seeds=2)))
+    assert "seeds 2 -> 3" in _stale_eval(str(f), cfg, plan)
+    f.write_text(json.dumps(res))
+    assert "splits" in _stale_eval(str(f), cfg, {"splits": ["standard", "perturb"]})
+
+
 def test_dry_run_prints_plan(capsys):
     from ecot_jax.sweep import main
 
@@ -66,7 +130,7 @@ def test_dry_run_prints_plan(capsys):
     assert "7 runs" in out and "PFLOP" in out and "thinking:20" in out
 
 
-def test_smoke_slice_produces_table_and_plot(tmp_path):
+def test_smoke_slice_produces_table_and_plot(tmp_path, capsys):
     """Two runs of smoke.yaml (on a small synthetic dataset): train, evaluate, report; then resume."""
     from ecot_jax.sweep import main
 
@@ -101,6 +165,13 @@ def test_smoke_slice_produces_table_and_plot(tmp_path):
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
+    # An edited file no longer describes the finished run: refused, naming what changed.
+    spec["set"]["train.steps"] = 7
+    exp.write_text(yaml.safe_dump(spec))
+    capsys.readouterr()
+    assert main([str(exp), "--only", "vla", "--out", str(out)]) == 2
+    assert re.search(r"run vla: .* other settings than the file's \(train.steps: 6 in the run, 7 now",
+                     capsys.readouterr().err)
 
 
 def test_shared_device_schedule(tmp_path, monkeypatch):

@@ -108,6 +108,57 @@ def test_resume_gives_the_same_losses(data_dir, tmp_path):
     assert sorted(a) == sorted(b) == list(range(1, 9))
     for s in a:
         assert abs(a[s] - b[s]) < 1e-6, (s, a[s], b[s])
+    # Resuming a finished run trains nothing and reports the run's last metrics.
+    again = train(part, data_dir=data_dir, resume=True)
+    assert again["final_step"] == 8 and abs(again["metrics"]["loss"] - b[8]) < 1e-9
+
+
+def test_refused_or_mismatched_resume_leaves_the_run_intact(data_dir, tmp_path, caplog):
+    """A run that is refused (no --resume, or --resume with another model/recipe/data) changes
+    nothing in OUT; changed optimisation settings resume with a warning."""
+    from ecot_jax.cli import UserError
+    from ecot_jax.train import ConfigMismatch, check_resume_config, train
+
+    cfg = _cfg(str(tmp_path / "run"), ["train.steps=2", "recipe.name=vla"])
+    train(cfg, data_dir=data_dir)
+    files = {}
+    for root, _, names in os.walk(cfg.out):
+        for n in names:
+            path = os.path.join(root, n)
+            files[path] = open(path, "rb").read()
+    with pytest.raises(UserError, match="already holds step 2"):
+        train(_cfg(cfg.out, ["train.steps=2", "recipe.name=ecot"]), data_dir=data_dir)
+    with pytest.raises(ConfigMismatch, match=r"model.width: 64 in the run, 128 now"):
+        train(_cfg(cfg.out, ["train.steps=2", "model.width=128"]), data_dir=data_dir, resume=True)
+    with pytest.raises(ConfigMismatch, match=r"recipe.name: 'vla' in the run, 'ecot' now"):
+        train(_cfg(cfg.out, ["train.steps=2", "recipe.name=ecot"]), data_dir=data_dir, resume=True)
+    with pytest.raises(ConfigMismatch, match="data.path"):
+        other = write_synthetic_dataset(str(tmp_path / "other"), seed=1)
+        train(_cfg(cfg.out, ["train.steps=2"]), data_dir=other, resume=True)
+    after = {}
+    for root, _, names in os.walk(cfg.out):
+        for n in names:
+            path = os.path.join(root, n)
+            after[path] = open(path, "rb").read()
+    assert after == files
+    saved = _cfg(cfg.out, ["train.steps=2", f"data.path={os.path.abspath(data_dir)}"])
+    with caplog.at_level("WARNING", logger="ecot_jax.train"):
+        check_resume_config(cfg.out, saved.replace(train=__import__("dataclasses").replace(saved.train, steps=5)))
+    assert "train.steps 2 -> 5" in caplog.text
+    with pytest.raises(ConfigMismatch, match="train.steps"):
+        check_resume_config(cfg.out, saved.replace(train=__import__("dataclasses").replace(saved.train, steps=5)),
+                            strict=True)
+
+
+def test_one_step_schedules():
+    """A 1-step stage (train.steps=1, or pretrain's stage of 1) has a valid schedule."""
+    from ecot_jax.train import make_optimizer
+
+    for sched in ("cosine", "constant"):
+        cfg = _cfg("/tmp/unused", [f"train.schedule={sched}"])
+        for steps in (1, 2, 3):
+            _, lr = make_optimizer(cfg, steps)
+            assert all(np.isfinite(float(lr(i))) for i in range(steps + 1))
 
 
 def test_bad_inputs_exit_2(tmp_path, capsys):
@@ -117,6 +168,22 @@ def test_bad_inputs_exit_2(tmp_path, capsys):
     assert "no.such.key" in capsys.readouterr().err
     assert main(["--data", str(tmp_path / "missing"), "--set", "train.steps=1"]) == 2
     assert "missing" in capsys.readouterr().err
+    # a directory that is not a (complete) dataset, a file as --out, a directory as --config
+    (tmp_path / "empty").mkdir()
+    assert main(["--data", str(tmp_path / "empty"), "--out", str(tmp_path / "o1")]) == 2
+    assert "no dataset at" in capsys.readouterr().err
+    (tmp_path / "partial" / "shards").mkdir(parents=True)
+    assert main(["--data", str(tmp_path / "partial"), "--out", str(tmp_path / "o2")]) == 2
+    assert "is incomplete" in capsys.readouterr().err
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "info.json").write_text("{not json")
+    assert main(["--data", str(tmp_path / "broken"), "--out", str(tmp_path / "o3")]) == 2
+    assert "cannot be read" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("x")
+    assert main(["--out", str(tmp_path / "afile")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    assert main(["--config", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err
 
 
 SHARDED = r'''

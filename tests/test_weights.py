@@ -192,3 +192,23 @@ def test_read_safetensors_rejects_garbage(tmp_path):
     p.write_bytes(b"abc")
     with pytest.raises(ConfigError, match="not a safetensors"):
         read_safetensors(str(p))
+
+
+def test_trainer_starts_from_init_from(tmp_path):
+    """model.init_from: the trainer takes the LM's sizes and parameters from the checkpoint."""
+    from ecot_jax.config import load_config
+    from ecot_jax.parallel import make_mesh
+    from ecot_jax.train import Trainer
+
+    sd = random_state(HF, seed=3)
+    write_checkpoint(str(tmp_path / "hf"), HF, sd)
+    cfg = load_config(overrides=["sim.image_size=32", f"model.init_from={tmp_path / 'hf'}",
+                                 "model.dtype=float32"])
+    cfg = cfg.replace(model=apply_hf_config(cfg.model, cfg.model.init_from))
+    trainer = Trainer(cfg, 60, 10, make_mesh(cfg.train.mesh))
+    params = jax.device_get(trainer.init_params(0, keep_rows=40))
+    lm = params["lm"]
+    q = sd["model.layers.1.self_attn.q_proj.weight"]  # [heads*hd, width]
+    np.testing.assert_allclose(lm["layers"]["self_attn"]["q_proj"]["kernel"][1], q.T.reshape(32, 4, 8), atol=1e-6)
+    np.testing.assert_array_equal(lm["embed_tokens"][:40], sd["model.embed_tokens.weight"][:40])
+    assert lm["embed_tokens"].shape[0] == trainer.vocab  # rows past 40 are new

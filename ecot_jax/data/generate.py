@@ -342,6 +342,18 @@ def _scene_programs(suite: str, scene: str, sim):
     return _PROGRAMS[key]
 
 
+def _check_out_dir(out_dir: str) -> None:
+    """OUT must be new, empty, or a dataset (finished or interrupted) this generator wrote."""
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise UserError(f"--out {out_dir} is a file; give a directory for the dataset")
+    if os.path.isdir(out_dir):
+        names = sorted(os.listdir(out_dir))
+        if names and not any(n in names for n in ("info.json", "shards", ".parts")):
+            shown = ", ".join(names[:5]) + (", ..." if len(names) > 5 else "")
+            raise UserError(f"--out {out_dir} is not empty and holds no dataset ({shown}); give a new or empty "
+                            f"directory, or a dataset's directory to resume or extend it")
+
+
 def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str, seed: int,
                        progress: bool, st, selected, workers: int) -> dict:
     """Generate scene groups in `workers` processes into OUT/.parts/kK, then merge them into OUT.
@@ -446,6 +458,7 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
         except ConfigError as e:
             raise UserError(str(e)) from None
     selected = [t for t in st.tasks if tasks is None or t.name in tasks]
+    _check_out_dir(out_dir)
     if not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers {workers!r} must be an integer >= 1")
     if workers > 1 and len({t.scene for t in selected}) > 1 and not os.path.exists(os.path.join(out_dir, "info.json")):

@@ -85,6 +85,10 @@ def _save_npy(path: str, arr: np.ndarray) -> None:
         os.fsync(f.fileno())
 
 
+class DatasetError(ValueError):
+    """A dataset directory that cannot be read: incomplete, damaged or of another format."""
+
+
 def _read_json(path: str) -> Any:
     with open(path) as f:
         return json.load(f)
@@ -470,12 +474,13 @@ class Dataset:
         info_path = os.path.join(self.path, "info.json")
         if not os.path.exists(info_path):
             if os.path.isdir(os.path.join(self.path, "shards")):
-                raise ValueError(f"dataset {self.path} is incomplete (its writer was not closed); resume it with "
-                                 f"DatasetWriter({self.path!r}, resume=True) and close() it")
+                raise DatasetError(f"dataset {self.path} is incomplete (its writer was not closed): run the "
+                                   f"command that wrote it again (`python -m ecot_jax.data.generate` resumes), "
+                                   f"or resume it with DatasetWriter({self.path!r}, resume=True) and close() it")
             raise FileNotFoundError(f"no dataset at {self.path} (missing info.json)")
         self.info = _read_json(info_path)
         if self.info.get("format") != FORMAT or int(self.info.get("version", -1)) > VERSION:
-            raise ValueError(f"{self.path} is not an {FORMAT} v{VERSION} dataset (info.json says "
+            raise DatasetError(f"{self.path} is not an {FORMAT} v{VERSION} dataset (info.json says "
                              f"format={self.info.get('format')!r}, version={self.info.get('version')!r})")
         index = _read_json(os.path.join(self.path, "index.json"))
         self.stats = _read_json(os.path.join(self.path, "stats.json"))
@@ -596,8 +601,19 @@ def chunk_actions(actions: np.ndarray, episode_bounds: np.ndarray, chunk: int) -
 
 
 def open_dataset(path: str) -> Dataset:
-    """Open a finalised dataset directory for reading (no tensorflow needed)."""
-    return Dataset(path)
+    """Open a finalised dataset directory for reading (no tensorflow needed).
+
+    A missing directory or info.json raises FileNotFoundError; anything else that makes the
+    directory unreadable as a dataset (an interrupted writer, a damaged or missing file) raises
+    `DatasetError` naming the directory and the problem."""
+    try:
+        return Dataset(path)
+    except (DatasetError, FileNotFoundError) as e:
+        if isinstance(e, FileNotFoundError) and not str(e).startswith("no dataset at"):
+            raise DatasetError(f"dataset {os.path.abspath(path)} is damaged: {e}") from e
+        raise
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+        raise DatasetError(f"dataset {os.path.abspath(path)} cannot be read: {e}") from e
 
 
 def iter_episodes(ds: Dataset) -> Iterable[dict]:

@@ -190,7 +190,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
-    p.add_argument("--scenes", nargs="*", default=None, help="only these scenes")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="SCENE", help="only these scenes")
     p.add_argument("--workers", type=int, default=1, help="processes to spread the scenes over")
     p.add_argument("--quiet", action="store_true", help="no table (workers)")
     p.add_argument("--resume", action="store_true",

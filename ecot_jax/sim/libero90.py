@@ -685,7 +685,7 @@ def main(argv=None) -> int:
     p = make_parser("python -m ecot_jax.sim.libero90", "List the libero90 suite or render one image per scene.")
     p.add_argument("--images", default=None, metavar="DIR", help="write {DIR}/{scene}.png for every scene")
     p.add_argument("--size", type=int, default=256, help="image side in pixels (16..512)")
-    p.add_argument("--scenes", nargs="*", default=None, help="only these scenes")
+    p.add_argument("--scenes", nargs="+", default=None, metavar="SCENE", help="only these scenes")
     args = p.parse_args(argv)
     if not 16 <= args.size <= 512:
         raise UserError(f"--size {args.size} is out of range; use 16..512")
