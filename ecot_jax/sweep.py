@@ -188,6 +188,12 @@ def load_plan(path: str) -> dict:
             raise UserError(f"{path}: two runs are named {name!r}; names must be unique")
         seen.add(name)
         r["set"] = _mapping(r.get("set"), f"{path}: run {name}: set")
+        from ecot_jax import recipes
+
+        try:
+            recipes.check_recipe_name(r["recipe"])
+        except ConfigError as e:
+            raise UserError(f"{path}: run {name}: {e}") from None
         try:
             cfg = load_config(preset=r.get("preset") or spec.get("preset") or "tiny",
                               overrides=_overrides(spec.get("set")) + _overrides(spec.get("sweep") and
@@ -195,8 +201,6 @@ def load_plan(path: str) -> dict:
                               + _overrides(r.get("set")) + [f"recipe.name={r['recipe']}"])
         except ConfigError as e:
             raise UserError(f"{path}: run {name}: {e}") from None
-        from ecot_jax import recipes
-
         modes = _str_list(r.get("modes"), f"{path}: run {name}: modes") or [recipes.default_mode(r["recipe"])]
         for m in modes:
             try:

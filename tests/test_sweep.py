@@ -71,6 +71,7 @@ def test_plan_errors(tmp_path):
     ("runs: [{recipe: vla, modes: [{a: 1}]}]\n", "modes must be a list of names"),
     ("runs: [{name: ../../escape, recipe: vla}]\n", "run name '../../escape'"),
     ("runs: [{recipe: vla\n", "not valid YAML"),
+    ("runs: [{name: a, recipe: vlaa}]\n", "run a: unknown recipe 'vlaa'"),
 ])
 def test_malformed_experiment_files_are_named(tmp_path, text, needle):
     from ecot_jax.cli import UserError
