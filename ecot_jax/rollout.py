@@ -18,6 +18,10 @@ standard error; timing), OUT/results.md, and with `--video K` K annotated episod
 Timing terms: a *decision* is one policy query (for checkpoints, 7 action tokens and, in
 reasoning mode, the reasoning before them); `decision_hz_batch1` is decisions per second for
 one environment; `control_hz_batch1` multiplies it by the actions executed per decision (10).
+`decisions_per_s_batched` counts environment-decisions per second of policy time over the
+batched waves, leaving out each wave's first call (it compiles the policy's programs; the
+time of those calls is `first_calls_s`); `control_hz_batched` multiplies it by the chunk.
+The scripted expert (closed loop, one action per decision) has no batch-1 image latency.
 """
 
 from __future__ import annotations
@@ -302,7 +306,9 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     success_step = np.full(b, -1, np.int64)
     t = 0
     decisions = 0
-    policy_time = 0.0
+    policy_time = 0.0  # over the timed calls: every call but a wave's first (it may compile)
+    timed = 0
+    first_call_s = 0.0
     tokens = []
     frames: list[np.ndarray] = []
     overlays: list[list[str]] = []
@@ -311,7 +317,10 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     while t < sim_cfg.max_steps:
         if expert is not None:
             rng, k = jax.random.split(rng)
+            t0 = time.perf_counter()
             es, action, _ = expert.act(es, state, k)
+            jax.block_until_ready(action)
+            dt = time.perf_counter() - t0
             acts = jnp.asarray(action)[:, None, :]
             info = {}
         else:
@@ -320,10 +329,16 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             t0 = time.perf_counter()
             out = policy(images, instructions, k)
             jax.block_until_ready(out.actions)
-            policy_time += time.perf_counter() - t0
-            decisions += 1
+            dt = time.perf_counter() - t0
             acts = jnp.asarray(out.actions)
             info = out.info
+        if decisions == 0:
+            first_call_s = dt
+        else:
+            policy_time += dt
+            timed += 1
+        decisions += 1
+        if expert is None:
             tokens.append(np.asarray(info.get("tokens", np.zeros(b))))
             if video:
                 frames.append(np.asarray(images[:video]))
@@ -342,8 +357,10 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             on_chunk(t, int(now.sum()))
         if now.all():
             break
+    if timed == 0:  # one decision only: its time is all there is
+        policy_time, timed = first_call_s, decisions
     return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
-            "policy_time": policy_time, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
+            "policy_time": policy_time, "timed_decisions": timed, "first_call_s": first_call_s, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
             "frames": frames, "overlays": overlays, "steps": t}
 
 
@@ -396,7 +413,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         if len(groups) > 1:
             return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out)
     policy = None
-    ckpt_info: dict = {}
+    ckpt_info: dict = {"checkpoint": None, "step": None, "recipe": None, "mode": None}
     if policy_kind == "checkpoint":
         policy = CheckpointPolicy(ckpt, mode=None if ev.mode == "auto" else ev.mode, max_new_tokens=ev.max_new_tokens,
                                   temperature=ev.temperature)
@@ -405,14 +422,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         ckpt_info = {"checkpoint": policy.run_dir, "step": policy.step, "recipe": policy.recipe, "mode": policy.mode}
     elif policy_kind == "noop":
         policy = NoopPolicy()
-    out = out or cfg.out or (os.path.join(ckpt_info["checkpoint"], "eval") if ckpt_info else
+    out = out or cfg.out or (os.path.join(ckpt_info["checkpoint"], "eval") if ckpt_info["checkpoint"] else
                              os.path.join("runs", f"eval_{policy_kind}"))
     os.makedirs(out, exist_ok=True)
     seeds = np.arange(ev.seed_start, ev.seed_start + ev.seeds)
     t_start = time.perf_counter()
     results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
                                "seeds": int(ev.seeds), "seed_start": int(ev.seed_start), "splits": {}}
-    total_decisions, total_policy_time, all_tokens, n_episodes = 0, 0.0, [], 0
+    total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
     runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
@@ -447,8 +464,9 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                     rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
                     rec["successes"] += int(ok)
                     rec["trials"] += 1
-                total_decisions += res["decisions"] * len(tix[sl])
+                total_decisions += res["timed_decisions"] * len(tix[sl])
                 total_policy_time += res["policy_time"]
+                first_calls += res["first_call_s"]
                 all_tokens.append(res["tokens"])
                 n_episodes += len(tix[sl])
                 if res["frames"] and videos_left > 0:
@@ -466,14 +484,18 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                  100 * results["splits"][split]["stderr"], trials)
     wall = time.perf_counter() - t_start
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9)}
-    if policy_kind == "checkpoint":
-        tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
-        timing["actions_per_decision"] = policy.chunk
-        if batch1_timing:
-            timing.update(policy_timing(policy, cfg))
-        timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
-        timing["control_hz_batched"] = timing["decisions_per_s_batched"] * policy.chunk
-        timing["generated_tokens_per_decision"] = float(tokens.mean()) if tokens.size else 0.0
+    # Decision rates leave out each wave's first call (it may compile); first_calls_s is theirs.
+    chunk = 1 if policy is None else policy.chunk
+    tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
+    timing["actions_per_decision"] = chunk
+    if batch1_timing and policy is not None:
+        timing.update(policy_timing(policy, cfg))
+    elif batch1_timing:  # the closed-loop expert reads the simulator's state, not an image
+        timing.update({"decision_latency_batch1_s": None, "decision_hz_batch1": None, "control_hz_batch1": None})
+    timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
+    timing["control_hz_batched"] = timing["decisions_per_s_batched"] * chunk
+    timing["generated_tokens_per_decision"] = float(tokens.mean()) if tokens.size else 0.0
+    timing["first_calls_s"] = first_calls
     results["timing"] = timing
     _write_results(out, results)
     for rec in video_records:
@@ -551,12 +573,13 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     timing = {"wall_time_s": wall, "episodes": n, "episodes_per_min": 60 * n / max(wall, 1e-9), "workers": len(parts)}
     ts = [p["timing"] for p in parts]
     for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
-        vals = [t[k] for t in ts if k in t]  # batch-1 latency: measured by the first worker only
+        vals = [t[k] for t in ts if t.get(k) is not None]  # batch-1 latency: measured by the first worker only
         if vals:
             timing[k] = float(np.median(vals))
     if "decisions_per_s_batched" in ts[0]:  # the workers shared the device: their rates add up
         timing["decisions_per_s_batched"] = float(sum(t["decisions_per_s_batched"] for t in ts))
         timing["control_hz_batched"] = timing["decisions_per_s_batched"] * timing.get("actions_per_decision", 1)
+        timing["first_calls_s"] = float(sum(t.get("first_calls_s", 0.0) for t in ts))
         w = [t["episodes"] for t in ts]
         timing["generated_tokens_per_decision"] = float(np.average([t["generated_tokens_per_decision"] for t in ts],
                                                                    weights=w))
@@ -588,9 +611,12 @@ def _write_results(out: str, results: dict) -> None:
 
     _atomic_write(os.path.join(out, "results.json"), json.dumps(results, indent=1, default=float))
     lines = [f"# Rollout results: {results.get('policy')} on {results['suite']}", ""]
+    seeds = f"seeds {results['seed_start']}..{results['seed_start'] + results['seeds'] - 1}"
     if results.get("checkpoint"):
         lines += [f"checkpoint `{results['checkpoint']}` (step {results['step']}, recipe {results['recipe']}, "
-                  f"mode {results['mode']}); seeds {results['seed_start']}..{results['seed_start'] + results['seeds'] - 1}", ""]
+                  f"mode {results['mode']}); {seeds}", ""]
+    else:
+        lines += [f"policy {results.get('policy')}; {seeds}", ""]
     lines += ["| split | success % | s.e. | episodes |", "|---|---|---|---|"]
     for split, r in results["splits"].items():
         lines.append(f"| {split} | {100 * r['mean']:.1f} | {100 * r['stderr']:.1f} | {r['episodes']} |")

@@ -46,32 +46,36 @@ LIBERO_EPS = [("/old/machine/libero_90/KITCHEN_SCENE1_put_the_bowl_on_the_plate_
 BRIDGE_EPS = [("/bridge/raw/traj_a", 7, 4), ("/bridge/raw/traj_b", 3, 5)]
 
 
-def _write_rlds(data_dir, name, eps, bridge: bool, seed: int):
-    """A tiny RLDS dataset in LIBERO's (or Bridge's) field layout, written with TFDS; returns arrays."""
+def _write_rlds(data_dir, name, eps, bridge: bool, seed: int, reasoning=None, zero_first=False):
+    """A tiny RLDS dataset in LIBERO's (or Bridge's) field layout, written with TFDS; returns arrays.
+    `reasoning(k, i)` -> a step's `reasoning` text field; `zero_first`: step 0's action is zero."""
     tfds = _tfds()
     f = tfds.features
     img_key, sdim = ("image_0", 7) if bridge else ("image", 8)
     meta_spec = {"file_path": f.Text()}
     meta_spec["episode_id" if bridge else "demo_id"] = f.Scalar(dtype=np.int64)
-    features = f.FeaturesDict({
-        "steps": f.Dataset({
-            "observation": f.FeaturesDict({img_key: f.Image(shape=(H, W, 3), dtype=np.uint8),
-                                           "state": f.Tensor(shape=(sdim,), dtype=np.float32)}),
-            "action": f.Tensor(shape=(7,), dtype=np.float32), "language_instruction": f.Text(),
-            "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_),
-            "reward": f.Scalar(dtype=np.float32)}),
-        "episode_metadata": f.FeaturesDict(meta_spec)})
+    step_spec = {"observation": f.FeaturesDict({img_key: f.Image(shape=(H, W, 3), dtype=np.uint8),
+                                                "state": f.Tensor(shape=(sdim,), dtype=np.float32)}),
+                 "action": f.Tensor(shape=(7,), dtype=np.float32), "language_instruction": f.Text(),
+                 "is_first": f.Scalar(dtype=np.bool_), "is_last": f.Scalar(dtype=np.bool_),
+                 "reward": f.Scalar(dtype=np.float32)}
+    if reasoning is not None:
+        step_spec["reasoning"] = f.Text()
+    features = f.FeaturesDict({"steps": f.Dataset(step_spec), "episode_metadata": f.FeaturesDict(meta_spec)})
     rng = np.random.default_rng(seed)
     truth, examples = [], []
     for k, (fp, ep_id, t) in enumerate(eps):
         images = rng.integers(0, 256, (t, H, W, 3), dtype=np.uint8)
         actions = rng.uniform(-1, 1, (t, 7)).astype(np.float32)
+        if zero_first:
+            actions[0] = 0.0
         state = rng.standard_normal((t, sdim)).astype(np.float32)
         instr = f"instruction {k}"
         truth.append(dict(images=images, actions=actions, state=state, instruction=instr, file_path=fp, ep_id=ep_id))
         steps = [{"observation": {img_key: images[i], "state": state[i]}, "action": actions[i],
                   "language_instruction": instr, "is_first": i == 0, "is_last": i == t - 1,
-                  "reward": float(i == t - 1)} for i in range(t)]
+                  "reward": float(i == t - 1), **({"reasoning": reasoning(k, i)} if reasoning else {})}
+                 for i in range(t)]
         meta = {"file_path": fp, ("episode_id" if bridge else "demo_id"): ep_id}
         examples.append((str(k), {"steps": steps, "episode_metadata": meta}))
     tfds.dataset_builders.store_as_tfds_dataset(name=name, version="1.0.0", features=features,
@@ -162,6 +166,34 @@ def test_import_bridge_with_bridge_annotations(rlds, tmp_path):
     assert r.task == "put the cup on the towel" and r.plan == ("reach the cup", "grasp the cup")
     assert r.subtask_reason == "not holding it yet 2" and r.gripper == ref.gripper == (2, 4)
     assert dict(r.bboxes) == {"cup": (1, 2, 6, 8), "towel": (3, 3, 16, 12)}
+
+
+BRIDGE_TEXT = ("TASK: Place the watermelon on the towel. PLAN: Move to the watermelon, grasp it. VISIBLE OBJECTS: "
+               "a watermelon [1, 2, 5, 6], a blue towel [3, 4, 9, 12] SUBTASK REASONING: It is not grasped. "
+               "SUBTASK: Grasp the watermelon. MOVE REASONING: It is below. MOVE: move down, close gripper "
+               "GRIPPER POSITION: [7, 8, 7, 9, 6, 10, 6, 11, 5, 12]")
+
+
+def test_import_bridge_drops_zero_first_step_and_reads_ecot_reasoning_strings(tmp_path):
+    """Bridge's loader drops step 0 (an all-zero action); the `reasoning` step field may hold our
+    rendering, ECoT's TAG@value storage form or its Bridge rendering; an unreadable one is skipped."""
+    rec = schema.ReasoningRecord(plan=("reach", "grasp"), subtask_reason="far", subtask="reach", move_reason="left",
+                                 move="move left", gripper=(3, 4), bboxes=(("cup", (1, 1, 5, 5)),))
+    texts = {1: BRIDGE_TEXT, 2: schema.to_storage(rec), 3: schema.render(rec), 4: "PLAN: not a reasoning string"}
+    eps = [("/bridge/raw/out.npy", 1, 6)]
+    truth = _write_rlds(str(tmp_path / "rl"), "bridge_text", eps, bridge=True, seed=2,
+                        reasoning=lambda k, i: texts.get(i, ""), zero_first=True)
+    summary = convert.import_rlds(str(tmp_path / "rl"), str(tmp_path / "ds"))
+    assert summary["bridge_zero_first_steps_dropped"] == 1 and summary["invalid_reasoning_fields"] == 1
+    ds = open_dataset(str(tmp_path / "ds"))
+    assert len(ds) == 5
+    np.testing.assert_array_equal(ds.actions, truth[0]["actions"][1:])
+    assert ds.episodes[0]["task"] == "instruction 0"  # Bridge has no task names: the instruction
+    w = ds.reasoning(0)  # original step 1
+    assert w.task == "Place the watermelon on the towel." and w.gripper == (7, 8)
+    assert dict(w.bboxes) == {"a watermelon": (1, 2, 5, 6), "a blue towel": (3, 4, 9, 12)}
+    assert ds.reasoning(1) == rec and ds.reasoning(2) == rec
+    assert ds.reasoning(3) is None and ds.reasoning(4) is None
 
 
 def test_export_then_import_preserves_every_field(tmp_path):

@@ -74,6 +74,14 @@ def test_noop_scores_zero(tmp_path):
     with open(tmp_path / "results.json") as f:
         on_disk = json.load(f)
     assert on_disk["splits"]["standard"]["tasks"][SCENE_TASKS[0]] == {"successes": 0, "trials": 2}
+    # every policy reports the same timing block and says what it was (no checkpoint, no mode)
+    t = on_disk["timing"]
+    for k in ("decisions_per_s_batched", "control_hz_batched", "control_hz_batch1", "decision_hz_batch1",
+              "generated_tokens_per_decision", "wall_time_s", "first_calls_s"):
+        assert k in t, k
+    assert t["control_hz_batched"] == pytest.approx(10 * t["decisions_per_s_batched"])
+    assert on_disk["checkpoint"] is None and on_disk["mode"] is None and on_disk["seeds"] == 2
+    assert "policy noop; seeds 0..1" in (tmp_path / "results.md").read_text()
 
 
 @pytest.fixture(scope="module")

@@ -151,3 +151,26 @@ def test_bad_records_raise():
         ReasoningRecord(**{**base, "plan": "a single string"})
     with pytest.raises(ValueError, match="tag header 'MOVE:'"):
         schema.render(ReasoningRecord(**{**base, "subtask_reason": "then MOVE: left"}))
+
+
+def test_libero_json_rounds_coordinates_and_takes_either_key():
+    d = {"plan": "", "subtask": "s", "subtask_reasoning": "r", "movement": "move left", "movement_reasoning": "m",
+         "bboxes": None, "objects": {"bowl": [[1.4, 2.6], [8, 9.5]]}, "gripper_position": None, "gripper": [20.5, 25.4]}
+    r = schema.from_libero_json(d)
+    assert r.plan == () and dict(r.bboxes) == {"bowl": (1, 3, 8, 10)} and r.gripper == (20, 25)
+
+
+def test_parse_any_reads_ecot_bridge_and_storage_strings():
+    bridge = ("TASK: Place the watermelon on the towel. PLAN: Move to the watermelon, grasp it. VISIBLE OBJECTS: "
+              "a watermelon [112, 96, 150, 131], a blue towel [38, 140, 120, 200] SUBTASK REASONING: Not grasped. "
+              "SUBTASK: Grasp the watermelon. MOVE REASONING: It is below. MOVE: move down, close gripper "
+              "GRIPPER POSITION: [131, 104, 131, 107, 130, 110, 130, 112, 129, 113]")
+    r = schema.parse_any(bridge)
+    assert r.task == "Place the watermelon on the towel." and r.plan == ("Move to the watermelon, grasp it.",)
+    assert dict(r.bboxes) == {"a watermelon": (112, 96, 150, 131), "a blue towel": (38, 140, 120, 200)}
+    assert r.gripper == (131, 104) and r.move == "move down, close gripper"
+    rec = schema.ReasoningRecord(plan=("a", "b"), subtask_reason="x, y", subtask="s", move_reason="m",
+                                 move="move left", gripper=(3, 4), bboxes=(("bowl", (1, 2, 3, 4)),))
+    assert schema.parse_any(schema.render(rec)) == rec and schema.parse_any(schema.to_storage(rec)) == rec
+    with pytest.raises(ValueError, match="none of the known forms"):
+        schema.parse_any("PLAN: half a string")

@@ -253,13 +253,15 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
     n_ep = n_steps = n_reason = 0
     proprio_dims = set()
     warned_order = False
+    n_bad_field = n_first_dropped = 0
     for e, ep in enumerate(iter_rlds_episodes(tfds_dir, split)):
         if max_episodes is not None and e >= max_episodes:
             break
         steps, meta = ep["steps"], ep["meta"]
         where = f"{tfds_dir} episode {e}"
         obs = steps.get("observation", {})
-        images = np.asarray(obs[_pick(obs, IMAGE_KEYS, "observation image", where)])
+        image_key = _pick(obs, IMAGE_KEYS, "observation image", where)
+        images = np.asarray(obs[image_key])
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
             raise UserError(f"{where}: the image must be uint8[T, H, W, 3], got {images.dtype}{list(images.shape)}")
         t = len(images)
@@ -290,15 +292,35 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
         else:
             ep_key = _text(raw_id)
             demo_id = int(ep_key) if ep_key.lstrip("-").isdigit() else occurrence
-        task = _text(meta["task"]) if "task" in meta else _task_name(file_path, instruction)
+        bridge = image_key == "image_0"  # bridge_orig's camera: its episodes have no task names
+        if "task" in meta:
+            task = _text(meta["task"])
+        else:
+            task = instruction if bridge else _task_name(file_path, instruction)
         extra = json.loads(_text(meta["extra"])) if "extra" in meta and _text(meta["extra"]) else {}
         hw = images.shape[1:3]
         if ann is not None:
             records = ann.records(file_path, ep_key, t, hw)
         elif "reasoning" in steps:
-            records = [schema.parse(_text(r)) if _text(r) else None for r in steps["reasoning"]]
+            records = []
+            for i, r in enumerate(steps["reasoning"]):
+                text = _text(r)
+                try:
+                    records.append(schema.parse_any(text) if text else None)
+                except ValueError as err:  # like an annotation file's bad entry: that step has none
+                    if n_bad_field < 5:
+                        log.warning("%s (file_path=%r, id=%s) step %d: skipping its reasoning field: %s",
+                                    where, file_path, ep_key, i, err)
+                    n_bad_field += 1
+                    records.append(None)
         else:
             records = [None] * t
+        if bridge and t > 1 and not np.any(actions[0]):
+            # Bridge's reference loader drops step 0 (an all-zero action); reasoning stays
+            # aligned with the steps it was annotated for
+            images, actions, proprio, records = images[1:], actions[1:], proprio[1:], records[1:]
+            t -= 1
+            n_first_dropped += 1
         if writer is None:
             writer = DatasetWriter(out, image_size=hw, overwrite=overwrite, shard_mb=shard_mb)
         try:
@@ -312,7 +334,8 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
     if writer is None:
         raise UserError(f"{tfds_dir} holds no episodes")
     summary = {"source": os.path.abspath(tfds_dir), "episodes": n_ep, "steps": n_steps,
-               "steps_with_reasoning": n_reason, "proprio_dims": sorted(proprio_dims)}
+               "steps_with_reasoning": n_reason, "proprio_dims": sorted(proprio_dims),
+               "invalid_reasoning_fields": n_bad_field, "bridge_zero_first_steps_dropped": n_first_dropped}
     if ann is not None:
         summary.update(reasoning_file=os.path.abspath(reasoning_file), reasoning_layout=ann.layout,
                        episodes_with_reasoning=ann.matched_episodes, invalid_reasoning_entries=ann.invalid_entries,

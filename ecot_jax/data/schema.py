@@ -22,6 +22,7 @@ reprs and may hold anything.
 from __future__ import annotations
 
 import ast
+import math
 import numbers
 import re
 from dataclasses import dataclass, field
@@ -285,6 +286,84 @@ def from_storage(text: str) -> ReasoningRecord:
     return _record_from_pairs(parse_pairs(text, "@"), "reasoning storage text")
 
 
+_BRIDGE_BOX_RE = re.compile(r"\s*(.+?)\s*\[\s*(-?[\d.]+)\s*,\s*(-?[\d.]+)\s*,\s*(-?[\d.]+)\s*,\s*(-?[\d.]+)\s*\]\s*(?:,|$)")
+
+
+def parse_bridge(text: str, sep: str = " ") -> ReasoningRecord:
+    """The record of a reasoning string as ECoT renders its Bridge annotations (`sep` "@" for
+    its storage form): TASK first, PLAN as a sentence or numbered steps, VISIBLE OBJECTS as
+    `name [x1, y1, x2, y2], ...`, GRIPPER POSITION as the current and next pixel positions
+    flattened (`[x0, y0, x1, y1, ...]`; the record keeps the current one). Dict-literal PLAN and
+    VISIBLE OBJECTS values (the LIBERO form) are accepted too."""
+    if not isinstance(text, str):
+        raise ValueError(f"reasoning text must be a string, got {type(text).__name__}")
+    heads = []
+    pos = 0
+    for tag in ALL_TAGS:  # each header once, in order; values run to the next header
+        pat = re.compile(r"(?:^|(?<=" + re.escape(sep) + r"))" + re.escape(tag) + re.escape(sep))
+        m = pat.search(text, pos)
+        if m:
+            heads.append((tag, m.start(), m.end()))
+            pos = m.end()
+    if not heads or heads[0][1] != 0:
+        raise ValueError(f"reasoning text: no tag header at its start: {text[:40]!r}")
+    values = {}
+    for i, (tag, _, vstart) in enumerate(heads):
+        vend = heads[i + 1][1] - len(sep) if i + 1 < len(heads) else len(text)
+        values[tag] = text[vstart:max(vstart, vend)].strip()
+    missing = [t for t in TAGS if t not in values and t != GRIPPER_TAG]
+    if missing:
+        raise ValueError(f"Bridge reasoning text: missing tag(s) {', '.join(missing)}")
+    objects = values[OBJECTS_TAG]
+    names, boxes = [], []
+    try:
+        lit = ast.literal_eval(objects) if objects.startswith("{") else None
+    except (ValueError, SyntaxError):
+        lit = None
+    if isinstance(lit, dict):
+        for name, box in lit.items():
+            names.append(str(name))
+            boxes.append(_rounded(box))
+    elif objects:
+        rest = objects
+        while rest.strip():
+            m = _BRIDGE_BOX_RE.match(rest)
+            if not m:
+                raise ValueError(f"Bridge reasoning text: VISIBLE OBJECTS should be 'name [x1, y1, x2, y2], ...', "
+                                 f"cannot read {rest[:60]!r}")
+            names.append(m.group(1))
+            boxes.append([int(round(float(m.group(k)))) for k in range(2, 6)])
+            rest = rest[m.end():]
+    gripper = None
+    if values.get(GRIPPER_TAG):
+        try:
+            g = ast.literal_eval(values[GRIPPER_TAG])
+        except (ValueError, SyntaxError):
+            g = None
+        if not isinstance(g, (list, tuple)) or len(g) < 2 or len(g) % 2:
+            raise ValueError(f"Bridge reasoning text: GRIPPER POSITION should be [x, y, ...] pixel pairs, got "
+                             f"{values[GRIPPER_TAG][:60]!r}")
+        gripper = tuple(_rounded(list(g[:2])))
+    return ReasoningRecord(plan=_plan_from_json(values[PLAN_TAG], "Bridge reasoning text"),
+                           subtask_reason=values[SUBTASK_REASON_TAG], subtask=values[SUBTASK_TAG],
+                           move_reason=values[MOVE_REASON_TAG], move=values[MOVE_TAG], gripper=gripper,
+                           bboxes=tuple(zip(_unique_names(names), boxes)), task=values.get(TASK_TAG) or None)
+
+
+def parse_any(text: str) -> ReasoningRecord:
+    """A reasoning string in any form users' data holds: ours (`parse`), ECoT's storage form
+    `TAG@value@...` (`from_storage`), or ECoT's Bridge rendering (`parse_bridge`, either
+    separator). ValueError naming the first form's complaint if none reads it."""
+    first = None
+    for fn in (parse, from_storage, parse_bridge, lambda t: parse_bridge(t, "@")):
+        try:
+            return fn(text)
+        except ValueError as e:
+            first = first or e
+    raise ValueError(f"reasoning text in none of the known forms (ours, ECoT's TAG@value storage, ECoT's "
+                     f"Bridge rendering): {first}")
+
+
 # --------------------------------------------------------------------------------------
 # Annotation JSON layouts
 # --------------------------------------------------------------------------------------
@@ -292,6 +371,8 @@ def from_storage(text: str) -> ReasoningRecord:
 
 def _plan_from_json(plan: Any, what: str) -> tuple[str, ...]:
     if isinstance(plan, str):
+        if not plan.strip():
+            return ()
         try:
             lit = ast.literal_eval(plan)
         except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
@@ -339,14 +420,31 @@ def from_libero_json(d: dict) -> ReasoningRecord:
     if missing:
         raise ValueError(f"LIBERO reasoning entry is missing key(s) {', '.join(missing)}; "
                          f"it has {', '.join(map(str, d)) or 'no keys'}")
-    boxes = d.get("bboxes", d.get("objects")) or {}
+    boxes = d.get("bboxes") or d.get("objects") or {}
     if not isinstance(boxes, dict):
         raise ValueError(f"LIBERO reasoning entry: bboxes must map name -> [[x1, y1], [x2, y2]], got {boxes!r}")
-    gripper = d.get("gripper_position", d.get("gripper"))
+    gripper = d.get("gripper_position")
+    if gripper is None:
+        gripper = d.get("gripper")
+    # Pixel coordinates may be given as floats (a box centre, a projected point): rounded, as
+    # the Bridge layout's are.
     return ReasoningRecord(plan=_plan_from_json(d["plan"], "LIBERO reasoning entry"),
                            subtask_reason=str(d["subtask_reasoning"]), subtask=str(d["subtask"]),
                            move_reason=str(d["movement_reasoning"]), move=str(d["movement"]),
-                           gripper=gripper, bboxes=tuple(boxes.items()), task=d.get("task"))
+                           gripper=_rounded(gripper), bboxes=tuple((k, _rounded(v)) for k, v in boxes.items()),
+                           task=d.get("task"))
+
+
+def _rounded(v: Any) -> Any:
+    """Numbers (nested in lists) rounded to the nearest integer; anything else as it is (the
+    record's checks then name what is wrong)."""
+    if isinstance(v, bool):
+        return v
+    if isinstance(v, numbers.Real) and math.isfinite(float(v)):
+        return int(round(float(v)))
+    if isinstance(v, (list, tuple)):
+        return [_rounded(x) for x in v]
+    return v
 
 
 def _unique_names(names: Sequence[str]) -> list[str]:
