@@ -576,6 +576,8 @@ def merge_results(parts: list[dict], wall: float) -> dict:
         vals = [t[k] for t in ts if t.get(k) is not None]  # batch-1 latency: measured by the first worker only
         if vals:
             timing[k] = float(np.median(vals))
+        elif any(k in t for t in ts):  # the expert: no image latency to report
+            timing[k] = None
     if "decisions_per_s_batched" in ts[0]:  # the workers shared the device: their rates add up
         timing["decisions_per_s_batched"] = float(sum(t["decisions_per_s_batched"] for t in ts))
         timing["control_hz_batched"] = timing["decisions_per_s_batched"] * timing.get("actions_per_decision", 1)

@@ -770,8 +770,14 @@ def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, s
     path = os.path.join(out, "assets", "config.yaml")
     if not os.path.exists(path):
         return  # a run from before the assets were written: nothing to compare with
-    with open(path) as f:
-        saved = _flat(Config.from_yaml(f.read()).to_dict())
+    import yaml
+
+    try:
+        with open(path) as f:
+            saved = _flat(Config.from_yaml(f.read()).to_dict())
+    except (ValueError, OSError, yaml.YAMLError) as e:  # written by an older version with other keys
+        log.warning("cannot compare with the run's saved config %s (%s); not checked", path, e)
+        return
     now = _flat(cfg.to_dict())
     if ignore_data_path:
         now["data.path"] = saved.get("data.path")

@@ -15,7 +15,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     from ecot_jax.config import MODEL_PRESETS, PRESETS
     from ecot_jax.model.vla import model_flops_per_token, param_breakdown, preset_model_config
 
-    p = argparse.ArgumentParser(prog="python -m ecot_jax.model", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m ecot_jax.model", description=__doc__, allow_abbrev=False)
     p.add_argument("--presets", action="store_true", help="print each preset's parameter count")
     p.add_argument("--vocab", type=int, default=0,
                    help="vocabulary size (default: the preset's text_vocab + 5 specials + 256 action codes)")
