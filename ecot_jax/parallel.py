@@ -238,10 +238,26 @@ def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processe
     """
     env = os.environ
     coordinator = coordinator or env.get("ECOT_COORDINATOR") or env.get("JAX_COORDINATOR_ADDRESS")
+
+    def env_int(name):
+        try:
+            return int(env[name])
+        except ValueError:
+            raise ConfigError(f"{name}={env[name]!r} must be an integer") from None
+
     if num_processes is None and env.get("ECOT_NUM_PROCESSES"):
-        num_processes = int(env["ECOT_NUM_PROCESSES"])
+        num_processes = env_int("ECOT_NUM_PROCESSES")
     if process_id is None and env.get("ECOT_PROCESS_ID"):
-        process_id = int(env["ECOT_PROCESS_ID"])
+        process_id = env_int("ECOT_PROCESS_ID")
+    if num_processes is not None and num_processes < 1:
+        raise ConfigError(f"--num-processes {num_processes} must be >= 1")
+    if process_id is not None and not 0 <= process_id < (num_processes or 1):
+        raise ConfigError(f"--process-id {process_id} must lie in 0..{(num_processes or 1) - 1} "
+                          f"(--num-processes {num_processes})")
+    if coordinator is not None:
+        host, _, port = coordinator.rpartition(":")
+        if not host or not port.isdigit():
+            raise ConfigError(f"--coordinator {coordinator!r} must be HOST:PORT, e.g. 10.0.0.1:23456")
     explicit = coordinator is not None or (num_processes or 1) > 1
     cluster = any(k in env for k in _CLUSTER_ENV) and env.get("ECOT_NO_DISTRIBUTED") != "1"
     if not explicit and not cluster:

@@ -310,12 +310,17 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     timed = 0
     first_call_s = 0.0
     tokens = []
-    frames: list[np.ndarray] = []
+    frames: list[np.ndarray] = []  # with `video`: the first `video` envs' images, at frame_steps
     overlays: list[list[str]] = []
+    frame_steps: list[int] = []
     rng = jax.random.PRNGKey(rng_seed)
     es = expert.init(state) if expert is not None else None
     while t < sim_cfg.max_steps:
         if expert is not None:
+            if video and t % 10 == 0:  # the closed-loop expert acts every step: a frame every 10
+                frames.append(np.asarray(runner.render(state)[:video]))
+                overlays.append([""] * min(video, b))
+                frame_steps.append(t)
             rng, k = jax.random.split(rng)
             t0 = time.perf_counter()
             es, action, _ = expert.act(es, state, k)
@@ -342,6 +347,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             tokens.append(np.asarray(info.get("tokens", np.zeros(b))))
             if video:
                 frames.append(np.asarray(images[:video]))
+                frame_steps.append(t)
                 if "generated" in info and hasattr(policy, "texts"):
                     overlays.append(policy.texts(np.asarray(info["generated"])[:video], np.asarray(info["tokens"])[:video]))
                 else:
@@ -357,11 +363,15 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             on_chunk(t, int(now.sum()))
         if now.all():
             break
+    if video and frames:  # the final state, so that the last chunk's outcome is on screen
+        frames.append(np.asarray(runner.render(state)[:video]))
+        overlays.append([""] * min(video, b))
+        frame_steps.append(t)
     if timed == 0:  # one decision only: its time is all there is
         policy_time, timed = first_call_s, decisions
     return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
             "policy_time": policy_time, "timed_decisions": timed, "first_call_s": first_call_s, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
-            "frames": frames, "overlays": overlays, "steps": t}
+            "frames": frames, "overlays": overlays, "frame_steps": frame_steps, "steps": t}
 
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
@@ -456,7 +466,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             for w0 in range(0, len(tix), wave):
                 sl = slice(w0, w0 + wave)
                 res = run_episodes(runner, policy, tix[sl], sds[sl], split, rng_seed=cfg.train.seed + w0,
-                                   video=min(videos_left, len(tix[sl])) if policy_kind != "expert" else 0,
+                                   video=min(videos_left, len(tix[sl])),
                                    expert=expert,
                                    on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n))
                 for ti, ok in zip(tix[sl], res["success"]):
@@ -636,7 +646,9 @@ def _write_results(out: str, results: dict) -> None:
 
 
 def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):
-    """One GIF per episode: frames at each decision, reasoning (subtask, move) overlaid, boxes drawn."""
+    """One GIF per episode (2 frames per second): a frame at each decision (the expert: every 10
+    steps) and the final state, the reasoning (subtask, move) overlaid, boxes and the gripper
+    point drawn; SUCCESS from the step the goal held."""
     import imageio.v2 as imageio
     from PIL import Image, ImageDraw
 
@@ -668,14 +680,15 @@ def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):
                 lines = [f"SUBTASK: {rec.subtask}", f"MOVE: {rec.move}"]
             elif text:
                 lines = [text[:60]]
-            ok = bool(res["success"][e])
-            lines.append(f"step {f_idx * (policy.chunk if policy else 10)} {'SUCCESS' if ok else ''}")
+            step = res["frame_steps"][f_idx]
+            won = 0 <= int(res["success_step"][e]) <= step
+            lines.append(f"step {step} {'SUCCESS' if won else ''}")
             for li, line in enumerate(lines[:3]):
                 draw.text((4, 258 + 12 * li), line[:64], fill=(255, 255, 255))
             frames.append(np.asarray(canvas))
         task = runner.env.tasks[int(tix[e])].name
         path = os.path.join(vdir, f"{split}_{task.replace('/', '__')}_seed{int(seeds[e])}.gif")
-        imageio.mimsave(path, frames, duration=0.5, loop=0)
+        imageio.mimsave(path, frames, duration=500, loop=0)  # ms per frame (imageio >= 2.28, Pillow)
 
 
 # ----------------------------------------------------------------------------------------

@@ -386,41 +386,69 @@ def _fmt(mean, se):
     return f"{100 * mean:.1f} ± {100 * se:.1f}"
 
 
+def _num(v, fmt: str) -> str:
+    """A number for the tables; '-' for a missing, None or NaN value."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    try:
+        return format(float(v), fmt)
+    except (TypeError, ValueError):
+        return "-"
+
+
+def _average(res: dict, splits: list[str]) -> Optional[tuple[float, float, int, bool]]:
+    """Episode-weighted mean and its standard error over the splits present: (mean, se,
+    episodes, all of the paper's three splits present), or None with no episodes."""
+    ps = [res["splits"][s] for s in splits if s in res.get("splits", {})]
+    n = sum(p["episodes"] for p in ps)
+    if n == 0:
+        return None
+    mean = sum(p["mean"] * p["episodes"] for p in ps) / n
+    full = set(SPLITS) <= {s for s in splits if s in res["splits"]}
+    return mean, math.sqrt(mean * (1 - mean) / n), n, full
+
+
 def build_report(plan: dict, records: list[dict], out: str) -> dict:
-    """report.md, report.csv and report.png in the paper's table layout."""
+    """report.md, report.csv and report.png in the paper's table layout.
+
+    Rows: the plan's splits, then the average over them (episode-weighted); the paper's average
+    is shown beside ours only when all three splits were evaluated."""
     splits = plan["splits"]
     cols = []
     for rec in records:
         for mode, res in rec["evals"].items():
             cols.append((rec, mode, res))
-    header = ["variant"] + [f"{rec['name']} [{mode}]" for rec, mode, _ in cols]
+    header = ["variant"] + [f"{rec['name']} [{mode}]" + (f" ({COLUMN_NAMES[rec['recipe']]})"
+                                                          if rec["recipe"] in COLUMN_NAMES else "")
+                            for rec, mode, _ in cols]
     rows = []
     for split in splits + ["average"]:
         row = [split if split != "distractors" else "perturb + distractors"]
         for rec, mode, res in cols:
+            paper = PAPER.get((rec["recipe"], mode), {}).get(split)
             if split == "average":
-                ps = [res["splits"][s] for s in splits if s in res["splits"]]
-                n = sum(p["episodes"] for p in ps)
-                mean = sum(p["mean"] * p["episodes"] for p in ps) / max(n, 1)
-                se = math.sqrt(mean * (1 - mean) / max(n, 1))
+                avg = _average(res, splits)
+                if avg is None:
+                    row.append("-")
+                    continue
+                mean, se, _, full = avg
+                paper = paper if full else None
             else:
                 p = res["splits"].get(split)
                 if p is None:
                     row.append("-")
                     continue
                 mean, se = p["mean"], p["stderr"]
-            paper = PAPER.get((rec["recipe"], mode), {}).get(split)
             row.append(_fmt(mean, se) + (f" (paper {paper:.1f})" if paper is not None else ""))
         rows.append(row)
-    speed = ["control Hz (batch 1)"] + [f"{res['timing'].get('control_hz_batch1', float('nan')):.1f}"
-                                        for _, _, res in cols]
-    dec = ["decision Hz (batch 1)"] + [f"{res['timing'].get('decision_hz_batch1', float('nan')):.2f}"
-                                       for _, _, res in cols]
-    toks = ["tokens per decision"] + [f"{res['timing'].get('generated_tokens_per_decision', float('nan')):.0f}"
+    speed = ["control Hz (batch 1)"] + [_num(res["timing"].get("control_hz_batch1"), ".1f") for _, _, res in cols]
+    dec = ["decision Hz (batch 1)"] + [_num(res["timing"].get("decision_hz_batch1"), ".2f") for _, _, res in cols]
+    toks = ["tokens per decision"] + [_num(res["timing"].get("generated_tokens_per_decision"), ".0f")
                                       for _, _, res in cols]
     lines = [f"# Sweep report: {plan['name']}", "",
              f"Success % (mean ± standard error over tasks x seeds); the paper's LIBERO-90 number beside ours "
-             f"where the recipe and test mode correspond. Experiment file: `{plan['path']}`.", "",
+             f"where the recipe and test mode correspond (its average only beside an average over all three "
+             f"splits). Experiment file: `{plan['path']}`.", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows + [dec, speed, toks]:
         lines.append("| " + " | ".join(row) + " |")
@@ -428,25 +456,34 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
               "|---|---|---|---|---|---|---|"]
     for rec in records:
         m = rec["train"].get("metrics", {}) if isinstance(rec["train"], dict) else {}
+        m = m or {}
         lines.append(f"| {rec['name']} | {rec['recipe']} | {rec['train'].get('final_step', '?')} | "
-                     f"{m.get('action_acc', float('nan')):.3f} | {m.get('action_acc_l0', float('nan')):.3f} | "
-                     f"{rec.get('train_time_s', 0):.0f} | {rec.get('wall_time_s', 0):.0f} |")
+                     f"{_num(m.get('action_acc'), '.3f')} | {_num(m.get('action_acc_l0'), '.3f')} | "
+                     f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
     os.makedirs(out, exist_ok=True)
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     with open(os.path.join(out, "report.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["run", "recipe", "mode", "split", "mean", "stderr", "episodes", "paper", "control_hz_batch1",
-                    "decision_hz_batch1"])
+        w.writerow(["run", "recipe", "column", "mode", "split", "mean", "stderr", "episodes", "paper",
+                    "control_hz_batch1", "decision_hz_batch1", "tokens_per_decision"])
         for rec, mode, res in cols:
+            t = res["timing"]
+            speeds = [_num(t.get("control_hz_batch1"), ".3f"), _num(t.get("decision_hz_batch1"), ".3f"),
+                      _num(t.get("generated_tokens_per_decision"), ".1f")]
+            name = COLUMN_NAMES.get(rec["recipe"], rec["recipe"])
+            paper = PAPER.get((rec["recipe"], mode), {})
             for split in splits:
                 p = res["splits"].get(split)
                 if p is None:
                     continue
-                w.writerow([rec["name"], rec["recipe"], mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
-                            p["episodes"], PAPER.get((rec["recipe"], mode), {}).get(split, ""),
-                            f"{res['timing'].get('control_hz_batch1', float('nan')):.3f}",
-                            f"{res['timing'].get('decision_hz_batch1', float('nan')):.3f}"])
+                w.writerow([rec["name"], rec["recipe"], name, mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
+                            p["episodes"], paper.get(split, "")] + speeds)
+            avg = _average(res, splits)
+            if avg is not None:
+                mean, se, n, full = avg
+                w.writerow([rec["name"], rec["recipe"], name, mode, "average", f"{mean:.4f}", f"{se:.4f}", n,
+                            paper.get("average", "") if full else ""] + speeds)
     _plot(cols, splits, os.path.join(out, "report.png"))
     return {"columns": len(cols), "report": os.path.join(out, "report.md")}
 
@@ -466,7 +503,7 @@ def _plot(cols, splits, path):
         ses = [100 * res["splits"].get(split, {}).get("stderr", 0) for _, _, res in cols]
         ax.bar(x + (i - (len(splits) - 1) / 2) * width, means, width, yerr=ses, label=split, capsize=2)
     ax.set_xticks(x)
-    ax.set_xticklabels([f"{rec['name']}\n{mode}\n{res['timing'].get('control_hz_batch1', float('nan')):.0f} Hz"
+    ax.set_xticklabels([f"{rec['name']}\n{mode}\n{_num(res['timing'].get('control_hz_batch1'), '.0f')} Hz"
                         for rec, mode, res in cols], fontsize=7)
     ax.set_ylabel("success %")
     ax.set_ylim(0, 100)

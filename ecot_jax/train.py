@@ -865,8 +865,11 @@ def main(argv=None):
     cfg = resolve_config(args, extra, echo=True)
     summary = train(cfg, data_dir=args.data, resume=args.resume, stop_after=args.stop_after)
     m = summary.get("metrics", {})
-    print(f"done: {summary['final_step']} steps, loss {m.get('loss', float('nan')):.4f}, "
-          f"action acc {m.get('action_acc', float('nan')):.3f}; checkpoints in {summary['checkpoint_dir']}")
+    import jax
+
+    if jax.process_index() == 0:  # the other processes print only warnings
+        print(f"done: {summary['final_step']} steps, loss {m.get('loss', float('nan')):.4f}, "
+              f"action acc {m.get('action_acc', float('nan')):.3f}; checkpoints in {summary['checkpoint_dir']}")
     return 0
 
 

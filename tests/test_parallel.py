@@ -71,3 +71,18 @@ def test_sharding_on_8_fake_devices():
         assert res[k]["small_spec"] in ("P()", "PartitionSpec()")  # below threshold -> replicated
     # 63 rows don't divide by fsdp 2 or 8 -> that dim falls back to replication.
     assert "fsdp" not in res["4x2"]["odd_spec"] and "fsdp" not in res["1x8"]["odd_spec"]
+
+
+def test_bad_multi_process_settings_are_named(monkeypatch):
+    from ecot_jax.config import ConfigError
+    from ecot_jax.parallel import maybe_initialize_distributed
+
+    for kw, needle in ((dict(num_processes=0), "--num-processes 0 must be >= 1"),
+                       (dict(coordinator="h:1", num_processes=2, process_id=5), "--process-id 5 must lie in 0..1"),
+                       (dict(coordinator="h:1", num_processes=2, process_id=-1), "--process-id -1"),
+                       (dict(coordinator="nohostport", num_processes=2, process_id=0), "must be HOST:PORT")):
+        with pytest.raises(ConfigError, match=needle):
+            maybe_initialize_distributed(**kw)
+    monkeypatch.setenv("ECOT_NUM_PROCESSES", "abc")
+    with pytest.raises(ConfigError, match="ECOT_NUM_PROCESSES='abc' must be an integer"):
+        maybe_initialize_distributed()

@@ -57,12 +57,14 @@ def test_expert_through_harness_matches_expert_alone(tmp_path):
     from ecot_jax.rollout import evaluate
 
     cfg = _cfg()
-    res = evaluate(cfg, policy_kind="expert", out=str(tmp_path), progress=False)
+    res = evaluate(cfg.replace(eval=dataclasses.replace(cfg.eval, video=1)), policy_kind="expert", out=str(tmp_path),
+                   progress=False)
     direct = _direct_expert_successes(cfg)
     got = {t: r["successes"] for t, r in res["splits"]["standard"]["tasks"].items()}
     assert got == direct
     assert sum(got.values()) > 0  # the expert solves these tasks
     assert os.path.exists(tmp_path / "results.json") and os.path.exists(tmp_path / "results.md")
+    assert len(os.listdir(tmp_path / "videos")) == 1  # the expert's episodes can be watched too
 
 
 def test_noop_scores_zero(tmp_path):
@@ -148,6 +150,10 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     assert a["splits"] == b["splits"]
     gifs = os.listdir(tmp_path / "a" / "videos")
     assert len(gifs) == 1 and gifs[0].endswith(".gif")
+    from PIL import Image
+
+    with Image.open(tmp_path / "a" / "videos" / gifs[0]) as gif:  # decisions at steps 0 and 10, then the end
+        assert gif.n_frames == 3 and gif.info["duration"] == 500
     assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7
 
 

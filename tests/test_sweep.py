@@ -158,7 +158,7 @@ def test_smoke_slice_produces_table_and_plot(tmp_path, capsys):
     assert os.path.getmtime(vla / "train_summary.json") == trained
     md = (out / "report.md").read_text()
     assert "vla [direct]" in md and "dropout [reason]" in md and "paper 82.0" in md and "control Hz" in md
-    assert (out / "report.csv").read_text().count("\n") == 1 + 3  # header + vla direct + dropout x2
+    assert (out / "report.csv").read_text().count("\n") == 1 + 2 * 3  # header + (split, average) x 3 columns
     assert (out / "report.png").stat().st_size > 1000
     # An interrupted / repeated sweep skips what is finished.
     mtime = os.path.getmtime(out / "runs" / "vla" / "train_summary.json")
@@ -220,3 +220,34 @@ def test_shared_device_schedule(tmp_path, monkeypatch):
     assert sorted(e[1] for e in evals) == ["dropout", "ecot", "vla"]
     assert any(any(k == "train" for k, _ in e[2]) for e in evals)  # evaluation beside a training
     assert retried == ["ecot"]
+
+
+def test_report_averages_and_missing_values(tmp_path):
+    """The paper's average only beside an average over all three splits; '-' for missing values."""
+    import csv
+
+    from ecot_jax.sweep import build_report
+
+    def res(splits, hz):
+        return {"splits": {s: {"mean": m, "stderr": 0.1, "episodes": n, "tasks": {}} for s, (m, n) in splits.items()},
+                "timing": {"control_hz_batch1": hz, "decision_hz_batch1": None}}
+
+    all3 = {"standard": (0.9, 100), "perturb": (0.6, 50), "distractors": (0.3, 50)}
+    recs = [{"name": "e", "recipe": "ecot", "train": {"metrics": {"action_acc": None}}, "evals": {
+                "reason": res(all3, None), "direct": res({"standard": (0.5, 10)}, 12.0)}},
+            {"name": "v", "recipe": "vla", "train": {}, "evals": {"direct": res({"perturb": (0.5, 40)}, float("nan"))}}]
+    plan = {"name": "t", "path": "t.yaml", "splits": ["standard", "perturb", "distractors"]}
+    build_report(plan, recs, str(tmp_path))
+    md = (tmp_path / "report.md").read_text()
+    avg = next(l for l in md.splitlines() if l.startswith("| average"))
+    cells = [c.strip() for c in avg.strip("|").split("|")]
+    assert cells[1] == "67.5 ± 3.3 (paper 76.6)"  # (90 + 30 + 15) / 200, all three splits
+    assert cells[2] == "50.0 ± 15.8" and cells[3] == "50.0 ± 7.9"  # partial averages: no paper number
+    assert "(full ECoT)" in md and "(standard VLA)" in md
+    hz = next(l for l in md.splitlines() if l.startswith("| control Hz"))
+    assert [c.strip() for c in hz.strip("|").split("|")][1:] == ["-", "12.0", "-"]
+    rows = list(csv.DictReader(open(tmp_path / "report.csv")))
+    av = [r for r in rows if r["split"] == "average"]
+    assert [r["paper"] for r in av] == ["76.6", "", ""] and av[0]["episodes"] == "200"
+    assert rows[0]["column"] == "full ECoT" and "tokens_per_decision" in rows[0]
+    assert (tmp_path / "report.png").stat().st_size > 1000

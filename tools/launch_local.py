@@ -109,6 +109,8 @@ def main(argv=None) -> int:
         p.error("give the command after --, e.g. -- python -m ecot_jax.train --recipe vla")
     if args.num_processes < 1:
         p.error(f"-n {args.num_processes}: need at least 1 process")
+    if args.devices_per_process < 1:
+        p.error(f"--devices-per-process {args.devices_per_process}: need at least 1 device per process")
     codes = launch(cmd, args.num_processes, args.devices_per_process, args.port)
     bad = [c for c in codes if c != 0]
     return bad[0] if bad else 0
