@@ -115,13 +115,7 @@ def user_message(e: BaseException) -> Optional[str]:
     if isinstance(e, DatasetError):
         return str(e)
     if isinstance(e, (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)):
-        if e.filename is not None:
-            what = {FileNotFoundError: "no such file or directory", NotADirectoryError: "not a directory (a file "
-                    "stands where a directory is needed)", IsADirectoryError: "is a directory, not a file",
-                    FileExistsError: "already exists", PermissionError: "permission denied"}
-            kind = next((v for k, v in what.items() if isinstance(e, k)), e.strerror)
-            return f"{e.filename}: {kind}"
-        return str(e)
+        return f"{e.filename}: {e.strerror.lower()}" if e.filename is not None and e.strerror else str(e)
     return None
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass, replace
@@ -300,6 +301,33 @@ def preset_config(name: str) -> Config:
 # --------------------------------------------------------------------------------------
 
 
+def read_yaml_file(path: str, what: str) -> Any:
+    """The YAML document in `path`; ConfigError naming `what` (e.g. "config file") and the
+    problem when the file is missing, a directory, not UTF-8 text or not valid YAML."""
+    try:
+        with open(path) as f:
+            return yaml.safe_load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{what} not found: {path}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} {path} is a directory; give a YAML file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{what} {path} is not UTF-8 text ({e.reason} at byte {e.start}); give a YAML file") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{what} {path} is not valid YAML: {e}") from None
+
+
+def flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested config dict (`Config.to_dict()`) as {dotted.key: value}; tuples as lists."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
 def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
                 overrides: Optional[list[str]] = None) -> Config:
     """Preset (default: the YAML's `preset` key, else `tiny`), then the YAML file, then overrides.
@@ -309,18 +337,7 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
     """
     file_dict: dict = {}
     if yaml_file is not None:
-        try:
-            with open(yaml_file) as f:
-                file_dict = yaml.safe_load(f) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"config file not found: {yaml_file}") from None
-        except IsADirectoryError:
-            raise ConfigError(f"config file {yaml_file} is a directory; give a YAML file") from None
-        except UnicodeDecodeError as e:
-            raise ConfigError(f"config file {yaml_file} is not UTF-8 text ({e.reason} at byte {e.start}); "
-                              f"give a YAML file") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"config file {yaml_file} is not valid YAML: {e}") from None
+        file_dict = read_yaml_file(yaml_file, "config file") or {}
         if not isinstance(file_dict, dict):
             raise ConfigError(f"config file {yaml_file} must hold a mapping, got {type(file_dict).__name__}")
     name = preset or file_dict.get("preset") or "tiny"
@@ -383,7 +400,9 @@ def check_values(cfg: Config) -> None:
     built (`model.layers.validate_model_config`, `recipes.validate_recipe_config`) and the mesh's
     sizes against the devices there are (`parallel.resolve_mesh_shape`).
     """
-    _check_finite(cfg.to_dict(), "")
+    for key, v in flatten(cfg.to_dict()).items():  # every bound check below would pass NaN
+        if isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"{key}={v!r} must be a finite number")
     for key, hi in _AT_MOST.items():
         if _get(cfg, key) > hi:
             raise ConfigError(f"{key}={_get(cfg, key)!r} must be <= {hi} ({_AT_MOST_WHY[key]})")
@@ -408,17 +427,6 @@ def check_values(cfg: Config) -> None:
         raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
                           f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
     control_substeps(cfg.sim)
-
-
-def _check_finite(d: dict, prefix: str) -> None:
-    """NaN or infinity in any float setting is an error (every bound check would pass NaN)."""
-    import math
-
-    for k, v in d.items():
-        if isinstance(v, dict):
-            _check_finite(v, f"{prefix}{k}.")
-        elif isinstance(v, float) and not math.isfinite(v):
-            raise ConfigError(f"{prefix}{k}={v!r} must be a finite number")
 
 
 def control_substeps(sim: SimConfig) -> int:

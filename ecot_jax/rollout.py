@@ -44,6 +44,7 @@ from ecot_jax.config import SPLITS, Config, ConfigError
 log = logging.getLogger("ecot_jax.rollout")
 
 NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)
+EXPERT_FRAME_EVERY = 10  # control steps between video frames of the expert (a policy's: its chunk)
 
 
 # ----------------------------------------------------------------------------------------
@@ -192,10 +193,6 @@ class CheckpointPolicy:
         return [self.text.decode(gen[i, :counts[i]].tolist()) for i in range(gen.shape[0])]
 
 
-def _run_dir(path: str) -> str:
-    return _split_checkpoint(path)[0]
-
-
 def _split_checkpoint(path: str) -> tuple[str, Optional[int]]:
     """--checkpoint RUN | RUN/checkpoints | RUN/checkpoints/STEP -> (RUN, STEP or None: the latest)."""
     path = os.path.abspath(path)
@@ -317,7 +314,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     es = expert.init(state) if expert is not None else None
     while t < sim_cfg.max_steps:
         if expert is not None:
-            if video and t % 10 == 0:  # the closed-loop expert acts every step: a frame every 10
+            if video and t % EXPERT_FRAME_EVERY == 0:  # the closed-loop expert acts every step
                 frames.append(np.asarray(runner.render(state)[:video]))
                 overlays.append([""] * min(video, b))
                 frame_steps.append(t)
@@ -529,7 +526,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
 
     from ecot_jax.workers import run_all
 
-    out = out or cfg.out or (os.path.join(_run_dir(ckpt), "eval") if ckpt else os.path.join("runs", f"eval_{policy_kind}"))
+    out = out or cfg.out or (os.path.join(_split_checkpoint(ckpt)[0], "eval") if ckpt else os.path.join("runs", f"eval_{policy_kind}"))
     parts_dir = os.path.join(out, ".parts")
     os.makedirs(parts_dir, exist_ok=True)
     t0 = time.perf_counter()
@@ -725,7 +722,7 @@ def main(argv=None):
             raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
                             "or pass --checkpoint DIR")
         args.checkpoint = ckpt
-        cfg_file = os.path.join(_run_dir(ckpt), "assets", "config.yaml")
+        cfg_file = os.path.join(_split_checkpoint(ckpt)[0], "assets", "config.yaml")
         if args.config is None and os.path.exists(cfg_file):
             args.config = cfg_file
     for flag, key in ((args.suite, "sim.suite"), (args.seeds, "eval.seeds"), (args.seed_start, "eval.seed_start"),

@@ -36,6 +36,7 @@ policy's control rate), and `report.png` (a bar plot).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import itertools
 import json
 import logging
@@ -47,10 +48,8 @@ import sys
 import time
 from typing import Any, Optional
 
-import yaml
-
 from ecot_jax.cli import UserError, main_wrapper
-from ecot_jax.config import SPLITS, Config, ConfigError, load_config
+from ecot_jax.config import SPLITS, Config, ConfigError, load_config, read_yaml_file
 
 log = logging.getLogger("ecot_jax.sweep")
 
@@ -114,27 +113,21 @@ def _str_list(value: Any, where: str) -> Optional[list[str]]:
     return [str(v) for v in value]
 
 
-_NAME_OK = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.,:=+-]*$")
+_NAME_CHARS = "A-Za-z0-9_.,:=+-"  # a run's name is its directory under OUT/runs
+_NAME_OK = re.compile(f"^[A-Za-z0-9][{_NAME_CHARS}]*$")
 
 
 def _safe_name(name: str) -> str:
-    """A generated run name as a directory name: characters other than [A-Za-z0-9_.,:=+-] become '-'."""
-    return re.sub(r"[^A-Za-z0-9_.,:=+-]+", "-", name).strip("-.") or "run"
+    """A generated run name as a directory name: other characters than _NAME_CHARS become '-'."""
+    return re.sub(f"[^{_NAME_CHARS}]+", "-", name).strip("-.") or "run"
 
 
 def load_plan(path: str) -> dict:
     """Parse an experiment file into {name, eval, data, runs: [{name, recipe, modes, cfg}]}."""
     try:
-        with open(path) as f:
-            spec = yaml.safe_load(f) or {}
-    except FileNotFoundError:
-        raise UserError(f"experiment file not found: {path}") from None
-    except IsADirectoryError:
-        raise UserError(f"experiment file {path} is a directory; give a YAML file (see experiments/)") from None
-    except UnicodeDecodeError as e:
-        raise UserError(f"experiment file {path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
-    except yaml.YAMLError as e:
-        raise UserError(f"experiment file {path} is not valid YAML: {e}") from None
+        spec = read_yaml_file(path, "experiment file") or {}
+    except ConfigError as e:
+        raise UserError(str(e)) from None
     if not isinstance(spec, dict):
         raise UserError(f"{path}: expected a mapping at the top level")
     _check_keys(spec, TOP_KEYS, path)
@@ -308,7 +301,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
         try:
             data = plan.get("data")
             check_resume_config(run_dir, cfg if not data else cfg.replace(
-                data=__import__("dataclasses").replace(cfg.data, path=os.path.abspath(data))),
+                data=dataclasses.replace(cfg.data, path=os.path.abspath(data))),
                 ignore_data_path=not data, strict=True)
         except ConfigMismatch as e:
             raise UserError(f"{plan['path']}: run {run['name']}: {run_dir} holds a run trained with other "
@@ -331,18 +324,18 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     for mode in run["modes"]:
         eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
         res_file = os.path.join(eval_dir, "results.json")
-        stale = os.path.exists(res_file) and _stale_eval(res_file, _eval_cfg(cfg, plan, mode), plan)
+        ecfg = _eval_cfg(cfg, plan, mode)
+        stale = os.path.exists(res_file) and _stale_eval(res_file, ecfg, plan)
         if stale:
             log.info("[%s] %s was evaluated with other settings (%s): evaluating again", run["name"], mode, stale)
         if os.path.exists(res_file) and not stale:
             log.info("[%s] %s evaluated already: skipping", run["name"], mode)
         else:
             did_work = True
-            ecfg = _eval_cfg(cfg, plan, mode)
             splits = plan["splits"]
             merged = None
             for split in (splits if len(splits) not in (1, 3) else [None]):
-                c = ecfg if split is None else ecfg.replace(eval=__import__("dataclasses").replace(ecfg.eval, split=split))
+                c = ecfg if split is None else ecfg.replace(eval=dataclasses.replace(ecfg.eval, split=split))
                 res = evaluate(c, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False)
                 if merged is None:
                     merged = res

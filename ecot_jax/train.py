@@ -31,7 +31,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config
+from ecot_jax.config import Config, flatten
 
 log = logging.getLogger("ecot_jax.train")
 
@@ -387,7 +387,7 @@ class Trainer:
         from ecot_jax.model.weights import load_hf_lm, merge_lm_params, read_hf_config
 
         v_hf = int(read_hf_config(src).get("vocab_size") or self.vocab)
-        keep = min(self.vocab, v_hf) if keep_rows is None else min(int(keep_rows), self.vocab, v_hf)
+        keep = min(keep_rows or self.vocab, self.vocab, v_hf)
         lm = load_hf_lm(src, self.cfg.model, self.vocab, keep_rows=keep, seed=seed)
         merged = merge_lm_params({"params": params}, lm)["params"]  # LM leaves now host numpy (checked)
 
@@ -502,6 +502,7 @@ class MetricsLog:
         self.enabled = enabled
         self.path = os.path.join(out, "metrics.jsonl")
         self.tb = None
+        self.last: dict = {}  # the last record kept from an earlier run (a resume)
         if not enabled:
             return
         if os.path.exists(self.path):
@@ -509,10 +510,12 @@ class MetricsLog:
             with open(self.path) as f:
                 for line in f:
                     try:
-                        if json.loads(line).get("step", 0) <= resume_step:
-                            keep.append(line)
+                        rec = json.loads(line)
                     except json.JSONDecodeError:
-                        pass
+                        continue
+                    if rec.get("step", 0) <= resume_step:
+                        keep.append(line)
+                        self.last = rec
             _atomic_write(self.path, "".join(keep))
         if cfg.train.tensorboard:
             try:
@@ -723,7 +726,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     mlog.close()
     summary["final_step"] = int(state["step"]) if state is not None else start_step
     # a resumed run that had already finished logs nothing new: report its last logged metrics
-    summary["metrics"] = last_metrics or last_logged_metrics(out, summary["final_step"])
+    summary["metrics"] = last_metrics or mlog.last
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
     summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
     if is_main:
@@ -742,16 +745,6 @@ _RESUME_FREE = ("out", "preset", "eval.", "sweep.", "sim.", "train.log_every", "
                 "data.reasoning_generator", "model.attention", "model.remat", "model.decode_unroll",
                 "model.init_from", "recipe.buckets")
 _RESUME_WARN = ("train.", "data.group_by_length", "data.drop_no_reasoning")
-
-
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
-    return out
 
 
 class ConfigMismatch(UserError):
@@ -774,11 +767,11 @@ def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, s
 
     try:
         with open(path) as f:
-            saved = _flat(Config.from_yaml(f.read()).to_dict())
+            saved = flatten(Config.from_yaml(f.read()).to_dict())
     except (ValueError, OSError, yaml.YAMLError) as e:  # written by an older version with other keys
         log.warning("cannot compare with the run's saved config %s (%s); not checked", path, e)
         return
-    now = _flat(cfg.to_dict())
+    now = flatten(cfg.to_dict())
     if ignore_data_path:
         now["data.path"] = saved.get("data.path")
     if cfg.model.init_from:  # the saved config holds the sizes the checkpoint gave
@@ -786,6 +779,7 @@ def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, s
 
         now.update({f"model.{k}": v for k, v in lm_config_from_hf(cfg.model.init_from).items()})
     changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+
     def matches(k, keys):
         return any(k == f or (f.endswith(".") and k.startswith(f)) for f in keys)
 
@@ -799,23 +793,6 @@ def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, s
     if warn:
         log.warning("--resume with changed training settings (the loss curve will differ from an "
                     "uninterrupted run): %s", "; ".join(f"{k} {saved.get(k)!r} -> {now.get(k)!r}" for k in warn))
-
-
-def last_logged_metrics(out: str, step: int) -> dict:
-    """The last record of OUT/metrics.jsonl at or before `step` ({} if none)."""
-    last: dict = {}
-    try:
-        with open(os.path.join(out, "metrics.jsonl")) as f:
-            for line in f:
-                try:
-                    rec = json.loads(line)
-                except ValueError:
-                    continue
-                if int(rec.get("step", -1)) <= step:
-                    last = rec
-    except FileNotFoundError:
-        pass
-    return last
 
 
 def _bucket_sync(local_len: int) -> int:

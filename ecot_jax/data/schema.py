@@ -332,7 +332,7 @@ def parse_bridge(text: str, sep: str = " ") -> ReasoningRecord:
                 raise ValueError(f"Bridge reasoning text: VISIBLE OBJECTS should be 'name [x1, y1, x2, y2], ...', "
                                  f"cannot read {rest[:60]!r}")
             names.append(m.group(1))
-            boxes.append([int(round(float(m.group(k)))) for k in range(2, 6)])
+            boxes.append(_rounded([float(m.group(k)) for k in range(2, 6)]))
             rest = rest[m.end():]
     gripper = None
     if values.get(GRIPPER_TAG):

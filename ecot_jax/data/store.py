@@ -608,10 +608,12 @@ def open_dataset(path: str) -> Dataset:
     `DatasetError` naming the directory and the problem."""
     try:
         return Dataset(path)
-    except (DatasetError, FileNotFoundError) as e:
-        if isinstance(e, FileNotFoundError) and not str(e).startswith("no dataset at"):
-            raise DatasetError(f"dataset {os.path.abspath(path)} is damaged: {e}") from e
+    except DatasetError:
         raise
+    except FileNotFoundError as e:
+        if not os.path.exists(os.path.join(path, "info.json")):
+            raise  # no dataset there at all
+        raise DatasetError(f"dataset {os.path.abspath(path)} is damaged: {e}") from e
     except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
         raise DatasetError(f"dataset {os.path.abspath(path)} cannot be read: {e}") from e
 
