@@ -3,6 +3,7 @@
     python -m ecot_jax.sweep experiments/smoke.yaml                 # all runs, then the report
     python -m ecot_jax.sweep experiments/libero90_gpu.yaml --dry-run
     python -m ecot_jax.sweep experiments/smoke.yaml --only vla --out runs/sweeps/smoke
+    python -m ecot_jax.sweep experiments/smoke.yaml --report-only   # the table of the runs done so far
 
 An experiment file:
 
@@ -635,7 +636,11 @@ def main(argv=None):
     p.add_argument("--serial", action="store_true", help="ignore sweep.parallel_runs (run in this process)")
     p.add_argument("--train-only", action="store_true",
                    help="train the runs (or resume them) and stop: no evaluation, no report")
+    p.add_argument("--report-only", action="store_true",
+                   help="train and evaluate nothing: rebuild the report from the runs finished so far")
     args = p.parse_args(argv)
+    if args.report_only and (args.train_only or args.dry_run):
+        raise UserError("--report-only cannot be combined with --train-only or --dry-run")
     plan = load_plan(args.experiment)
     if args.only:
         names = {r["name"] for r in plan["runs"]}
@@ -657,20 +662,25 @@ def main(argv=None):
           f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
     if args.dry_run:
         return 0
-    if plan.get("data") and not os.path.isdir(plan["data"]):
+    if args.report_only:
+        if not os.path.isdir(os.path.join(out, "runs")):
+            raise UserError(f"--report-only: {out} holds no runs yet (no {os.path.join(out, 'runs')}); "
+                            f"run the sweep first, or name its output with --out")
+    elif plan.get("data") and not os.path.isdir(plan["data"]):
         raise UserError(f"{args.experiment}: data: {plan['data']} is not a directory; generate it first "
                         f"(python -m ecot_jax.data.generate --out {plan['data']} ...; see the file's comments) "
                         f"or set data: null for the built-in default")
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "experiment.yaml"), "w") as f:
-        with open(args.experiment) as src:
-            f.write(src.read())
-    first_cfg: Config = plan["runs"][0]["cfg"]
-    if first_cfg.sweep.parallel_runs > 1 and not args.serial and len(plan["runs"]) > 1:
-        _spawn_parallel(plan, args, out)
-    else:
-        for run in plan["runs"]:
-            run_one(plan, run, out, train_only=args.train_only)
+    if not args.report_only:
+        os.makedirs(out, exist_ok=True)
+        with open(os.path.join(out, "experiment.yaml"), "w") as f:
+            with open(args.experiment) as src:
+                f.write(src.read())
+        first_cfg: Config = plan["runs"][0]["cfg"]
+        if first_cfg.sweep.parallel_runs > 1 and not args.serial and len(plan["runs"]) > 1:
+            _spawn_parallel(plan, args, out)
+        else:
+            for run in plan["runs"]:
+                run_one(plan, run, out, train_only=args.train_only)
     if args.no_report or args.train_only:
         return 0
     records = []
@@ -681,6 +691,8 @@ def main(argv=None):
                 records.append(json.load(f))
         else:
             log.warning("run %s has no record (failed?); left out of the report", run["name"])
+    if args.report_only and not records:
+        raise UserError(f"--report-only: no run in {os.path.join(out, 'runs')} has finished its evaluations yet")
     if records:
         rep = build_report(plan, records, out)
         print(f"report: {rep['report']}")

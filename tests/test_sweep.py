@@ -166,6 +166,13 @@ def test_smoke_slice_produces_table_and_plot(tmp_path, capsys):
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
+    # --report-only rebuilds the table from the finished runs (the file's other runs are left out)
+    os.remove(out / "report.md")
+    assert main([str(exp), "--report-only", "--out", str(out)]) == 0
+    assert "dropout [reason]" in (out / "report.md").read_text()
+    assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
+    assert main([str(exp), "--report-only", "--out", str(tmp_path / "none")]) == 2
+    assert "holds no runs yet" in capsys.readouterr().err
     # An edited file no longer describes the finished run: refused, naming what changed.
     spec["set"]["train.steps"] = 7
     exp.write_text(yaml.safe_dump(spec))

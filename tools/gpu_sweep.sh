@@ -34,10 +34,15 @@ for part in "$@"; do
         done
         rm -rf "$tmp"
       fi
-      python3 -m ecot_jax.sweep "$Y" --out "$S"
-      for f in report.md report.csv report.png; do cp "$S/$f" "$D/" 2>/dev/null; done
-      mkdir -p "$D/runs"
-      for r in "$S"/runs/*/; do n=$(basename "$r"); cp "$r/sweep_record.json" "$D/runs/$n.json" 2>/dev/null; done ;;
+      # the runs in SWEEP_FIRST first (thinking, the slowest to train on the card so far, last),
+      # so that a report of those exists even if the device time ends before the rest
+      for only in "${SWEEP_FIRST-ecot vla pretrain cotrain dropout scaffold}" ""; do
+        python3 -m ecot_jax.sweep "$Y" --out "$S" ${only:+--only $only}
+        python3 -m ecot_jax.sweep "$Y" --out "$S" --report-only
+        for f in report.md report.csv report.png; do cp "$S/$f" "$D/" 2>/dev/null; done
+        mkdir -p "$D/runs"
+        for r in "$S"/runs/*/; do n=$(basename "$r"); cp "$r/sweep_record.json" "$D/runs/$n.json" 2>/dev/null; done
+      done ;;
     rollout|rolld|rollr)
       case "$part" in rolld) ms="direct:vla" ;; rollr) ms="reason:ecot" ;; *) ms="direct:vla reason:ecot" ;; esac
       for m in $ms; do
