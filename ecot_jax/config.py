@@ -65,7 +65,7 @@ class DataConfig:
     seed: int = 0
     chunk: int = 10  # action chunk length (steps)
     prefetch: int = 2  # batches prepared ahead on a background thread
-    drop_no_reasoning: bool = False  # drop steps that carry no reasoning annotation
+    drop_no_reasoning: bool = False  # drop steps without a reasoning annotation (not in pretrain's action stage)
     # pool this many steps' batches, sort the pool by layout length and batch neighbours
     # together (1: off). Less padding for mixed-length recipes; see ecot_jax/data/loader.py
     group_by_length: int = 1

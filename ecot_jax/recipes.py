@@ -45,7 +45,6 @@ import json
 import logging
 import os
 import sys
-import tempfile
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
@@ -63,6 +62,10 @@ PRETRAIN_STAGES: tuple[str, ...] = ("reasoning", "action")
 MODES: tuple[str, ...] = ("direct", "reason", "thinking:N")
 PROMPT_TEMPLATE = "What action should the robot take to {instruction}?"
 NUM_ACTION_TOKENS = 7
+
+
+class LayoutError(ValueError):
+    """A sample cannot be laid out under the recipe's settings (recipe.max_len too short)."""
 
 
 class Layout(NamedTuple):
@@ -196,7 +199,7 @@ def _assemble(parts: Sequence[tuple[np.ndarray, str, bool]], max_len: int) -> tu
                 cut += n
         if over > 0:
             fixed = {k: sum(len(ids) for ids, kk, _ in parts if kk == k) for k in ("prompt", "action")}
-            raise ValueError(f"layout needs {total - cut} tokens without reasoning/thinking (prompt "
+            raise LayoutError(f"layout needs {total - cut} tokens without reasoning/thinking (prompt "
                              f"{fixed['prompt']}, actions {fixed['action']}, marker, eos) but recipe.max_len="
                              f"{max_len}; raise recipe.max_len or shorten the instruction")
     tokens = np.concatenate([ids for ids, _, _ in parts]) if parts else np.zeros(0, np.int32)
@@ -488,18 +491,9 @@ def format_layout(layout: Layout, tokenizer, colour: bool = False) -> str:
 
 
 def _write_json_atomic(path: str, obj) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from ecot_jax.fsutil import atomic_write_json
+
+    atomic_write_json(path, obj, indent=1, newline=True)
 
 
 def _load_tokenizer(args, ds, cfg):
@@ -511,10 +505,13 @@ def _load_tokenizer(args, ds, cfg):
     trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
     path = args.tokenizer or trained
     if args.tokenizer or os.path.isfile(os.path.join(path, "tokenizer.json")) or cfg.tokenizer.text_path:
-        try:
-            return TextTokenizer.load(path)
+        from ecot_jax.tokenize.text import num_action_codes
+
+        what = "--tokenizer" if args.tokenizer else "tokenizer.text_path" if cfg.tokenizer.text_path else "tokenizer"
+        try:  # a user's tokenizer.json gets the action codes the config needs, as in training
+            return TextTokenizer.load(path, num_action_codes=num_action_codes(cfg.tokenizer))
         except (FileNotFoundError, ValueError) as e:
-            raise UserError(f"--tokenizer {path}: {e}") from None
+            raise UserError(f"{what} {path}: {e}") from None
     log.warning("no text tokenizer for these settings in %s (training fits and caches it there): fitting a BPE "
                 "of %d on the dataset's texts, as training would", path, cfg.tokenizer.text_vocab)
     n_codes = cfg.tokenizer.vq_codes if cfg.tokenizer.action == "vq" else cfg.tokenizer.bins
@@ -527,8 +524,11 @@ def _action_codes_fn(args, ds, tokenizer, cfg):
     from ecot_jax.cli import UserError
     from ecot_jax.train import tokenizer_cache_paths
 
-    _, vq_dir = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
-    path = os.path.join(vq_dir, "action_codes.npy") if vq_dir else ""
+    from ecot_jax.train import action_codes_path
+
+    cache = os.path.join(args.data, "tokenizers")
+    _, vq_dir = tokenizer_cache_paths(cfg, cache)
+    path = action_codes_path(cfg, cache, vq_dir) if vq_dir else ""
     if vq_dir and not os.path.isfile(path):
         log.warning("no VQ action tokenizer for these settings in %s yet (training fits it): showing each "
                     "step's action as 7 bin codes instead of the VQ's codes", vq_dir)
@@ -565,6 +565,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     recipe = check_recipe_name(cfg.recipe.name)
     if args.n < 1:
         raise UserError(f"--n must be >= 1, got {args.n}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    if args.out:
+        raise UserError("--out: this tool writes nothing but --json FILE; pass --json instead")
     if args.json:  # checked before any layout is printed
         parent = os.path.dirname(os.path.abspath(args.json))
         if os.path.isdir(args.json) or not os.path.isdir(parent) or not os.access(parent, os.W_OK):
@@ -595,7 +599,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     buckets = effective_buckets(cfg.recipe)
     rng = np.random.default_rng(args.seed)
     n_layouts = args.n * batch_multiplier(recipe)
-    idx = rng.integers(0, len(ds), size=n_layouts)
+    from ecot_jax.train import _drops_unannotated
+
+    pool = np.arange(len(ds))
+    if _drops_unannotated(cfg, recipe, stage or "main"):  # as training draws its samples
+        pool = np.flatnonzero(ds.has_reasoning)
+        if pool.size == 0:
+            raise UserError(f"data.drop_no_reasoning is set but no step of {args.data} has reasoning")
+    idx = pool[rng.integers(0, len(pool), size=n_layouts)]
     colour = sys.stdout.isatty() and not args.no_colour
     summaries = []
     print(f"recipe {recipe}" + (f" (stage {stage})" if stage else "") + f", {n_layouts} layouts, "
@@ -604,7 +615,10 @@ def main(argv: Optional[list[str]] = None) -> int:
         step = ds.step(i)
         sample = {"instruction": step["instruction"], "reasoning": step.get("reasoning"),
                   "action_codes": codes_of(i), "episode": step.get("episode"), "step": step.get("step")}
-        lay, info = layout_fn(sample, rng)
+        try:
+            lay, info = layout_fn(sample, rng)
+        except ValueError as e:  # e.g. recipe.max_len too short for the prompt and actions
+            raise UserError(f"dataset step {i}: {e}") from None
         padded = pad_layout(lay, bucket_length(len(lay.tokens), buckets), tokenizer.pad_id)
         summaries.append(layout_summary(padded, info))
         print(f"\n--- layout {j}: dataset step {i} (episode {step.get('episode')}, step {step.get('step')}), "

@@ -136,6 +136,23 @@ def tokenizer_cache_paths(cfg: Config, cache: str) -> tuple[str, str]:
     return text_dir, tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
 
 
+def action_codes_path(cfg: Config, cache: str, action_dir: str) -> str:
+    """Where the dataset's per-step VQ codes are cached: inside the VQ dir when the VQ was
+    fitted on this dataset (it lives in the dataset's cache), else, for a user's
+    `tokenizer.vq_path`, in the dataset's cache keyed by that tokenizer (its config and its
+    files' sizes and times), so that one VQ shared by several datasets keeps each dataset's codes
+    apart and never writes into the user's directory."""
+    if not cfg.tokenizer.vq_path:
+        return os.path.join(action_dir, "action_codes.npy")
+    src = os.path.abspath(cfg.tokenizer.vq_path)
+    stamp = []
+    for root, _dirs, files in os.walk(src):
+        for f in sorted(files):
+            st = os.stat(os.path.join(root, f))
+            stamp.append([os.path.relpath(os.path.join(root, f), src), st.st_size, st.st_mtime_ns])
+    return os.path.join(cache, f"codes-{_hash([src, sorted(stamp), cfg.data.chunk])}.npy")
+
+
 @dataclasses.dataclass
 class Tokenizers:
     text: Any  # TextTokenizer
@@ -179,7 +196,12 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     # -- text ------------------------------------------------------------------------------
     text_dir, action_dir = tokenizer_cache_paths(cfg, cache)
     if tc.text_path:
-        text = TextTokenizer.load(text_dir)
+        from ecot_jax.tokenize.text import text_tokenizer_from_config
+
+        try:  # a user's tokenizer.json gets exactly the action codes this config needs
+            text = text_tokenizer_from_config(tc)
+        except (FileNotFoundError, ValueError) as e:
+            raise UserError(f"tokenizer.text_path={tc.text_path}: {e}") from None
     else:
         if not os.path.exists(os.path.join(text_dir, "tokenizer.json")) and first:
             log.info("fitting the text BPE (vocab %d) on the dataset's instructions and reasoning", tc.text_vocab)
@@ -199,7 +221,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
         from ecot_jax.tokenize.bins import normalize
         from ecot_jax.tokenize.vq import VQTokenizer
 
-        codes_file = os.path.join(action_dir, "action_codes.npy")
+        codes_file = action_codes_path(cfg, cache, action_dir)
         if not os.path.exists(codes_file):
             # Every process takes part: orbax saves are collective in multi-process runs, and the
             # fit is deterministic, so all processes hold the same VQ.
@@ -236,9 +258,36 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     else:
         raise UserError(f"tokenizer.action={tc.action!r}: valid values are 'vq' and 'bins'")
     if len(action_codes) != len(ds):
+        what = codes_file if tc.action == "vq" else action_dir
         raise UserError(f"action codes ({len(action_codes)}) do not match the dataset ({len(ds)} steps); "
-                        f"delete {action_dir} to refit")
+                        f"delete {what} to compute them again")
     return Tokenizers(text=text, action=action, action_codes=action_codes, text_dir=text_dir, action_dir=action_dir)
+
+
+# Recipes whose training signal is the reasoning annotations (thinking and vla use none).
+REASONING_RECIPES = ("ecot", "pretrain", "cotrain", "dropout", "scaffold")
+
+
+def check_reasoning_coverage(ds, recipe: str) -> None:
+    """Refuse a reasoning recipe on a dataset without any reasoning (it would silently train a
+    standard VLA: an annotation file that joined no episode, say); warn when most steps lack it."""
+    if recipe not in REASONING_RECIPES:
+        return
+    n = int(np.asarray(ds.has_reasoning).sum())
+    if n == 0:
+        raise UserError(f"recipe {recipe} trains on reasoning, but no step of the dataset {ds.path} has any "
+                        f"(did the annotation file match its episodes? convert's summary in info.json says "
+                        f"how many did); use --recipe vla or thinking for a dataset without reasoning")
+    if n < 0.5 * len(ds):
+        log.warning("only %d of %d steps (%.0f%%) of %s have reasoning; recipe %s trains the others as plain "
+                    "VLA samples (data.drop_no_reasoning=true leaves them out)", n, len(ds), 100 * n / len(ds),
+                    ds.path, recipe)
+
+
+def _drops_unannotated(cfg: Config, recipe: str, stage: str) -> bool:
+    """data.drop_no_reasoning applies where reasoning is trained: not to pretrain's action stage,
+    which is a standard VLA on all of the data."""
+    return bool(cfg.data.drop_no_reasoning) and not (recipe == "pretrain" and stage == "action")
 
 
 def _atomic_save_npy(path: str, arr: np.ndarray) -> None:
@@ -255,7 +304,7 @@ def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
     os.makedirs(tmp)
     toks.text.save(os.path.join(tmp, "text"))
     if cfg.tokenizer.action == "vq":  # a plain copy: no orbax save (collective) on one process
-        shutil.copytree(toks.action_dir, os.path.join(tmp, "vq"))
+        shutil.copytree(toks.action_dir, os.path.join(tmp, "vq"), ignore=shutil.ignore_patterns("action_codes.npy*"))
     with open(os.path.join(tmp, "stats.json"), "w") as f:
         json.dump(ds.stats, f, indent=1)
     with open(os.path.join(tmp, "config.yaml"), "w") as f:
@@ -584,6 +633,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     if not os.path.isdir(data_dir):
         raise UserError(f"--data {data_dir}: no such dataset directory")
     ds = open_dataset(data_dir)
+    check_reasoning_coverage(ds, rname)
     cfg = cfg.replace(data=dataclasses.replace(cfg.data, path=os.path.abspath(data_dir)))
     img_h, img_w = ds.image_shape[:2]
     if img_h != img_w:
@@ -676,7 +726,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                         buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len, action_codes=toks.action_codes,
                         process_index=jax.process_index(), process_count=jax.process_count(),
                         prefetch=cfg.data.prefetch, start_step=local_start,
-                        drop_no_reasoning=cfg.data.drop_no_reasoning, pad_id=toks.text.pad_id,
+                        drop_no_reasoning=_drops_unannotated(cfg, rname, stage_name), pad_id=toks.text.pad_id,
                         chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                         bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
         remaining = stage_steps - local_start
@@ -687,7 +737,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         it = iter(loader)
         t_last, n_last, tok_last = time.perf_counter(), 0, 0
         for _ in range(remaining):
-            lstep, batch = next(it)
+            try:
+                lstep, batch = next(it)
+            except recipes.LayoutError as e:
+                raise UserError(str(e)) from None
             gstep = stage_start + lstep
             gbatch = host_local_to_global(batch, mesh)
             rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)

@@ -117,13 +117,15 @@ def test_import_libero_with_libero_annotations(rlds, tmp_path):
     # keyed by another machine's directory: joined on the base name; demo 1 and episode 2 partly annotated
     fp_a = "/home/someone/data/KITCHEN_SCENE1_put_the_bowl_on_the_plate_demo.hdf5"
     ann = {fp_a: {"1": {"0": _libero_entry(0), "3": _libero_entry(3)}},
-           LIBERO_EPS[2][0]: {"0": {"5": _libero_entry(5), "9": _libero_entry(9)}},  # step 9 does not exist
+           LIBERO_EPS[2][0]: {"0": {"5": _libero_entry(5), "9": _libero_entry(9),  # step 9 does not exist
+                                    "6": {**_libero_entry(6), "subtask_reasoning": "it sees MOVE: left"},
+                                    "7": {**_libero_entry(7), "subtask": None}}},  # both invalid
            "/not/in/dataset.hdf5": {"0": {"0": _libero_entry(0)}}}
     ann_path = tmp_path / "libero_reasonings.json"
     ann_path.write_text(json.dumps(ann))
     summary = convert.import_rlds(str(root / "libero"), str(tmp_path / "ds"), reasoning_file=str(ann_path))
     assert summary["reasoning_layout"] == "libero" and summary["episodes_with_reasoning"] == 2
-    assert summary["steps_with_reasoning"] == 3 and summary["invalid_reasoning_entries"] == 1
+    assert summary["steps_with_reasoning"] == 3 and summary["invalid_reasoning_entries"] == 3
     ds = open_dataset(str(tmp_path / "ds"))
     _check_arrays(ds, truth, 8)
     assert ds.episodes[0]["task"] == "KITCHEN_SCENE1_put_the_bowl_on_the_plate"
@@ -250,6 +252,16 @@ def test_cli(rlds, tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
     assert convert.main(["--from-rlds", str(root / "libero"), "--out", out]) == 2  # not empty
     assert "not empty" in capsys.readouterr().err
+    # an output that is (or holds, or lies in) the input is refused, even with --overwrite
+    for args in (["--to-rlds", out, "--out", out], ["--to-rlds", out, "--out", os.path.join(out, "sub")],
+                 ["--from-rlds", str(root / "libero"), "--out", str(root)]):
+        assert convert.main(args + ["--overwrite"]) == 2
+        assert "overlaps the input" in capsys.readouterr().err
+    assert open_dataset(out).num_episodes == 2
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert convert.main(["--to-rlds", out, "--out", str(afile), "--overwrite"]) == 2
+    assert "is a file" in capsys.readouterr().err and not list(tmp_path.glob("afile.tmp-*"))
     assert convert.main(["--from-rlds", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert "not found" in capsys.readouterr().err
     assert convert.main(["--to-rlds", str(tmp_path / "missing"), "--out", str(tmp_path / "y")]) == 2

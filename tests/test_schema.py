@@ -117,6 +117,7 @@ def test_from_bridge_json():
     assert r.plan == ("Move to the watermelon", "Grasp it")
     assert r.gripper == (131, 105)
     assert r.bboxes == (("a cup", (1, 2, 3, 4)), ("a cup 2", (5, 6, 7, 8)))
+    assert schema._unique_names(["cup", "cup", "cup 2"]) == ["cup", "cup 3", "cup 2"]  # given names stay
     assert schema.parse(schema.render(r)) == r
     no_move = {k: v for k, v in step.items() if k != "move"}
     assert schema.from_bridge_json(no_move, feats, 0).move == "stop"
@@ -149,8 +150,15 @@ def test_bad_records_raise():
         ReasoningRecord(**{**base, "gripper": (1.5, 2)})
     with pytest.raises(ValueError, match="plan"):
         ReasoningRecord(**{**base, "plan": "a single string"})
-    with pytest.raises(ValueError, match="tag header 'MOVE:'"):
-        schema.render(ReasoningRecord(**{**base, "subtask_reason": "then MOVE: left"}))
+    # a header inside a value is refused when the record is made (not later, when it is rendered)
+    for field_, value in (("subtask_reason", "then MOVE: left"), ("move", "left PLAN: x")):
+        with pytest.raises(ValueError, match="tag header"):
+            ReasoningRecord(**{**base, field_: value})
+    # the JSON layouts take strings only: null or a list is not stored as 'None' or "['a']"
+    d = {"plan": "", "subtask": "s", "subtask_reasoning": "r", "movement": "move left", "movement_reasoning": "m"}
+    for key, bad in (("subtask", None), ("movement", ["move", "left"]), ("movement_reasoning", 3)):
+        with pytest.raises(ValueError, match=f"{key} must be a string"):
+            schema.from_libero_json({**d, key: bad})
 
 
 def test_libero_json_rounds_coordinates_and_takes_either_key():

@@ -235,3 +235,19 @@ def test_sharded_array_indexing():
     np.testing.assert_array_equal(np.asarray(a), full)
     with pytest.raises(IndexError):
         a[8]
+
+
+def test_atomic_json_files_get_ordinary_permissions(tmp_path):
+    """Atomic writes go through mkstemp (mode 0600); the files end up as open() would make them."""
+    from ecot_jax.fsutil import atomic_write_json
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_json(str(tmp_path / "a.json"), {"x": 1})
+        assert (os.stat(tmp_path / "a.json").st_mode & 0o777) == 0o644
+        os.umask(0o077)
+        atomic_write_json(str(tmp_path / "b.json"), [1])
+        assert (os.stat(tmp_path / "b.json").st_mode & 0o777) == 0o600
+    finally:
+        os.umask(old)
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1} and not list(tmp_path.glob(".tmp-*"))

@@ -217,3 +217,44 @@ def test_sharded_training_matches_single_device(data_dir, tmp_path):
         results[mesh] = dict(_losses(out))
     for s in results["1x1"]:
         assert abs(results["1x1"][s] - results["4x2"][s]) < 1e-5, (s, results)
+
+
+def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
+    """A user's VQ (tokenizer.vq_path) shared by two datasets: each dataset gets its own codes,
+    cached with the dataset, and nothing is written into the user's VQ directory; a user's
+    tokenizer.json gets exactly the action codes the config asks for."""
+    from ecot_jax.config import load_config
+    from ecot_jax.data.store import open_dataset
+    from ecot_jax.tokenize.bins import normalize
+    from ecot_jax.train import prepare_tokenizers
+
+    a = open_dataset(write_synthetic_dataset(str(tmp_path / "a"), episodes_per_task=1, steps=20, seed=0))
+    b = open_dataset(write_synthetic_dataset(str(tmp_path / "b"), episodes_per_task=1, steps=20, seed=1))
+    cfg = load_config(overrides=FAST + ["tokenizer.vq_steps=20", f"out={tmp_path / 'run'}"])
+    ta = prepare_tokenizers(cfg, a, a.path, str(tmp_path / "run"))  # fits a VQ in a's cache
+    user_vq = str(tmp_path / "user_vq")
+    import shutil
+
+    shutil.copytree(ta.action_dir, user_vq, ignore=shutil.ignore_patterns("action_codes.npy*"))
+    before = sorted(os.listdir(user_vq))
+    cfg_u = load_config(overrides=FAST + [f"tokenizer.vq_path={user_vq}", f"out={tmp_path / 'run'}"])
+    ua = prepare_tokenizers(cfg_u, a, a.path, str(tmp_path / "run"))
+    ub = prepare_tokenizers(cfg_u, b, b.path, str(tmp_path / "run"))
+    assert sorted(os.listdir(user_vq)) == before
+    for ds, toks in ((a, ua), (b, ub)):
+        want = np.asarray(toks.action.encode(normalize(ds.action_chunks(chunk=cfg.data.chunk), ds.stats)))
+        np.testing.assert_array_equal(toks.action_codes, want)
+    np.testing.assert_array_equal(ua.action_codes, ta.action_codes)
+
+    # a user's tokenizer.json: the action codes follow tokenizer.bins, not a default of 256
+    from tokenizers import Tokenizer, models, pre_tokenizers, trainers
+
+    user = Tokenizer(models.BPE())
+    user.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    user.train_from_iterator(a.texts(), trainers.BpeTrainer(vocab_size=300, show_progress=False))
+    text_json = str(tmp_path / "tokenizer.json")
+    user.save(text_json)
+    cfg_t = load_config(overrides=FAST + ["tokenizer.action=bins", "tokenizer.bins=512",
+                                          f"tokenizer.text_path={text_json}", f"out={tmp_path / 'run'}"])
+    tt = prepare_tokenizers(cfg_t, a, a.path, str(tmp_path / "run"))
+    assert tt.text.num_action_codes == 512 and int(tt.action_codes.max()) < 512

@@ -192,6 +192,37 @@ def test_read_safetensors_rejects_garbage(tmp_path):
     p.write_bytes(b"abc")
     with pytest.raises(ConfigError, match="not a safetensors"):
         read_safetensors(str(p))
+    good = tmp_path / "good.safetensors"
+    save_file({"a": np.ones((16, 32), np.float32)}, str(good))
+    raw = good.read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+
+    def with_header(h):
+        b = json.dumps(h).encode()
+        return struct.pack("<Q", len(b)) + b + raw[8 + n:]
+
+    cases = {"truncated": (raw[:-100], "truncated or damaged"),
+             "list header": (with_header([1, 2]), "not a JSON object"),
+             "no offsets": (with_header({"a": {"dtype": "F32", "shape": [16, 32]}}), "malformed header entry"),
+             "huge header": (struct.pack("<Q", 10 ** 12) + raw[8:], "truncated")}
+    for name, (data, msg) in cases.items():
+        p.write_bytes(data)
+        with pytest.raises(ConfigError, match=msg):
+            read_safetensors(str(p))
+
+
+def test_bad_checkpoint_configs_are_named(tmp_path):
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        lm_config_from_hf(str(tmp_path))
+    for bad, msg in ((dict(HF, hidden_size=None), "hidden_size"), (dict(HF, hidden_act="gelu"), "hidden_act"),
+                     (dict(HF, mlp_bias=True), "mlp_bias"), (dict(HF, hidden_size=30), "not a multiple"),
+                     (dict(HF, num_key_value_heads=3), "num_key_value_heads")):
+        with pytest.raises(ConfigError, match=msg):
+            lm_config_from_hf(bad)
+    (tmp_path / "model.safetensors.index.json").write_text("{}")
+    with pytest.raises(ConfigError, match="weight_map"):
+        load_checkpoint_tensors(str(tmp_path))
 
 
 def test_trainer_starts_from_init_from(tmp_path):

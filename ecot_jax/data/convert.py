@@ -245,7 +245,10 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
                 overwrite: bool = False, max_episodes: Optional[int] = None, shard_mb: float = 256.0) -> dict:
     """Import an RLDS dataset (and optionally an ECoT annotation file) into a store at `out`.
     Returns a summary dict (also stored as info.json's `import`)."""
+    _check_apart(tfds_dir, out)
     ann = load_annotations(reasoning_file) if reasoning_file else None
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserError(f"--out {out} is a file; give a directory for the dataset")
     if os.path.isdir(out) and os.listdir(out) and not overwrite:
         raise UserError(f"output directory {out} is not empty; choose another --out or pass --overwrite")
     writer = None
@@ -254,6 +257,7 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
     proprio_dims = set()
     warned_order = False
     n_bad_field = n_first_dropped = 0
+    first_file_path = None
     for e, ep in enumerate(iter_rlds_episodes(tfds_dir, split)):
         if max_episodes is not None and e >= max_episodes:
             break
@@ -278,6 +282,7 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
         lang = steps.get("language_instruction")
         instruction = _text(lang[0]) if lang is not None and len(lang) else _text(meta.get("language_instruction", ""))
         file_path = _text(meta.get("file_path", ""))
+        first_file_path = file_path if first_file_path is None else first_file_path
         raw_id = meta.get("demo_id", meta.get("episode_id"))
         occurrence = counts.get(file_path, 0)
         counts[file_path] = occurrence + 1
@@ -340,6 +345,12 @@ def import_rlds(tfds_dir: str, out: str, reasoning_file: Optional[str] = None, s
         summary.update(reasoning_file=os.path.abspath(reasoning_file), reasoning_layout=ann.layout,
                        episodes_with_reasoning=ann.matched_episodes, invalid_reasoning_entries=ann.invalid_entries,
                        records_with_clipped_boxes=ann.clipped_boxes)
+    if ann is not None and ann.matched_episodes == 0:
+        keys = list(ann.ann)[:2]
+        log.warning("the reasoning file %s annotated none of the %d episodes: its keys (e.g. %s) match no "
+                    "episode's file_path (e.g. %r) or base name, or their step entries are invalid (%d); "
+                    "reasoning recipes will refuse this dataset", reasoning_file, n_ep,
+                    ", ".join(repr(k) for k in keys), first_file_path, ann.invalid_entries)
     writer.set_info("import", summary)
     writer.close()
     log.info("imported %d episodes, %d steps (%d with reasoning) into %s", n_ep, n_steps, n_reason, out)
@@ -393,6 +404,14 @@ def _rlds_examples(ds) -> Iterator[tuple[str, dict]]:
             "extra": json.dumps(ep["extra"], sort_keys=True)}}
 
 
+def _check_apart(src: str, out: str) -> None:
+    """Refuse an output that is the input, holds it or lies inside it: writing it (and
+    --overwrite's removal) would destroy the data being read."""
+    a, b = os.path.realpath(src), os.path.realpath(out)
+    if a == b or a.startswith(b + os.sep) or b.startswith(a + os.sep):
+        raise UserError(f"--out {out} overlaps the input {src}; write the output somewhere else")
+
+
 def export_rlds(store_dir: str, out: str, name: str = EXPORT_NAME, overwrite: bool = False) -> str:
     """Write the store at `store_dir` as a TFDS/RLDS dataset under `out`; returns the folder that
     `tfds.builder_from_directory` opens (`out/NAME/1.0.0`). Written to a temporary folder first."""
@@ -400,9 +419,12 @@ def export_rlds(store_dir: str, out: str, name: str = EXPORT_NAME, overwrite: bo
         ds = open_dataset(store_dir)
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from None
+    _check_apart(store_dir, out)
     _, tfds = _tf()
     out = os.path.abspath(out)
-    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)):
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise UserError(f"--out {out} is a file; give a directory for the RLDS dataset")
+    if os.path.exists(out) and os.listdir(out):
         if not overwrite:
             raise UserError(f"output {out} exists and is not empty; choose another --out or pass --overwrite")
     tmp = f"{out}.tmp-{os.getpid()}"

@@ -127,6 +127,11 @@ class ReasoningRecord:
             seen.add(name)
             boxes.append((name, _as_box(box, f"bboxes[{name!r}]")))
         object.__setattr__(self, "bboxes", tuple(boxes))
+        # A tag header inside a text value would end that value when the string is parsed back
+        # (the plan and the boxes are Python literals, which the parser reads whole).
+        for tag, name in _TEXT_FIELD.items():
+            if getattr(self, name) is not None:
+                _check_no_header(getattr(self, name), name)
 
 
 # --------------------------------------------------------------------------------------
@@ -141,12 +146,14 @@ def _value_text(record: ReasoningRecord, tag: str) -> str:
         return repr({name: [[b[0], b[1]], [b[2], b[3]]] for name, b in record.bboxes})
     if tag == GRIPPER_TAG:
         return repr(list(record.gripper))  # type: ignore[arg-type]
-    text = getattr(record, _TEXT_FIELD[tag])
+    return getattr(record, _TEXT_FIELD[tag])
+
+
+def _check_no_header(text: str, what: str) -> None:
     m = _HEADER_RE.search(text)
     if m:
-        raise ValueError(f"{_TEXT_FIELD[tag]}: text {text!r} contains the tag header {m.group(0)!r}, which "
+        raise ValueError(f"{what}: text {text!r} contains the tag header {m.group(0)!r}, which "
                          f"would make the reasoning string ambiguous; reword it (tags are upper case)")
-    return text
 
 
 def _present_tags(record: ReasoningRecord) -> list[str]:
@@ -428,11 +435,21 @@ def from_libero_json(d: dict) -> ReasoningRecord:
         gripper = d.get("gripper")
     # Pixel coordinates may be given as floats (a box centre, a projected point): rounded, as
     # the Bridge layout's are.
-    return ReasoningRecord(plan=_plan_from_json(d["plan"], "LIBERO reasoning entry"),
-                           subtask_reason=str(d["subtask_reasoning"]), subtask=str(d["subtask"]),
-                           move_reason=str(d["movement_reasoning"]), move=str(d["movement"]),
+    w = "LIBERO reasoning entry"
+    return ReasoningRecord(plan=_plan_from_json(d["plan"], w),
+                           subtask_reason=_json_text(d, "subtask_reasoning", w), subtask=_json_text(d, "subtask", w),
+                           move_reason=_json_text(d, "movement_reasoning", w), move=_json_text(d, "movement", w),
                            gripper=_rounded(gripper), bboxes=tuple((k, _rounded(v)) for k, v in boxes.items()),
                            task=d.get("task"))
+
+
+def _json_text(d: dict, key: str, what: str) -> str:
+    """A text field of an annotation entry: a string (null, numbers and lists are refused rather
+    than stored as 'None' or "['move', 'left']")."""
+    v = d[key]
+    if not isinstance(v, str):
+        raise ValueError(f"{what}: {key} must be a string, got {v!r}")
+    return v
 
 
 def _rounded(v: Any) -> Any:
@@ -448,14 +465,20 @@ def _rounded(v: Any) -> Any:
 
 
 def _unique_names(names: Sequence[str]) -> list[str]:
-    """Suffix repeated names: ['cup', 'cup'] -> ['cup', 'cup 2']."""
+    """Suffix repeated names: ['cup', 'cup'] -> ['cup', 'cup 2']. Names given once keep their
+    name, so ['cup', 'cup', 'cup 2'] -> ['cup', 'cup 3', 'cup 2']."""
+    taken = set(names)
     out, seen = [], set()
     for n in names:
-        cand, k = n, 2
-        while cand in seen:
-            cand, k = f"{n} {k}", k + 1
-        seen.add(cand)
-        out.append(cand)
+        if n not in seen:
+            seen.add(n)
+            out.append(n)
+            continue
+        k = 2
+        while f"{n} {k}" in taken:
+            k += 1
+        taken.add(f"{n} {k}")
+        out.append(f"{n} {k}")
     return out
 
 
@@ -495,9 +518,11 @@ def from_bridge_json(reasoning_step: dict, features: dict, step: int) -> Reasoni
         names.append(str(name).strip())
         boxes.append(box)
     task = reasoning_step.get("task")
-    return ReasoningRecord(plan=_plan_from_json(reasoning_step["plan"], f"Bridge reasoning step {step}"),
-                           subtask_reason=str(reasoning_step["subtask_reason"]),
-                           subtask=str(reasoning_step["subtask"]),
-                           move_reason=str(reasoning_step["move_reason"]), move=str(move),
+    w = f"Bridge reasoning step {step}"
+    return ReasoningRecord(plan=_plan_from_json(reasoning_step["plan"], w),
+                           subtask_reason=_json_text(reasoning_step, "subtask_reason", w),
+                           subtask=_json_text(reasoning_step, "subtask", w),
+                           move_reason=_json_text(reasoning_step, "move_reason", w),
+                           move=_json_text({"move": move}, "move", w),
                            gripper=gripper, bboxes=tuple(zip(_unique_names(names), boxes)),
                            task=None if task is None else str(task))

@@ -39,13 +39,13 @@ import logging
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import replace
 from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
 from ecot_jax.data import schema
+from ecot_jax.fsutil import atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -64,18 +64,7 @@ _SHARD_RE = re.compile(r"^\d{5}$")
 
 
 def _write_json_atomic(path: str, obj: Any, indent: Optional[int] = None) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=d)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=indent)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    atomic_write_json(path, obj, indent=indent, fsync=True)
 
 
 def _save_npy(path: str, arr: np.ndarray) -> None:

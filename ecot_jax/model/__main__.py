@@ -23,8 +23,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = p.parse_args(argv)
     if not args.presets:
         raise UserError("nothing to do; pass --presets")
-    if args.vocab < 0 or args.image_size < 0:
-        raise UserError(f"--vocab and --image-size must be positive, got {args.vocab} and {args.image_size}")
+    for flag, v in (("--vocab", args.vocab), ("--image-size", args.image_size)):
+        if v < 0:
+            raise UserError(f"{flag} must be positive (or 0 for the preset's), got {v}")
+    if args.image_size:
+        bad = [f"{n} (patch {preset_model_config(n).patch})" for n in MODEL_PRESETS
+               if args.image_size % preset_model_config(n).patch]
+        if bad:
+            raise UserError(f"--image-size {args.image_size} is not a multiple of the patch size of "
+                            f"{', '.join(bad)}")
     print(f"{'preset':<8} {'vocab':>6} {'image':>5} {'vision':>12} {'projector':>10} {'lm':>12} "
           f"{'embeddings':>11} {'total':>13} {'GFLOP/tok':>9}")
     for name in MODEL_PRESETS:

@@ -48,8 +48,14 @@ def read_hf_config(path_or_dict: Union[str, dict]) -> dict:
     if not os.path.exists(path):
         raise ConfigError(f"no Hugging Face config.json at {path_or_dict!r} (expected a local checkpoint "
                           "directory holding config.json and *.safetensors)")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            hf = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(hf, dict):
+        raise ConfigError(f"{path} must hold a JSON object (a Hugging Face config), got {type(hf).__name__}")
+    return hf
 
 
 def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
@@ -62,7 +68,23 @@ def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
         raise ConfigError(f"checkpoint uses rope_scaling={hf['rope_scaling']}, which is not supported")
     if hf.get("use_sliding_window"):
         raise ConfigError("checkpoint uses sliding-window attention (use_sliding_window=true), not supported")
+    need = ("hidden_size", "num_attention_heads", "num_hidden_layers", "intermediate_size")
+    missing = [k for k in need if not isinstance(hf.get(k), int) or isinstance(hf.get(k), bool) or hf[k] < 1]
+    if missing:
+        raise ConfigError(f"checkpoint config.json: {', '.join(missing)} must be positive integers, got "
+                          + ", ".join(f"{k}={hf.get(k)!r}" for k in missing))
+    act = hf.get("hidden_act", "silu")
+    if act not in ("silu", "swish"):
+        raise ConfigError(f"checkpoint hidden_act={act!r} is not supported (the LM's MLP is SwiGLU: silu)")
+    if hf.get("mlp_bias"):
+        raise ConfigError("checkpoint uses mlp_bias=true, which is not supported (the LM's MLP has no biases)")
     width, heads = int(hf["hidden_size"]), int(hf["num_attention_heads"])
+    if width % heads:
+        raise ConfigError(f"checkpoint hidden_size={width} is not a multiple of num_attention_heads={heads}")
+    kv = hf.get("num_key_value_heads") or heads
+    if not isinstance(kv, int) or kv < 1 or heads % kv:
+        raise ConfigError(f"checkpoint num_key_value_heads={kv!r} must be a positive divisor of "
+                          f"num_attention_heads={heads}")
     if "head_dim" in hf and hf["head_dim"] is not None and int(hf["head_dim"]) * heads != width:
         raise ConfigError(f"checkpoint head_dim={hf['head_dim']} differs from hidden_size/heads={width // heads}")
     return dict(width=width, depth=int(hf["num_hidden_layers"]), heads=heads,
@@ -99,27 +121,41 @@ def read_safetensors(path: str) -> dict[str, np.ndarray]:
     if len(raw) < 8:
         raise ConfigError(f"{path} is not a safetensors file (too short)")
     (n,) = struct.unpack("<Q", raw[:8])
+    if 8 + n > len(raw):
+        raise ConfigError(f"{path} is not a safetensors file or is truncated (its header claims {n} bytes, "
+                          f"the file has {len(raw)})")
     try:
         header = json.loads(raw[8:8 + n])
     except ValueError:
         raise ConfigError(f"{path} is not a safetensors file (bad header)") from None
+    if not isinstance(header, dict):
+        raise ConfigError(f"{path} is not a safetensors file (its header is not a JSON object)")
     base = 8 + n
     out = {}
     for name, info in header.items():
         if name == "__metadata__":
             continue
-        start, end = info["data_offsets"]
+        try:
+            start, end = (int(v) for v in info["data_offsets"])
+            shape = tuple(int(d) for d in info["shape"])
+            dtype = info["dtype"]
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(f"{path}: tensor {name!r} has a malformed header entry {info!r} (expected "
+                              f"dtype, shape and data_offsets)") from None
+        if dtype != "BF16" and dtype not in _ST_DTYPES:
+            raise ConfigError(f"{path}: tensor {name} has unsupported dtype {dtype}")
+        itemsize = 2 if dtype == "BF16" else np.dtype(_ST_DTYPES[dtype]).itemsize
+        if not 0 <= start <= end or base + end > len(raw) or end - start != itemsize * int(np.prod(shape)):
+            raise ConfigError(f"{path}: tensor {name} (shape {list(shape)}, {dtype}) does not fit its data "
+                              f"offsets [{start}, {end}] in a file of {len(raw)} bytes: truncated or damaged")
         buf = raw[base + start:base + end]
-        shape = tuple(info["shape"])
-        if info["dtype"] == "BF16":
+        if dtype == "BF16":
             bits = np.frombuffer(buf, np.uint16).astype(np.uint32) << 16
             arr = bits.view(np.float32).reshape(shape)
-        elif info["dtype"] in _ST_DTYPES:
-            arr = np.frombuffer(buf, _ST_DTYPES[info["dtype"]]).reshape(shape)
+        else:
+            arr = np.frombuffer(buf, _ST_DTYPES[dtype]).reshape(shape)
             if arr.dtype == np.float16 or arr.dtype == np.float64:
                 arr = arr.astype(np.float32)
-        else:
-            raise ConfigError(f"{path}: tensor {name} has unsupported dtype {info['dtype']}")
         out[name] = arr
     return out
 
@@ -128,8 +164,12 @@ def load_checkpoint_tensors(ckpt_dir: str) -> dict[str, np.ndarray]:
     """Every tensor of a checkpoint directory (model.safetensors.index.json or *.safetensors)."""
     index = os.path.join(ckpt_dir, "model.safetensors.index.json")
     if os.path.exists(index):
-        with open(index) as f:
-            files = sorted(set(json.load(f)["weight_map"].values()))
+        try:
+            with open(index) as f:
+                files = sorted(set(json.load(f)["weight_map"].values()))
+        except (ValueError, KeyError, TypeError, AttributeError) as e:
+            raise ConfigError(f"{index}: expected a JSON object with a 'weight_map' of tensor -> file "
+                              f"({type(e).__name__}: {e})") from None
         paths = [os.path.join(ckpt_dir, p) for p in files]
         missing = [p for p in paths if not os.path.exists(p)]
         if missing:

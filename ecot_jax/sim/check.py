@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.fsutil import atomic_write_json
 from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
 from ecot_jax.workers import balance, run_all
 
@@ -103,12 +104,7 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
 
 
 def _write_json(path: str, obj) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".check_", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, indent=1)
 
 
 def parse_splits(values: list[str]) -> list[str]:

@@ -525,8 +525,13 @@ def load_training_chunks(data: str, chunk: int):
     if data.endswith(".npy"):
         if not os.path.isfile(data):
             raise UserError(f"--data {data}: file not found")
-        raw = np.load(data)
-        if raw.ndim != 3:
+        try:
+            raw = np.load(data)
+        except (ValueError, OSError) as e:
+            raise UserError(f"--data {data}: not a readable .npy file ({e})") from None
+        if not isinstance(raw, np.ndarray) or not np.issubdtype(raw.dtype, np.number):
+            raise UserError(f"--data {data}: expected a numeric array of raw action chunks [N, T, A]")
+        if raw.ndim != 3 or 0 in raw.shape:
             raise UserError(f"--data {data}: expected raw action chunks [N, T, A], got shape {raw.shape}")
         if not np.all(np.isfinite(raw)):
             raise UserError(f"--data {data}: contains NaN or inf")
