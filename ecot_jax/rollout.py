@@ -311,6 +311,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     overlays: list[list[str]] = []
     frame_steps: list[int] = []
     rng = jax.random.PRNGKey(rng_seed)
+    sample = None  # (the first image [1, H, W, 3], its instruction): what batch-1 timing decides on
     es = expert.init(state) if expert is not None else None
     while t < sim_cfg.max_steps:
         if expert is not None:
@@ -332,6 +333,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             out = policy(images, instructions, k)
             jax.block_until_ready(out.actions)
             dt = time.perf_counter() - t0
+            if sample is None:
+                sample = (np.asarray(images[:1]), instructions[0])
             acts = jnp.asarray(out.actions)
             info = out.info
         if decisions == 0:
@@ -368,7 +371,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
         policy_time, timed = first_call_s, decisions
     return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
             "policy_time": policy_time, "timed_decisions": timed, "first_call_s": first_call_s, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
-            "frames": frames, "overlays": overlays, "frame_steps": frame_steps, "steps": t}
+            "frames": frames, "overlays": overlays, "frame_steps": frame_steps, "steps": t, "sample": sample}
 
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
@@ -418,7 +421,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
         groups = task_groups([t for t in suite.tasks if t.name in wanted], ev.workers)
         if len(groups) > 1:
-            return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out)
+            return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out, batch1_timing)
     policy = None
     ckpt_info: dict = {"checkpoint": None, "step": None, "recipe": None, "mode": None}
     if policy_kind == "checkpoint":
@@ -439,6 +442,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
+    sample = None
     runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
     for split in splits:
         per_task: dict[str, dict] = {}
@@ -474,6 +478,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                 total_decisions += res["timed_decisions"] * len(tix[sl])
                 total_policy_time += res["policy_time"]
                 first_calls += res["first_call_s"]
+                sample = res["sample"] if sample is None else sample
                 all_tokens.append(res["tokens"])
                 n_episodes += len(tix[sl])
                 if res["frames"] and videos_left > 0:
@@ -495,10 +500,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     chunk = 1 if policy is None else policy.chunk
     tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
     timing["actions_per_decision"] = chunk
+    if sample is not None:
+        _save_sample(out, sample)
     if batch1_timing and policy is not None:
-        timing.update(policy_timing(policy, cfg))
+        timing.update(policy_timing(policy, cfg, sample))
     elif batch1_timing:  # the closed-loop expert reads the simulator's state, not an image
-        timing.update({"decision_latency_batch1_s": None, "decision_hz_batch1": None, "control_hz_batch1": None})
+        timing.update(EXPERT_BATCH1)
     timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
     timing["control_hz_batched"] = timing["decisions_per_s_batched"] * chunk
     timing["generated_tokens_per_decision"] = float(tokens.mean()) if tokens.size else 0.0
@@ -512,12 +519,15 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
 
 def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, ckpt: Optional[str],
-                       out: Optional[str]) -> dict:
+                       out: Optional[str], batch1_timing: bool = True) -> dict:
     """Evaluate scene groups in separate processes (sharing the device) and merge their results.
 
     Each worker compiles its scenes' programs on its own CPU core, which is what dominates a
     many-scene evaluation's wall time; the episodes, seeds and per-episode results are the
-    same as in one process (each scene's waves are seeded by the scene's own wave offsets)."""
+    same as in one process (each scene's waves are seeded by the scene's own wave offsets).
+    The batch-1 latency is measured here once the workers are done, with the device to itself
+    (a worker measuring it would share the device with the others' episodes); `wall_time_s`
+    is the episodes' time and `batch1_timing_s` that measurement's."""
     import shutil
     import subprocess
     import sys
@@ -540,8 +550,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
             yaml.safe_dump(d, f, sort_keys=False)
         parts.append(os.path.join(parts_dir, f"k{k:02d}"))
         cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
-                     "--out", parts[-1]] + (["--checkpoint", ckpt] if ckpt else [])
-                    + (["--no-batch1-timing"] if k > 0 else []))
+                     "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else []))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
     failed = run_all(cmds, stdout=subprocess.DEVNULL)
     if failed:
@@ -551,7 +560,12 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         with open(os.path.join(part, "results.json")) as f:
             parts_res.append(json.load(f))
     results = merge_results(parts_res, wall=time.perf_counter() - t0)
+    sample = os.path.join(parts[0], SAMPLE_FILE)
+    if os.path.exists(sample):
+        os.replace(sample, os.path.join(out, SAMPLE_FILE))
     _write_results(out, results)
+    if batch1_timing:
+        results = add_batch1_timing(out, cfg, policy_kind=policy_kind)
     vsrc = os.path.join(parts[0], "videos")  # worker 0's videos
     if os.path.isdir(vsrc):
         vdst = os.path.join(out, "videos")
@@ -596,23 +610,70 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     return results
 
 
-def policy_timing(policy, cfg: Config, repeats: int = 5) -> dict:
-    """Latency of one decision for a single environment (after warm-up)."""
+EXPERT_BATCH1 = {"decision_latency_batch1_s": None, "decision_hz_batch1": None, "control_hz_batch1": None}
+SAMPLE_FILE = "timing_sample.npz"  # the first decision's image and instruction, for batch-1 timing
+
+
+def _save_sample(out: str, sample) -> None:
+    image, instruction = sample
+    tmp = os.path.join(out, f".{SAMPLE_FILE}.tmp{os.getpid()}.npz")
+    np.savez(tmp, image=np.asarray(image, np.uint8), instruction=np.array(instruction))
+    os.replace(tmp, os.path.join(out, SAMPLE_FILE))
+
+
+def _load_sample(out: str):
+    path = os.path.join(out, SAMPLE_FILE)
+    if not os.path.exists(path):
+        return None
+    with np.load(path) as z:
+        return z["image"], str(z["instruction"])
+
+
+def policy_timing(policy, cfg: Config, sample=None, repeats: int = 5) -> dict:
+    """Latency of one decision for a single environment (after warm-up), on `sample` (an image
+    [1, H, W, 3] the evaluation rendered and its instruction) so that a reasoning policy
+    generates what it generates in the suite, else on a blank image."""
     import jax
 
-    s = cfg.sim.image_size
-    img = np.zeros((1, s, s, 3), np.uint8)
-    instr = ["pick up the black bowl and place it on the plate"]
+    if sample is None:
+        s = cfg.sim.image_size
+        sample = (np.zeros((1, s, s, 3), np.uint8), "pick up the black bowl and place it on the plate")
+    img, instr = np.asarray(sample[0]), [sample[1]]
     policy(img, instr, jax.random.PRNGKey(0))  # compile
-    times = []
+    times, tokens = [], []
     for i in range(repeats):
         t0 = time.perf_counter()
         o = policy(img, instr, jax.random.PRNGKey(i))
         jax.block_until_ready(o.actions)
         times.append(time.perf_counter() - t0)
+        tokens.append(int(np.asarray(o.info.get("tokens", [0]))[0]) if o.info else 0)
     lat = float(np.median(times))
     return {"decision_latency_batch1_s": lat, "decision_hz_batch1": 1.0 / lat,
-            "control_hz_batch1": policy.chunk / lat, "actions_per_decision": policy.chunk}
+            "control_hz_batch1": policy.chunk / lat, "actions_per_decision": policy.chunk,
+            "generated_tokens_batch1": float(np.mean(tokens))}
+
+
+def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint") -> dict:
+    """Measure the batch-1 decision latency of the evaluation in `out` (its results.json names
+    the checkpoint, step and mode) on its saved sample, and add it to results.json/md.
+
+    For evaluations that ran beside other work on the device (parallel workers, a sweep's
+    training): run it when the device is otherwise idle."""
+    with open(os.path.join(out, "results.json")) as f:
+        results = json.load(f)
+    t0 = time.perf_counter()
+    if policy_kind == "expert":
+        results["timing"].update(EXPERT_BATCH1)
+    else:
+        if policy_kind == "noop":
+            policy = NoopPolicy()
+        else:
+            policy = CheckpointPolicy(results["checkpoint"], mode=results.get("mode"), step=results.get("step"),
+                                      max_new_tokens=cfg.eval.max_new_tokens, temperature=cfg.eval.temperature)
+        results["timing"].update(policy_timing(policy, cfg, _load_sample(out)))
+        results["timing"]["batch1_timing_s"] = time.perf_counter() - t0
+    _write_results(out, results)
+    return results
 
 
 def _write_results(out: str, results: dict) -> None:

@@ -229,6 +229,14 @@ def _check_evaluations(plan: dict) -> None:
                 raise UserError(f"{path}: run {run['name']}: evaluation: {e}") from None
 
 
+# MFU a run of each preset reaches on one H100, for the plan's time estimate: `small` 12.7-15.1%
+# (the quick sweep's ecot and dropout runs, 2026-12-15, at batch 64 and bucket 512 with half the
+# batch padding), `minivla` 36.6% (tools/bench_train.py, batch 64); `tiny` and `base` are guesses
+# between them. Plus about a minute per run for compiling and fitting the tokenizers.
+PRESET_MFU = {"tiny": 0.05, "small": 0.13, "base": 0.25, "minivla": 0.37}
+RUN_OVERHEAD_MIN = 1.0
+
+
 def estimate(plan: dict) -> list[dict]:
     """Rough plan: training samples and evaluation episodes per run."""
     from ecot_jax import recipes
@@ -261,8 +269,9 @@ def estimate(plan: dict) -> list[dict]:
         rows.append({"name": r["name"], "recipe": r["recipe"], "model": cfg.model.preset, "stages": stages,
                      "train_steps": steps, "train_samples": samples, "eval_episodes": episodes, "modes": r["modes"],
                      "train_pflop": flops / 1e15,
-                     # 40% MFU on one H100 (989 TFLOP/s dense bf16)
-                     "train_minutes_h100": flops / (0.4 * 989e12) / 60})
+                     # at the preset's MFU on one H100 (989 TFLOP/s dense bf16), plus compilation
+                     "train_minutes_h100": flops / (PRESET_MFU.get(cfg.model.preset, 0.3) * 989e12) / 60
+                     + RUN_OVERHEAD_MIN})
     return rows
 
 
@@ -283,11 +292,13 @@ def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
     return cfg
 
 
-def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict | None:
+def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_timing: bool = True) -> dict | None:
     """Train (or resume) one run, then evaluate each of its modes; skips finished parts.
 
     With `train_only`, stops after training (the checkpoint is what the caller wants) and writes
-    no sweep record, so a later full sweep still evaluates the run."""
+    no sweep record, so a later full sweep still evaluates the run. `batch1_timing=False` leaves
+    the batch-1 latency to `retime_runs` (an evaluation beside a training would time the
+    training's interference)."""
     from ecot_jax.rollout import evaluate
     from ecot_jax.train import train
 
@@ -337,7 +348,8 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
             merged = None
             for split in (splits if len(splits) not in (1, 3) else [None]):
                 c = ecfg if split is None else ecfg.replace(eval=dataclasses.replace(ecfg.eval, split=split))
-                res = evaluate(c, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False)
+                res = evaluate(c, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False,
+                               batch1_timing=batch1_timing)
                 if merged is None:
                     merged = res
                 else:
@@ -357,6 +369,37 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False) -> dict |
     with open(rec_file, "w") as f:
         json.dump(record, f, indent=1, default=str)
     return record
+
+
+def retime_runs(plan: dict, out: str) -> int:
+    """Measure the batch-1 latency of every finished evaluation that lacks it (those a shared
+    device ran beside a training), one after another with the device to itself, and update the
+    run's record. Returns how many were measured."""
+    from ecot_jax.rollout import add_batch1_timing
+
+    n = 0
+    for run in plan["runs"]:
+        run_dir = os.path.join(out, "runs", run["name"])
+        rec_file = os.path.join(run_dir, "sweep_record.json")
+        if not os.path.exists(rec_file):
+            continue
+        with open(rec_file) as f:
+            record = json.load(f)
+        changed = False
+        for mode in run["modes"]:
+            eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
+            timing = record.get("evals", {}).get(mode, {}).get("timing", {})
+            if "decision_latency_batch1_s" in timing or not os.path.exists(os.path.join(eval_dir, "results.json")):
+                continue
+            log.info("[%s] %s: batch-1 latency, alone on the device", run["name"], mode)
+            record["evals"][mode] = add_batch1_timing(eval_dir, _eval_cfg(run["cfg"].replace(out=run_dir), plan, mode))
+            changed = True
+            n += 1
+        if changed:
+            from ecot_jax.fsutil import atomic_write_json
+
+            atomic_write_json(rec_file, record, indent=1)
+    return n
 
 
 def _stale_eval(res_file: str, ecfg: Config, plan: dict) -> str:
@@ -546,8 +589,10 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     failed: list[dict] = []
 
     def command(run, train_only):
+        # on a shared device the batch-1 latency is measured at the end, alone (retime_runs)
         return [sys.executable, "-m", "ecot_jax.sweep", plan["path"], "--only", run["name"], "--out", out,
-                "--no-report", "--serial"] + (["--train-only"] if train_only else [])
+                "--no-report", "--serial"] + (["--train-only"] if train_only else []) \
+            + (["--no-batch1-timing"] if shared else [])
 
     def logfile(run):
         return open(os.path.join(out, f"{run['name']}.log"), "a")
@@ -620,6 +665,8 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
             rc = subprocess.call(command(run, args.train_only), stdout=logf, stderr=subprocess.STDOUT)
         if rc != 0:
             log.error("run %s failed again alone (code %d)", run["name"], rc)
+    if shared and not args.train_only:
+        retime_runs(plan, out)
 
 
 @main_wrapper
@@ -633,6 +680,7 @@ def main(argv=None):
     p.add_argument("--dry-run", action="store_true", help="print the plan and estimated cost, run nothing")
     p.add_argument("--out", default=None, help="output dir (default runs/sweeps/<name>)")
     p.add_argument("--no-report", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--no-batch1-timing", action="store_true", help=argparse.SUPPRESS)  # shared-device children
     p.add_argument("--serial", action="store_true", help="ignore sweep.parallel_runs (run in this process)")
     p.add_argument("--train-only", action="store_true",
                    help="train the runs (or resume them) and stop: no evaluation, no report")
@@ -658,7 +706,8 @@ def main(argv=None):
               f"{r['train_pflop']:8.2f} {r['train_minutes_h100']:8.1f} {r['eval_episodes']:9d}  {','.join(r['modes'])}")
     print(f"total: {sum(r['train_samples'] for r in rows)} training samples, "
           f"{sum(r['train_pflop'] for r in rows):.2f} PFLOP of training (about "
-          f"{sum(r['train_minutes_h100'] for r in rows):.1f} min on one H100 at 40% MFU), "
+          f"{sum(r['train_minutes_h100'] for r in rows):.1f} min on one H100 at the presets' measured MFU, "
+          f"evaluation not included), "
           f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
     if args.dry_run:
         return 0
@@ -680,7 +729,7 @@ def main(argv=None):
             _spawn_parallel(plan, args, out)
         else:
             for run in plan["runs"]:
-                run_one(plan, run, out, train_only=args.train_only)
+                run_one(plan, run, out, train_only=args.train_only, batch1_timing=not args.no_batch1_timing)
     if args.no_report or args.train_only:
         return 0
     records = []

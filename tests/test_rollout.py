@@ -155,6 +155,19 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     with Image.open(tmp_path / "a" / "videos" / gifs[0]) as gif:  # decisions at steps 0 and 10, then the end
         assert gif.n_frames == 3 and gif.info["duration"] == 500
     assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7
+    # batch-1 timing decides on the first rendered image (saved), and can be measured again later,
+    # alone on the device: what a shared-device sweep does once its trainings are done
+    from ecot_jax.rollout import _load_sample, add_batch1_timing
+
+    image, instruction = _load_sample(str(tmp_path / "b"))
+    assert image.shape == (1, 32, 32, 3) and image.dtype == np.uint8 and image.any()
+    assert instruction in {"turn on the stove", "put the moka pot on the stove"}
+    assert b["timing"]["generated_tokens_batch1"] == 7
+    again = add_batch1_timing(str(tmp_path / "b"), cfg)
+    assert again["splits"] == b["splits"] and again["timing"]["decision_hz_batch1"] > 0
+    assert again["timing"]["batch1_timing_s"] > 0
+    with open(tmp_path / "b" / "results.json") as f:
+        assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
 
 
 @pytest.mark.parametrize("override, match", [

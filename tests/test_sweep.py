@@ -166,6 +166,19 @@ def test_smoke_slice_produces_table_and_plot(tmp_path, capsys):
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
+    # evaluations without a batch-1 latency (a shared device defers it) get it measured afterwards
+    import ecot_jax.sweep as sweep_mod
+
+    rec_file = vla / "sweep_record.json"
+    rec = json.loads(rec_file.read_text())
+    for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1"):
+        rec["evals"]["direct"]["timing"].pop(k)
+    rec_file.write_text(json.dumps(rec))
+    plan = sweep_mod.load_plan(str(exp))
+    plan["runs"] = [r for r in plan["runs"] if r["name"] in ("vla", "dropout")]
+    assert sweep_mod.retime_runs(plan, str(out)) == 1
+    assert json.loads(rec_file.read_text())["evals"]["direct"]["timing"]["decision_hz_batch1"] > 0
+    assert sweep_mod.retime_runs(plan, str(out)) == 0
     # --report-only rebuilds the table from the finished runs (the file's other runs are left out)
     os.remove(out / "report.md")
     assert main([str(exp), "--report-only", "--out", str(out)]) == 0

@@ -34,9 +34,11 @@ for part in "$@"; do
         done
         rm -rf "$tmp"
       fi
-      # the runs in SWEEP_FIRST first (thinking, the slowest to train on the card so far, last),
-      # so that a report of those exists even if the device time ends before the rest
-      for only in "${SWEEP_FIRST-ecot vla pretrain cotrain dropout scaffold}" ""; do
+      # the groups of runs in SWEEP_FIRST (';' between groups) first, in that order, then the
+      # rest (thinking, the slowest to train on the card so far, last), with a report after each
+      # group, so that one exists even if the device time ends before the rest
+      IFS=';' read -ra groups <<< "${SWEEP_FIRST-vla;ecot dropout;pretrain cotrain scaffold}"
+      for only in "${groups[@]}" ""; do
         python3 -m ecot_jax.sweep "$Y" --out "$S" ${only:+--only $only}
         python3 -m ecot_jax.sweep "$Y" --out "$S" --report-only
         for f in report.md report.csv report.png; do cp "$S/$f" "$D/" 2>/dev/null; done
