@@ -158,6 +158,17 @@ def test_cli_bad_input(tmp_path, capsys):
     assert run(["--data", str(tmp_path / "flat.npy"), "--out", str(tmp_path / "o"),
                 "--set", "tokenizer.vq_codes=1"]) == 2
     assert "vq_codes" in capsys.readouterr().err
+    np.save(tmp_path / "empty.npy", np.zeros((0, 10, 7), np.float32))
+    assert run(["--data", str(tmp_path / "empty.npy"), "--out", str(tmp_path / "o")]) == 2
+    assert "(0, 10, 7)" in capsys.readouterr().err
+    (tmp_path / "text.npy").write_text("not an array")
+    assert run(["--data", str(tmp_path / "text.npy"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a readable .npy" in capsys.readouterr().err
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "notes.txt").write_text("mine")
+    np.save(tmp_path / "ok.npy", np.zeros((8, 10, 7), np.float32))
+    assert run(["--data", str(tmp_path / "ok.npy"), "--out", str(tmp_path / "busy")]) == 2
+    assert "holds no VQ tokenizer" in capsys.readouterr().err
 
 
 def test_cli_on_dataset_dir(tmp_path, chunks, fitted):

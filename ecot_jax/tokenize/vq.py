@@ -573,6 +573,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         raise UserError("no data: pass --data DIR_OR_NPY or --set data.path=DIR")
     if not args.out:
         raise UserError("--out DIR is required (where the VQ and metrics.json are written)")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UserError(f"--out {args.out} is a file; give a directory for the VQ tokenizer")
+    if os.path.isdir(args.out) and os.listdir(args.out) and not os.path.exists(os.path.join(args.out, CONFIG_FILE)):
+        raise UserError(f"--out {args.out} is not empty and holds no VQ tokenizer ({CONFIG_FILE}); choose an "
+                        f"empty or new directory (an existing VQ directory is refitted in place)")
     try:
         _check_cfg(cfg.tokenizer)
     except ValueError as e:
