@@ -124,6 +124,9 @@ def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[O
 
     @functools.wraps(fn)
     def wrapped(argv: Optional[list[str]] = None) -> int:
+        from ecot_jax.workers import die_with_parent_if_asked
+
+        die_with_parent_if_asked()
         setup_logging()
         enable_compilation_cache()
         try:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import itertools
 import json
 import logging
@@ -49,6 +50,7 @@ import sys
 import time
 from typing import Any, Optional
 
+from ecot_jax import workers
 from ecot_jax.cli import UserError, main_wrapper
 from ecot_jax.config import SPLITS, Config, ConfigError, load_config, read_yaml_file
 
@@ -366,8 +368,9 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     eval_time = time.time() - t_eval
     record = {"name": run["name"], "recipe": run["recipe"], "train": summary, "evals": evals,
               "wall_time_s": train_time + eval_time, "train_time_s": train_time, "eval_time_s": eval_time}
-    with open(rec_file, "w") as f:
-        json.dump(record, f, indent=1, default=str)
+    from ecot_jax.fsutil import atomic_write_text
+
+    atomic_write_text(rec_file, json.dumps(record, indent=1, default=str))  # a kill mid-write leaves the old one
     return record
 
 
@@ -498,29 +501,31 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
                      f"{_num(m.get('action_acc'), '.3f')} | {_num(m.get('action_acc_l0'), '.3f')} | "
                      f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
     os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "report.md"), "w") as f:
-        f.write("\n".join(lines) + "\n")
-    with open(os.path.join(out, "report.csv"), "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["run", "recipe", "column", "mode", "split", "mean", "stderr", "episodes", "paper",
-                    "control_hz_batch1", "decision_hz_batch1", "tokens_per_decision"])
-        for rec, mode, res in cols:
-            t = res["timing"]
-            speeds = [_num(t.get("control_hz_batch1"), ".3f"), _num(t.get("decision_hz_batch1"), ".3f"),
-                      _num(t.get("generated_tokens_per_decision"), ".1f")]
-            name = COLUMN_NAMES.get(rec["recipe"], rec["recipe"])
-            paper = PAPER.get((rec["recipe"], mode), {})
-            for split in splits:
-                p = res["splits"].get(split)
-                if p is None:
-                    continue
-                w.writerow([rec["name"], rec["recipe"], name, mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
-                            p["episodes"], paper.get(split, "")] + speeds)
-            avg = _average(res, splits)
-            if avg is not None:
-                mean, se, n, full = avg
-                w.writerow([rec["name"], rec["recipe"], name, mode, "average", f"{mean:.4f}", f"{se:.4f}", n,
-                            paper.get("average", "") if full else ""] + speeds)
+    from ecot_jax.fsutil import atomic_write_text
+
+    atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
+    buf = io.StringIO(newline="")  # the CSV, written whole (atomically) below
+    w = csv.writer(buf)
+    w.writerow(["run", "recipe", "column", "mode", "split", "mean", "stderr", "episodes", "paper",
+                "control_hz_batch1", "decision_hz_batch1", "tokens_per_decision"])
+    for rec, mode, res in cols:
+        t = res["timing"]
+        speeds = [_num(t.get("control_hz_batch1"), ".3f"), _num(t.get("decision_hz_batch1"), ".3f"),
+                  _num(t.get("generated_tokens_per_decision"), ".1f")]
+        name = COLUMN_NAMES.get(rec["recipe"], rec["recipe"])
+        paper = PAPER.get((rec["recipe"], mode), {})
+        for split in splits:
+            p = res["splits"].get(split)
+            if p is None:
+                continue
+            w.writerow([rec["name"], rec["recipe"], name, mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
+                        p["episodes"], paper.get(split, "")] + speeds)
+        avg = _average(res, splits)
+        if avg is not None:
+            mean, se, n, full = avg
+            w.writerow([rec["name"], rec["recipe"], name, mode, "average", f"{mean:.4f}", f"{se:.4f}", n,
+                        paper.get("average", "") if full else ""] + speeds)
+    atomic_write_text(os.path.join(out, "report.csv"), buf.getvalue())
     _plot(cols, splits, os.path.join(out, "report.png"))
     return {"columns": len(cols), "report": os.path.join(out, "report.md")}
 
@@ -597,9 +602,14 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
     def logfile(run):
         return open(os.path.join(out, f"{run['name']}.log"), "a")
 
+    children: list = []
+
     def launch(run, env, train_only=False):
+        # workers.popen: a run ends with the sweep, even when the sweep is killed
         with logfile(run) as logf:  # the child keeps its own copy of the descriptor
-            return subprocess.Popen(command(run, train_only), env=env, stdout=logf, stderr=subprocess.STDOUT)
+            p = workers.popen(command(run, train_only), env=env, stdout=logf, stderr=subprocess.STDOUT)
+        children.append(p)
+        return p
 
     def finished(p, run, what):
         if p.returncode != 0:
@@ -609,60 +619,68 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
             return False
         return True
 
-    if shared:
-        n_eval = max(1, par - 1)
-        train_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.5")
-        eval_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
-                        XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.4 / n_eval:.3f}")
-        training: Optional[tuple] = None
-        to_eval: list[dict] = []
-        evaluating: list[tuple] = []
-        while pending or training or to_eval or evaluating:
-            if training is None and pending:
-                run = pending.pop(0)
-                if os.path.exists(os.path.join(out, "runs", run["name"], "train_summary.json")):
-                    to_eval.append(run)  # trained earlier: straight to evaluation
+    try:
+        if shared:
+            n_eval = max(1, par - 1)
+            train_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", XLA_PYTHON_CLIENT_MEM_FRACTION="0.5")
+            eval_env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false",
+                            XLA_PYTHON_CLIENT_MEM_FRACTION=f"{0.4 / n_eval:.3f}")
+            training: Optional[tuple] = None
+            to_eval: list[dict] = []
+            evaluating: list[tuple] = []
+            while pending or training or to_eval or evaluating:
+                if training is None and pending:
+                    run = pending.pop(0)
+                    if os.path.exists(os.path.join(out, "runs", run["name"], "train_summary.json")):
+                        to_eval.append(run)  # trained earlier: straight to evaluation
+                    else:
+                        log.info("training %s (alone on the device)", run["name"])
+                        training = (launch(run, train_env, train_only=True), run)
+                if not args.train_only:
+                    while to_eval and len(evaluating) < n_eval:
+                        run = to_eval.pop(0)
+                        log.info("evaluating %s%s", run["name"], " beside the training" if training else "")
+                        evaluating.append((launch(run, eval_env), run))
                 else:
-                    log.info("training %s (alone on the device)", run["name"])
-                    training = (launch(run, train_env, train_only=True), run)
-            if not args.train_only:
-                while to_eval and len(evaluating) < n_eval:
-                    run = to_eval.pop(0)
-                    log.info("evaluating %s%s", run["name"], " beside the training" if training else "")
-                    evaluating.append((launch(run, eval_env), run))
-            else:
-                to_eval.clear()
-            time.sleep(2)
-            if training is not None and training[0].poll() is not None:
-                if finished(training[0], training[1], "training"):
-                    to_eval.append(training[1])
-                training = None
-            for item in list(evaluating):
-                if item[0].poll() is not None:
-                    evaluating.remove(item)
-                    finished(item[0], item[1], "evaluation")
-    else:
-        gpr = first_cfg.sweep.gpus_per_run
-        active: list[tuple] = []
-        free = list(range(par * gpr))
-        while pending or active:
-            while pending and len(free) >= gpr:
-                run = pending.pop(0)
-                gpus, free = free[:gpr], free[gpr:]
-                log.info("launching %s on GPU(s) %s", run["name"], gpus)
-                env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
-                active.append((launch(run, env, train_only=args.train_only), gpus, run))
-            time.sleep(2)
-            for p, gpus, run in list(active):
-                if p.poll() is not None:
-                    active.remove((p, gpus, run))
-                    free += gpus
-                    finished(p, run, "the run")
+                    to_eval.clear()
+                time.sleep(2)
+                if training is not None and training[0].poll() is not None:
+                    if finished(training[0], training[1], "training"):
+                        to_eval.append(training[1])
+                    training = None
+                for item in list(evaluating):
+                    if item[0].poll() is not None:
+                        evaluating.remove(item)
+                        finished(item[0], item[1], "evaluation")
+        else:
+            gpr = first_cfg.sweep.gpus_per_run
+            active: list[tuple] = []
+            free = list(range(par * gpr))
+            while pending or active:
+                while pending and len(free) >= gpr:
+                    run = pending.pop(0)
+                    gpus, free = free[:gpr], free[gpr:]
+                    log.info("launching %s on GPU(s) %s", run["name"], gpus)
+                    env = dict(os.environ, CUDA_VISIBLE_DEVICES=",".join(map(str, gpus)))
+                    active.append((launch(run, env, train_only=args.train_only), gpus, run))
+                time.sleep(2)
+                for p, gpus, run in list(active):
+                    if p.poll() is not None:
+                        active.remove((p, gpus, run))
+                        free += gpus
+                        finished(p, run, "the run")
+    except BaseException:  # Ctrl-C or an error: the runs stop with the sweep (a re-run resumes them)
+        workers.stop_all(children)
+        raise
     # one more try for each failed run, alone, with the whole device; it resumes where it stopped
     for run in failed:
         log.warning("retrying %s alone", run["name"])
-        with logfile(run) as logf:
-            rc = subprocess.call(command(run, args.train_only), stdout=logf, stderr=subprocess.STDOUT)
+        p = launch(run, None, args.train_only)
+        try:
+            rc = p.wait()
+        except BaseException:
+            workers.stop_all([p])
+            raise
         if rc != 0:
             log.error("run %s failed again alone (code %d)", run["name"], rc)
     if shared and not args.train_only:
@@ -721,9 +739,10 @@ def main(argv=None):
                         f"or set data: null for the built-in default")
     if not args.report_only:
         os.makedirs(out, exist_ok=True)
-        with open(os.path.join(out, "experiment.yaml"), "w") as f:
-            with open(args.experiment) as src:
-                f.write(src.read())
+        from ecot_jax.fsutil import atomic_write_text
+
+        with open(args.experiment) as src:
+            atomic_write_text(os.path.join(out, "experiment.yaml"), src.read())
         first_cfg: Config = plan["runs"][0]["cfg"]
         if first_cfg.sweep.parallel_runs > 1 and not args.serial and len(plan["runs"]) > 1:
             _spawn_parallel(plan, args, out)

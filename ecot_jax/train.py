@@ -264,6 +264,22 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     return Tokenizers(text=text, action=action, action_codes=action_codes, text_dir=text_dir, action_dir=action_dir)
 
 
+def _lock_run(out: str):
+    """An exclusive lock on OUT for this process's lifetime in train(): a second trainer on the
+    same run (a second terminal, a sweep re-run beside a leftover child) is refused instead of
+    writing the same checkpoints and metrics."""
+    import fcntl
+
+    f = open(os.path.join(out, ".train.lock"), "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.close()
+        raise UserError(f"{out} is being trained by another process (it holds {out}/.train.lock); wait for it "
+                        f"or stop it before --resume") from None
+    return f
+
+
 # Recipes whose training signal is the reasoning annotations (thinking and vla use none).
 REASONING_RECIPES = ("ecot", "pretrain", "cotrain", "dropout", "scaffold")
 
@@ -309,8 +325,11 @@ def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
         json.dump(ds.stats, f, indent=1)
     with open(os.path.join(tmp, "config.yaml"), "w") as f:
         f.write(cfg.to_yaml())
-    shutil.rmtree(assets, ignore_errors=True)
+    old = assets + f".old{os.getpid()}"  # two renames: a kill between them leaves assets.old*
+    if os.path.exists(assets):
+        os.replace(assets, old)
     os.replace(tmp, assets)
+    shutil.rmtree(old, ignore_errors=True)
     _atomic_write(os.path.join(out, "config.yaml"), cfg.to_yaml())
 
 
@@ -627,6 +646,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     cfg = cfg.replace(out=out)
     is_main = jax.process_index() == 0
     os.makedirs(out, exist_ok=True)
+    run_lock = _lock_run(out) if is_main else None  # held until train returns  # noqa: F841
     check_same_config_everywhere(cfg)
 
     data_dir = data_dir or cfg.data.path or ensure_default_dataset(cfg)
@@ -699,82 +719,91 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0
     last_metrics: dict = {}
-    for stage_idx, (stage_name, stage_steps) in enumerate(stages):
-        stage_end = stage_start + stage_steps
-        if start_step >= stage_end and stage_idx < len(stages) - 1:
+    try:
+        for stage_idx, (stage_name, stage_steps) in enumerate(stages):
+            stage_end = stage_start + stage_steps
+            if start_step >= stage_end and stage_idx < len(stages) - 1:
+                stage_start = stage_end
+                continue
+            trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh, stage_start=stage_start)
+            abstract = trainer.abstract_state()
+            state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
+            if state is None:
+                if start_step > 0:
+                    log.info("resuming from step %d", start_step)
+                    state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
+                else:
+                    state = trainer.init_state(trainer.init_params(cfg.train.seed, keep_rows=toks.text.bpe_vocab_size))
+            if int(state["step"]) == stage_start and stage_idx > 0:
+                # New stage (pretrain stage 2): parameters carry over, the optimiser starts fresh.
+                log.info("stage %s: fresh optimiser from the previous stage's parameters", stage_name)
+                fresh = trainer.init_state(state["params"])
+                state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
+            state = jax.device_put(state, state_sh)
+            step_fn = trainer.step_fn(state_sh)
+            layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
+            local_start = int(state["step"]) - stage_start
+            loader = Loader(ds, layout_fn, batch_size=global_batch, seed=cfg.train.seed * 1000 + stage_idx,
+                            buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len, action_codes=toks.action_codes,
+                            process_index=jax.process_index(), process_count=jax.process_count(),
+                            prefetch=cfg.data.prefetch, start_step=local_start,
+                            drop_no_reasoning=_drops_unannotated(cfg, rname, stage_name), pad_id=toks.text.pad_id,
+                            chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
+                            bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
+            remaining = stage_steps - local_start
+            if stop_after is not None:
+                remaining = min(remaining, max(0, stop_after - (stage_start + local_start)))
+            bar = tqdm(total=stage_steps, initial=local_start, desc=f"{rname}:{stage_name}", disable=not is_main,
+                       dynamic_ncols=True, mininterval=2.0)
+            it = iter(loader)
+            t_last, n_last, tok_last = time.perf_counter(), 0, 0
+            for _ in range(remaining):
+                try:
+                    lstep, batch = next(it)
+                except recipes.LayoutError as e:
+                    raise UserError(str(e)) from None
+                gstep = stage_start + lstep
+                gbatch = host_local_to_global(batch, mesh)
+                rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)
+                state, metrics = step_fn(state, gbatch, rng)
+                n_last += 1
+                tok_last += global_batch * (n_img + batch["tokens"].shape[1])
+                done = gstep + 1
+                if done % cfg.train.log_every == 0 or lstep + 1 == stage_steps:
+                    m = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                    dt = (time.perf_counter() - t_last) / max(n_last, 1)
+                    rec = {"step": done, "stage": stage_name, **m, "step_time": dt,
+                           "samples_per_s": global_batch / dt, "tokens_per_s": tok_last / n_last / dt,
+                           "padding_fraction": loader.padding_fraction}
+                    fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1], trainer.vocab,
+                                                cfg.sim.image_size)
+                    if pf:
+                        rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
+                    mlog.write(rec)
+                    last_metrics = rec
+                    bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
+                    if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
+                        log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f (first token %.3f) "
+                                 "reasoning acc %.3f | %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"],
+                                 m["action_loss"], m["action_acc"], m["action_acc_l0"], m["reasoning_acc"],
+                                 rec["samples_per_s"])
+                    t_last, n_last, tok_last = time.perf_counter(), 0, 0
+                if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
+                    mngr.save(done, args=ocp.args.StandardSave(state))
+                bar.update(1)
+            bar.close()
+            loader.close()
             stage_start = stage_end
-            continue
-        trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh, stage_start=stage_start)
-        abstract = trainer.abstract_state()
-        state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
-        if state is None:
-            if start_step > 0:
-                log.info("resuming from step %d", start_step)
-                state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
-            else:
-                state = trainer.init_state(trainer.init_params(cfg.train.seed, keep_rows=toks.text.bpe_vocab_size))
-        if int(state["step"]) == stage_start and stage_idx > 0:
-            # New stage (pretrain stage 2): parameters carry over, the optimiser starts fresh.
-            log.info("stage %s: fresh optimiser from the previous stage's parameters", stage_name)
-            fresh = trainer.init_state(state["params"])
-            state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
-        state = jax.device_put(state, state_sh)
-        step_fn = trainer.step_fn(state_sh)
-        layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
-        local_start = int(state["step"]) - stage_start
-        loader = Loader(ds, layout_fn, batch_size=global_batch, seed=cfg.train.seed * 1000 + stage_idx,
-                        buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len, action_codes=toks.action_codes,
-                        process_index=jax.process_index(), process_count=jax.process_count(),
-                        prefetch=cfg.data.prefetch, start_step=local_start,
-                        drop_no_reasoning=_drops_unannotated(cfg, rname, stage_name), pad_id=toks.text.pad_id,
-                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
-                        bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
-        remaining = stage_steps - local_start
-        if stop_after is not None:
-            remaining = min(remaining, max(0, stop_after - (stage_start + local_start)))
-        bar = tqdm(total=stage_steps, initial=local_start, desc=f"{rname}:{stage_name}", disable=not is_main,
-                   dynamic_ncols=True, mininterval=2.0)
-        it = iter(loader)
-        t_last, n_last, tok_last = time.perf_counter(), 0, 0
-        for _ in range(remaining):
-            try:
-                lstep, batch = next(it)
-            except recipes.LayoutError as e:
-                raise UserError(str(e)) from None
-            gstep = stage_start + lstep
-            gbatch = host_local_to_global(batch, mesh)
-            rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)
-            state, metrics = step_fn(state, gbatch, rng)
-            n_last += 1
-            tok_last += global_batch * (n_img + batch["tokens"].shape[1])
-            done = gstep + 1
-            if done % cfg.train.log_every == 0 or lstep + 1 == stage_steps:
-                m = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                dt = (time.perf_counter() - t_last) / max(n_last, 1)
-                rec = {"step": done, "stage": stage_name, **m, "step_time": dt,
-                       "samples_per_s": global_batch / dt, "tokens_per_s": tok_last / n_last / dt,
-                       "padding_fraction": loader.padding_fraction}
-                fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1], trainer.vocab,
-                                            cfg.sim.image_size)
-                if pf:
-                    rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
-                mlog.write(rec)
-                last_metrics = rec
-                bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
-                if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
-                    log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f (first token %.3f) "
-                             "reasoning acc %.3f | %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"],
-                             m["action_loss"], m["action_acc"], m["action_acc_l0"], m["reasoning_acc"],
-                             rec["samples_per_s"])
-                t_last, n_last, tok_last = time.perf_counter(), 0, 0
-            if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
-                mngr.save(done, args=ocp.args.StandardSave(state))
-            bar.update(1)
-        bar.close()
-        loader.close()
-        stage_start = stage_end
-        if stop_after is not None and int(state["step"]) >= stop_after:
-            break
+            if stop_after is not None and int(state["step"]) >= stop_after:
+                break
+    except KeyboardInterrupt:
+        # Ctrl-C: let a checkpoint that is being written finish (a second Ctrl-C abandons it;
+        # the previous checkpoint stays intact either way), so that --resume loses no more
+        # than the steps since it
+        if is_main:
+            log.warning("interrupted: finishing the checkpoint being saved, then stopping (resume with --resume)")
+        mngr.wait_until_finished()
+        raise
     mngr.wait_until_finished()
     mlog.close()
     summary["final_step"] = int(state["step"]) if state is not None else start_step

@@ -7,9 +7,52 @@ Groups are whole scenes, so results do not depend on the grouping.
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
-from typing import Sequence
+import sys
+from typing import Optional, Sequence
+
+
+PARENT_ENV = "ECOT_PARENT_PID"
+
+
+def die_with_parent_if_asked() -> None:
+    """In a process started by `popen` (every CLI calls this first, via cli.main_wrapper): on
+    Linux, ask for SIGTERM when the parent dies, even by SIGKILL, so that no orphaned worker or
+    training goes on writing into outputs that a re-run then writes too; and stop at once if the
+    parent is already gone. The variable is removed, so that grandchildren are not affected."""
+    pid = os.environ.pop(PARENT_ENV, None)
+    if pid is None or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != pid:  # the parent died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def popen(cmd: Sequence[str], env: Optional[dict] = None, **kw) -> subprocess.Popen:
+    """subprocess.Popen for the project's worker and run processes (ecot_jax CLIs): they end
+    with their parent (see die_with_parent_if_asked). Not a preexec_fn: forking a multithreaded
+    JAX process to run Python code before exec risks deadlocks."""
+    env = dict(os.environ if env is None else env, **{PARENT_ENV: str(os.getpid())})
+    return subprocess.Popen(list(cmd), env=env, **kw)
+
+
+def stop_all(procs: Sequence[subprocess.Popen], grace_s: float = 8.0) -> None:
+    """SIGINT to the running ones, `grace_s` seconds to save what they finished, then SIGKILL."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for p in procs:
+        try:
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
 
 
 def balance(weights: dict[str, int], n: int) -> list[list[str]]:
@@ -31,25 +74,18 @@ def task_groups(tasks: Sequence, n: int) -> list[list[str]]:
     return [[name for s in g for name in by_scene[s]] for g in balance({s: len(v) for s, v in by_scene.items()}, n)]
 
 
-def run_all(cmds: Sequence[Sequence[str]], grace_s: float = 8.0, **popen) -> list[str]:
+def run_all(cmds: Sequence[Sequence[str]], grace_s: float = 8.0, **popen_kw) -> list[str]:
     """Run the commands side by side and wait; returns one message per command that failed.
 
     On Ctrl-C (or `timeout -s INT`) the workers get SIGINT, `grace_s` seconds to save what they
     finished, then SIGKILL; the interruption is reported as a failure, not raised."""
-    procs = [subprocess.Popen(list(c), **popen) for c in cmds]
+    procs = [popen(c, **popen_kw) for c in cmds]
     failed = []
     try:
         for p, c in zip(procs, cmds):
             if p.wait() != 0:
                 failed.append(f"exit {p.returncode}: {' '.join(c[-4:])}")
     except KeyboardInterrupt:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for p in procs:
-            try:
-                p.wait(timeout=grace_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs, grace_s)
         failed.append("interrupted")
     return failed

@@ -193,6 +193,16 @@ def test_workers_give_the_same_episodes(generated, tmp_path):
         G.generate_dataset("core", 1, out, cfg, tasks=tasks, progress=False, workers=2)
     finally:
         G.rollout_wave = real
+    # an interrupted parallel run whose finished part was made with other settings is refused,
+    # not merged into a dataset that claims the new ones
+    import shutil
+
+    from ecot_jax.cli import UserError
+
+    stale = tmp_path / "stale"
+    shutil.copytree(out_dir, stale / ".parts" / "k00_of_02")
+    with pytest.raises(UserError, match="interrupted run with seed=0, this run has seed=7"):
+        G.generate_dataset("core", 1, str(stale), cfg, tasks=tasks, progress=False, workers=2, seed=7)
 
 
 def test_clean_labels_same_trajectory(generated, tmp_path):

@@ -215,8 +215,15 @@ def test_shared_device_schedule(tmp_path, monkeypatch):
             self.kind = "train" if "--train-only" in cmd else "eval"
             self.polls, self.returncode = 0, None
             events.append((self.kind, self.name, [(p.kind, p.name) for p in live]))
-            assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == ("0.5" if self.kind == "train" else "0.200")
+            if "XLA_PYTHON_CLIENT_MEM_FRACTION" in env or self.name != "ecot":  # the retry alone: the whole device
+                assert env["XLA_PYTHON_CLIENT_MEM_FRACTION"] == ("0.5" if self.kind == "train" else "0.200")
+            assert env["ECOT_PARENT_PID"] == str(os.getpid())  # the runs end with the sweep
             live.append(self)
+
+        def wait(self):  # only the retry waits
+            retried.append(self.name)
+            live.remove(self)
+            return 0
 
         def poll(self):
             self.polls += 1
@@ -225,19 +232,14 @@ def test_shared_device_schedule(tmp_path, monkeypatch):
                 live.remove(self)
             return self.returncode
 
-    def fake_call(cmd, **kw):
-        retried.append(cmd[cmd.index("--only") + 1])
-        return 0
-
     monkeypatch.setattr(subprocess, "Popen", FakePopen)
-    monkeypatch.setattr(subprocess, "call", fake_call)
     monkeypatch.setattr(sweep.time, "sleep", lambda s: None)
     sweep._spawn_parallel(plan, type("A", (), {"train_only": False})(), str(tmp_path))
     trains = [e for e in events if e[0] == "train"]
     assert [e[1] for e in trains] == [r["name"] for r in sweep._longest_first(plan)]
     assert all(not any(k == "train" for k, _ in e[2]) for e in trains)  # never two trainings at once
     evals = [e for e in events if e[0] == "eval"]
-    assert sorted(e[1] for e in evals) == ["dropout", "ecot", "vla"]
+    assert sorted(e[1] for e in evals) == ["dropout", "ecot", "ecot", "vla"]  # ecot's retry too
     assert any(any(k == "train" for k, _ in e[2]) for e in evals)  # evaluation beside a training
     assert retried == ["ecot"]
 

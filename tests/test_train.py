@@ -258,3 +258,17 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
                                           f"tokenizer.text_path={text_json}", f"out={tmp_path / 'run'}"])
     tt = prepare_tokenizers(cfg_t, a, a.path, str(tmp_path / "run"))
     assert tt.text.num_action_codes == 512 and int(tt.action_codes.max()) < 512
+
+
+def test_a_second_trainer_on_one_run_is_refused(data_dir, tmp_path):
+    from ecot_jax.cli import UserError
+    from ecot_jax.train import _lock_run, train
+
+    out = tmp_path / "run"
+    out.mkdir()
+    held = _lock_run(str(out))  # another process training into OUT
+    try:
+        with pytest.raises(UserError, match="being trained by another process"):
+            train(_cfg(str(out), ["train.steps=2"]), data_dir=data_dir, resume=True)
+    finally:
+        held.close()

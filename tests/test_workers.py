@@ -189,3 +189,34 @@ def test_resume_also_reads_parts_of_stopped_workers(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(f.read_text())
     assert res["complete"] is True and len(res["splits"]["standard"]["tasks"]) == 1
+
+
+def test_children_end_with_their_parent():
+    """A worker or run started by workers.popen gets SIGTERM when its parent is killed (even by
+    SIGKILL), so no orphan goes on writing into outputs that a re-run writes too (Linux)."""
+    import subprocess
+    import sys
+    import time
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("parent-death signal is Linux-only")
+    child_code = "from ecot_jax.workers import die_with_parent_if_asked as d; d(); import time; time.sleep(120)"
+    code = ("import sys, time; from ecot_jax.workers import popen; "
+            f"p = popen([sys.executable, '-c', {child_code!r}]); print(p.pid, flush=True); "
+            "time.sleep(120)")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    parent.kill()
+    parent.wait()
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split(")")[-1].split()[0] != "Z"  # a zombie has ended
+        except FileNotFoundError:
+            return False
+
+    deadline = time.time() + 10
+    while alive(child) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not alive(child)

@@ -354,6 +354,19 @@ def _check_out_dir(out_dir: str) -> None:
                             f"directory, or a dataset's directory to resume or extend it")
 
 
+def _gen_params(suite: str, split: str, seed: int, sim) -> dict:
+    """The settings a resumed generation must share with the run it continues."""
+    return {"suite": suite, "split": split, "seed": int(seed), "image_size": int(sim.image_size),
+            "settle_steps": int(sim.settle_steps), "max_steps": int(sim.max_steps),
+            "expert_noise": float(sim.expert_noise), "expert_labels": sim.expert_labels,
+            "control_hz": int(sim.control_hz), "physics_dt": float(sim.physics_dt)}
+
+
+def _param_diff(prev_generation: dict, params: dict) -> dict:
+    pp = {"expert_labels": "executed", **prev_generation.get("params", {})}  # older runs recorded executed actions
+    return {k: (pp.get(k), v) for k, v in params.items() if pp.get(k) != v}
+
+
 def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str, seed: int,
                        progress: bool, st, selected, workers: int) -> dict:
     """Generate scene groups in `workers` processes into OUT/.parts/kK, then merge them into OUT.
@@ -377,8 +390,14 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     parts = [os.path.join(parts_dir, f"k{k:02d}_of_{len(groups):02d}") for k in range(len(groups))]
     cmds = []
     t0 = time.time()
+    params = _gen_params(suite, split, seed, cfg.sim)
     for k, (names, part) in enumerate(zip(groups, parts)):
         if os.path.exists(os.path.join(part, "info.json")):  # finished by an earlier, interrupted run
+            diff = _param_diff(open_dataset(part).info.get("generation", {}), params)
+            if diff:  # (an unfinished part is checked by its worker, as a single-process run is)
+                key, (old, new) = next(iter(diff.items()))
+                raise UserError(f"{out_dir} holds an interrupted run with {key}={old!r}, this run has {key}={new!r}; "
+                                f"resume it with the same settings, or delete {out_dir} (or use another --out)")
             continue
         log.info("worker %d: %d tasks -> %s", k, len(names), part)
         cmds.append([sys.executable, "-m", "ecot_jax.data.generate", "--config", cfg_path, "--suite", suite,
@@ -466,15 +485,11 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
             raise UserError(f"{out_dir} holds an interrupted single-process run; resume it without --workers")
         return _generate_parallel(suite, demos_per_task, out_dir, cfg, split, seed, progress, st, selected, workers)
     sim = cfg.sim
-    params = {"suite": suite, "split": split, "seed": int(seed), "image_size": int(sim.image_size),
-              "settle_steps": int(sim.settle_steps), "max_steps": int(sim.max_steps),
-              "expert_noise": float(sim.expert_noise), "expert_labels": sim.expert_labels, "control_hz": int(sim.control_hz),
-              "physics_dt": float(sim.physics_dt)}
+    params = _gen_params(suite, split, seed, sim)
 
     prev = _read_previous_generation(out_dir)
     if prev is not None:
-        pp = {"expert_labels": "executed", **prev.get("params", {})}  # older runs recorded executed actions
-        diff = {k: (pp.get(k), v) for k, v in params.items() if pp.get(k) != v}
+        diff = _param_diff(prev, params)
         if diff:
             k, (old, new) = next(iter(diff.items()))
             raise UserError(f"{out_dir} holds an interrupted run with {k}={old!r}, this run has {k}={new!r}; "
