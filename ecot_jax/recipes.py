@@ -127,6 +127,17 @@ def stages(recipe_name: str, train_cfg, recipe_cfg: RecipeConfig) -> list[tuple[
     return [("main", int(train_cfg.steps))]
 
 
+# Recipes whose training signal is the reasoning annotations (vla and thinking use none).
+REASONING_RECIPES = ("ecot", "pretrain", "cotrain", "dropout", "scaffold")
+
+
+def drops_unannotated(drop_no_reasoning: bool, recipe_name: str, stage: str) -> bool:
+    """Whether `data.drop_no_reasoning` leaves out the steps without reasoning in this stage: it
+    applies where reasoning is trained, not to pretrain's action stage (a standard VLA on all of
+    the data)."""
+    return bool(drop_no_reasoning) and not (recipe_name == "pretrain" and stage == "action")
+
+
 def batch_multiplier(recipe_name: str) -> int:
     """How many layouts per base batch element: 2 for cotrain (PAPER.md: 256 vs 128), else 1."""
     return 2 if check_recipe_name(recipe_name) == "cotrain" else 1
@@ -490,12 +501,6 @@ def format_layout(layout: Layout, tokenizer, colour: bool = False) -> str:
     return "\n".join(lines)
 
 
-def _write_json_atomic(path: str, obj) -> None:
-    from ecot_jax.fsutil import atomic_write_json
-
-    atomic_write_json(path, obj, indent=1, newline=True)
-
-
 def _load_tokenizer(args, ds, cfg):
     from ecot_jax.tokenize.text import TextTokenizer
     from ecot_jax.cli import UserError
@@ -599,10 +604,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     buckets = effective_buckets(cfg.recipe)
     rng = np.random.default_rng(args.seed)
     n_layouts = args.n * batch_multiplier(recipe)
-    from ecot_jax.train import _drops_unannotated
-
     pool = np.arange(len(ds))
-    if _drops_unannotated(cfg, recipe, stage or "main"):  # as training draws its samples
+    if drops_unannotated(cfg.data.drop_no_reasoning, recipe, stage or "main"):  # as training draws its samples
         pool = np.flatnonzero(ds.has_reasoning)
         if pool.size == 0:
             raise UserError(f"data.drop_no_reasoning is set but no step of {args.data} has reasoning")
@@ -628,7 +631,9 @@ def main(argv: Optional[list[str]] = None) -> int:
               f"{int(lay.loss_mask.sum())} with loss")
         print(format_layout(lay, tokenizer, colour=colour))
     if args.json:
-        _write_json_atomic(args.json, summaries)
+        from ecot_jax.fsutil import atomic_write_json
+
+        atomic_write_json(args.json, summaries, indent=1, newline=True)
         print(f"\nwrote {args.json}")
     return 0
 

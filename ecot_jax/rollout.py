@@ -677,9 +677,9 @@ def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint") ->
 
 
 def _write_results(out: str, results: dict) -> None:
-    from ecot_jax.train import _atomic_write
+    from ecot_jax.fsutil import atomic_write_text
 
-    _atomic_write(os.path.join(out, "results.json"), json.dumps(results, indent=1, default=float))
+    atomic_write_text(os.path.join(out, "results.json"), json.dumps(results, indent=1, default=float))
     lines = [f"# Rollout results: {results.get('policy')} on {results['suite']}", ""]
     seeds = f"seeds {results['seed_start']}..{results['seed_start'] + results['seeds'] - 1}"
     if results.get("checkpoint"):
@@ -700,7 +700,7 @@ def _write_results(out: str, results: dict) -> None:
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     lines += ["", "## Timing", ""] + [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
                                       for k, v in results["timing"].items()]
-    _atomic_write(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
+    atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
 
 
 def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):

@@ -52,6 +52,7 @@ from typing import Any, Optional
 
 from ecot_jax import workers
 from ecot_jax.cli import UserError, main_wrapper
+from ecot_jax.fsutil import atomic_write_json, atomic_write_text
 from ecot_jax.config import SPLITS, Config, ConfigError, load_config, read_yaml_file
 
 log = logging.getLogger("ecot_jax.sweep")
@@ -260,7 +261,7 @@ def estimate(plan: dict) -> list[dict]:
         # tokens, ~250 reasoning tokens when the recipe trains on reasoning, 8 action tokens).
         from ecot_jax.model.vla import model_flops_per_token
 
-        reasoning = 250 if r["recipe"] in ("ecot", "pretrain", "cotrain", "dropout", "scaffold") else 0
+        reasoning = 250 if r["recipe"] in recipes.REASONING_RECIPES else 0
         if r["recipe"] == "thinking":
             reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
         if r["recipe"] == "dropout" or r["recipe"] == "scaffold" or r["recipe"] == "cotrain":
@@ -368,8 +369,6 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     eval_time = time.time() - t_eval
     record = {"name": run["name"], "recipe": run["recipe"], "train": summary, "evals": evals,
               "wall_time_s": train_time + eval_time, "train_time_s": train_time, "eval_time_s": eval_time}
-    from ecot_jax.fsutil import atomic_write_text
-
     atomic_write_text(rec_file, json.dumps(record, indent=1, default=str))  # a kill mid-write leaves the old one
     return record
 
@@ -399,8 +398,6 @@ def retime_runs(plan: dict, out: str) -> int:
             changed = True
             n += 1
         if changed:
-            from ecot_jax.fsutil import atomic_write_json
-
             atomic_write_json(rec_file, record, indent=1)
     return n
 
@@ -501,8 +498,6 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
                      f"{_num(m.get('action_acc'), '.3f')} | {_num(m.get('action_acc_l0'), '.3f')} | "
                      f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
     os.makedirs(out, exist_ok=True)
-    from ecot_jax.fsutil import atomic_write_text
-
     atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     buf = io.StringIO(newline="")  # the CSV, written whole (atomically) below
     w = csv.writer(buf)
@@ -739,8 +734,6 @@ def main(argv=None):
                         f"or set data: null for the built-in default")
     if not args.report_only:
         os.makedirs(out, exist_ok=True)
-        from ecot_jax.fsutil import atomic_write_text
-
         with open(args.experiment) as src:
             atomic_write_text(os.path.join(out, "experiment.yaml"), src.read())
         first_cfg: Config = plan["runs"][0]["cfg"]

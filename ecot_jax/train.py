@@ -32,6 +32,7 @@ import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
 from ecot_jax.config import Config, flatten
+from ecot_jax.fsutil import atomic_write_text
 
 log = logging.getLogger("ecot_jax.train")
 
@@ -280,14 +281,12 @@ def _lock_run(out: str):
     return f
 
 
-# Recipes whose training signal is the reasoning annotations (thinking and vla use none).
-REASONING_RECIPES = ("ecot", "pretrain", "cotrain", "dropout", "scaffold")
-
-
 def check_reasoning_coverage(ds, recipe: str) -> None:
     """Refuse a reasoning recipe on a dataset without any reasoning (it would silently train a
     standard VLA: an annotation file that joined no episode, say); warn when most steps lack it."""
-    if recipe not in REASONING_RECIPES:
+    from ecot_jax import recipes
+
+    if recipe not in recipes.REASONING_RECIPES:
         return
     n = int(np.asarray(ds.has_reasoning).sum())
     if n == 0:
@@ -298,12 +297,6 @@ def check_reasoning_coverage(ds, recipe: str) -> None:
         log.warning("only %d of %d steps (%.0f%%) of %s have reasoning; recipe %s trains the others as plain "
                     "VLA samples (data.drop_no_reasoning=true leaves them out)", n, len(ds), 100 * n / len(ds),
                     ds.path, recipe)
-
-
-def _drops_unannotated(cfg: Config, recipe: str, stage: str) -> bool:
-    """data.drop_no_reasoning applies where reasoning is trained: not to pretrain's action stage,
-    which is a standard VLA on all of the data."""
-    return bool(cfg.data.drop_no_reasoning) and not (recipe == "pretrain" and stage == "action")
 
 
 def _atomic_save_npy(path: str, arr: np.ndarray) -> None:
@@ -330,14 +323,7 @@ def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
         os.replace(assets, old)
     os.replace(tmp, assets)
     shutil.rmtree(old, ignore_errors=True)
-    _atomic_write(os.path.join(out, "config.yaml"), cfg.to_yaml())
-
-
-def _atomic_write(path: str, text: str) -> None:
-    tmp = path + f".tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic_write_text(os.path.join(out, "config.yaml"), cfg.to_yaml())
 
 
 # ----------------------------------------------------------------------------------------
@@ -584,7 +570,7 @@ class MetricsLog:
                     if rec.get("step", 0) <= resume_step:
                         keep.append(line)
                         self.last = rec
-            _atomic_write(self.path, "".join(keep))
+            atomic_write_text(self.path, "".join(keep))
         if cfg.train.tensorboard:
             try:
                 from tensorboardX import SummaryWriter
@@ -747,7 +733,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len, action_codes=toks.action_codes,
                             process_index=jax.process_index(), process_count=jax.process_count(),
                             prefetch=cfg.data.prefetch, start_step=local_start,
-                            drop_no_reasoning=_drops_unannotated(cfg, rname, stage_name), pad_id=toks.text.pad_id,
+                            drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname, stage_name), pad_id=toks.text.pad_id,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                             bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
             remaining = stage_steps - local_start
@@ -812,7 +798,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
     summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
     if is_main:
-        _atomic_write(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
+        atomic_write_text(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
     return summary
 
 

@@ -63,10 +63,6 @@ _SHARD_RE = re.compile(r"^\d{5}$")
 # --------------------------------------------------------------------------------------
 
 
-def _write_json_atomic(path: str, obj: Any, indent: Optional[int] = None) -> None:
-    atomic_write_json(path, obj, indent=indent, fsync=True)
-
-
 def _save_npy(path: str, arr: np.ndarray) -> None:
     with open(path, "wb") as f:
         np.save(f, arr, allow_pickle=False)
@@ -306,7 +302,7 @@ class DatasetWriter:
             raise ValueError(f"info key {key!r} is reserved; choose another (reserved: {sorted(_RESERVED_INFO)})")
         json.dumps(value)
         self._info_extra[str(key)] = value
-        _write_json_atomic(os.path.join(self.shards_dir, "info_extra.json"), self._info_extra)
+        atomic_write_json(os.path.join(self.shards_dir, "info_extra.json"), self._info_extra, fsync=True)
 
     def flush(self) -> None:
         """Write the buffered episodes as one complete shard (atomic rename)."""
@@ -326,9 +322,9 @@ class DatasetWriter:
         _save_npy(os.path.join(tmp, "actions.npy"), np.concatenate([e["actions"] for e in self._buffer]))
         _save_npy(os.path.join(tmp, "proprio.npy"), np.concatenate([e["proprio"] for e in self._buffer]))
         steps = sum(e["meta"]["length"] for e in self._buffer)
-        _write_json_atomic(os.path.join(tmp, "episodes.json"),
-                           {"format": FORMAT, "version": VERSION, "num_steps": steps,
-                            "episodes": [e["meta"] for e in self._buffer]})
+        atomic_write_json(os.path.join(tmp, "episodes.json"),
+                          {"format": FORMAT, "version": VERSION, "num_steps": steps,
+                           "episodes": [e["meta"] for e in self._buffer]}, fsync=True)
         os.replace(tmp, os.path.join(self.shards_dir, name))
         self._shards.append({"name": name, "steps": steps, "episodes": len(self._buffer)})
         for e in self._buffer:
@@ -362,20 +358,20 @@ class DatasetWriter:
             step_start += s["steps"]
             ep_start += s["episodes"]
         h, w = self.image_hw
-        _write_json_atomic(os.path.join(self.path, "index.json"),
-                           {"format": FORMAT, "version": VERSION, "num_steps": step_start,
-                            "num_episodes": ep_start, "image_shape": [h, w, 3], "shards": shard_list}, indent=1)
+        atomic_write_json(os.path.join(self.path, "index.json"),
+                          {"format": FORMAT, "version": VERSION, "num_steps": step_start,
+                           "num_episodes": ep_start, "image_shape": [h, w, 3], "shards": shard_list}, indent=1, fsync=True)
         acts = np.concatenate(actions)
         stats = {"action": compute_stats(acts, ACTION_MASK),
                  "proprio": compute_stats(np.concatenate(proprio), (True,) * PROPRIO_DIM),
                  "num_transitions": int(step_start), "num_trajectories": int(ep_start)}
-        _write_json_atomic(os.path.join(self.path, "stats.json"), stats, indent=1)
-        _write_json_atomic(os.path.join(self.path, "reasoning.json"), reasoning)
+        atomic_write_json(os.path.join(self.path, "stats.json"), stats, indent=1, fsync=True)
+        atomic_write_json(os.path.join(self.path, "reasoning.json"), reasoning, fsync=True)
         info = {"format": FORMAT, "version": VERSION, "num_steps": step_start, "num_episodes": ep_start,
                 "num_shards": len(shard_list), "image_size": [h, w], "steps_with_reasoning": n_reason,
                 "episodes_per_task": dict(sorted(tasks.items()))}
         info.update(self._info_extra)
-        _write_json_atomic(os.path.join(self.path, "info.json"), info, indent=1)
+        atomic_write_json(os.path.join(self.path, "info.json"), info, indent=1, fsync=True)
         self._closed = True
         log.info("wrote dataset %s: %d steps, %d episodes, %d shards, %d steps with reasoning",
                  self.path, step_start, ep_start, len(shard_list), n_reason)

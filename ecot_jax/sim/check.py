@@ -103,10 +103,6 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
     return succ, steps_timed * len(ti), dt
 
 
-def _write_json(path: str, obj) -> None:
-    atomic_write_json(path, obj, indent=1)
-
-
 def parse_splits(values: list[str]) -> list[str]:
     out = []
     for v in values:
@@ -240,7 +236,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             res["split"] = splits[0]
             res["tasks"] = res["splits"][splits[0]]["tasks"]
         if args.json:
-            _write_json(args.json, res)
+            atomic_write_json(args.json, res, indent=1)
         return res
 
     failed: list[str] = []

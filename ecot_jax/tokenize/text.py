@@ -44,10 +44,6 @@ def action_token(code: int) -> str:
     return f"<|ecot_act_{code}|>"
 
 
-def _write_atomic(path: str, text: str) -> None:
-    atomic_write_text(path, text)
-
-
 class TextTokenizer:
     """A HF `tokenizers.Tokenizer` with our control and action ids attached (see module doc)."""
 
@@ -154,7 +150,7 @@ class TextTokenizer:
     def save(self, directory: str) -> None:
         """Write `tokenizer.json` and `special_tokens.json` (ids) into `directory`, atomically each."""
         os.makedirs(directory, exist_ok=True)
-        _write_atomic(os.path.join(directory, TOKENIZER_FILE), self._tok.to_str())
+        atomic_write_text(os.path.join(directory, TOKENIZER_FILE), self._tok.to_str())
         meta = {
             "format_version": FORMAT_VERSION,
             "num_action_codes": self.num_action_codes,
@@ -163,7 +159,7 @@ class TextTokenizer:
                     "action_marker_id": self.action_marker_id, "think_id": self.think_id,
                     "action_base": self.action_base},
         }
-        _write_atomic(os.path.join(directory, SPECIALS_FILE), json.dumps(meta, indent=1) + "\n")
+        atomic_write_text(os.path.join(directory, SPECIALS_FILE), json.dumps(meta, indent=1) + "\n")
 
     # -- encoding ----------------------------------------------------------------------
     def encode(self, text: str, allow_special: bool = False) -> list[int]:

@@ -31,6 +31,7 @@ import numpy as np
 import optax
 
 from ecot_jax.config import Config, TokenizerConfig
+from ecot_jax.fsutil import atomic_write_json
 
 CONFIG_FILE = "vq_config.json"
 PARAMS_DIR = "params"
@@ -388,7 +389,7 @@ class VQTokenizer:
         meta = {"format_version": FORMAT_VERSION, "chunk_len": self.chunk_len, "action_dim": self.action_dim,
                 "tokenizer": dataclasses.asdict(self.config),
                 "stats": _plain(self.stats) if self.stats is not None else None}
-        _write_json_atomic(os.path.join(directory, CONFIG_FILE), meta)
+        atomic_write_json(os.path.join(directory, CONFIG_FILE), meta, indent=1, newline=True)
 
     @classmethod
     def load(cls, directory: str) -> "VQTokenizer":
@@ -421,14 +422,6 @@ def _plain(x):
     if isinstance(x, (list, tuple, np.ndarray)) or hasattr(x, "tolist"):
         return np.asarray(x).tolist()
     return x
-
-
-def _write_json_atomic(path: str, obj) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------------------
@@ -591,8 +584,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     metrics["data"] = {"path": os.path.abspath(data), "n_chunks": int(chunks.shape[0]),
                        "chunk_shape": list(chunks.shape[1:]), "stats_source": source}
     vq.save(args.out)
-    _write_json_atomic(os.path.join(args.out, "action_stats.json"), _plain(stats))
-    _write_json_atomic(os.path.join(args.out, "metrics.json"), metrics)
+    atomic_write_json(os.path.join(args.out, "action_stats.json"), _plain(stats), indent=1, newline=True)
+    atomic_write_json(os.path.join(args.out, "metrics.json"), metrics, indent=1, newline=True)
     print(f"held-out l1 {metrics['l1']:.4f} mse {metrics['mse']:.5f} "
           f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {metrics['gripper_sign_accuracy']:.4f} "
           f"-> {args.out}")
