@@ -162,18 +162,23 @@ class CheckpointPolicy:
                                                          np.int32)
         return self._prefix_cache[instruction]
 
+    def call_shape(self, instructions) -> tuple[int, int]:
+        """(batch, prefix length) of the decoder program that a call on these instructions
+        runs: the batch is rounded up to a power of two and the prefix length likewise, so that
+        scenes of different sizes (and a last, smaller wave) share the decoder's compilations."""
+        bp = int(2 ** math.ceil(math.log2(max(len(instructions), 1))))
+        longest = max(len(self.prefix(s)) for s in instructions)
+        return bp, int(2 ** math.ceil(math.log2(max(longest, 8))))
+
     def __call__(self, images, instructions, rng) -> PolicyOutput:
         import jax.numpy as jnp
 
         b = len(instructions)
-        # Round the batch up to a power of two and the prefix length likewise, so that scenes
-        # of different sizes (and a last, smaller wave) share the decoder's compilations; the
-        # padding rows repeat the first one and are dropped from the outputs.
-        bp = int(2 ** math.ceil(math.log2(max(b, 1))))
+        # the padding rows repeat the first one and are dropped from the outputs
+        bp, plen = self.call_shape(instructions)
         prefixes = [self.prefix(s) for s in instructions]
         prefixes += [prefixes[0]] * (bp - b)
         lengths = np.array([len(p) for p in prefixes], np.int32)
-        plen = int(2 ** math.ceil(math.log2(max(int(lengths.max()), 8))))
         toks = np.full((bp, plen), self.text.pad_id, np.int32)
         for i, p in enumerate(prefixes):
             toks[i, :len(p)] = p
@@ -385,6 +390,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
     from ecot_jax.sim.tasks import get_suite
 
+    t_setup = time.perf_counter()
     ev = cfg.eval
     splits = SPLITS if ev.split == "all" else (ev.split,)
     for s in splits:
@@ -444,6 +450,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     video_records = []
     sample = None
     runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
+    scene_s: dict[str, float] = {}
     for split in splits:
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
@@ -463,6 +470,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             tix = np.repeat([i for i, _ in tasks], len(seeds)).astype(np.int32)
             sds = np.tile(seeds, len(tasks)).astype(np.int32)
             wave = ev.batch or len(tix)
+            t_scene = time.perf_counter()
             bar = tqdm(total=len(tix), desc=f"{split}:{scene}", disable=not progress, dynamic_ncols=True)
             for w0 in range(0, len(tix), wave):
                 sl = slice(w0, w0 + wave)
@@ -487,6 +495,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                     videos_left -= n
                 bar.update(len(tix[sl]))
             bar.close()
+            # per scene: its programs' compilation (first split) and its episodes
+            scene_s[scene] = scene_s.get(scene, 0.0) + time.perf_counter() - t_scene
         succ = sum(r["successes"] for r in per_task.values())
         trials = sum(r["trials"] for r in per_task.values())
         p = succ / max(trials, 1)
@@ -495,7 +505,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         log.info("%s: success %.1f%% +/- %.1f (%d episodes)", split, 100 * p,
                  100 * results["splits"][split]["stderr"], trials)
     wall = time.perf_counter() - t_start
-    timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9)}
+    timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9),
+              "setup_s": t_start - t_setup, "scene_s": scene_s}
     # Decision rates leave out each wave's first call (it may compile); first_calls_s is theirs.
     chunk = 1 if policy is None else policy.chunk
     tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
@@ -516,6 +527,98 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         _write_videos(out, *rec, policy=policy)
     log.info("results in %s", out)
     return results
+
+
+def wave_instructions(suite, task_names, n_seeds: int, batch: int = 0) -> list[list[str]]:
+    """The instructions of every wave `evaluate` runs for these tasks of `suite` (per split the
+    same): per scene, its tasks' instructions repeated per seed, cut into waves of `batch`
+    (0 = the whole scene)."""
+    wanted = set(task_names)
+    waves = []
+    for scene in suite.scenes:
+        instr = [t.instruction for t in suite.tasks_in_scene(scene) if t.name in wanted for _ in range(n_seeds)]
+        if not instr:
+            continue
+        step = batch or len(instr)
+        waves += [instr[i:i + step] for i in range(0, len(instr), step)]
+    return waves
+
+
+def warm_policy(policy, waves: list[list[str]], stop=None, threads: int = 4) -> list[tuple[int, int]]:
+    """Compile the decoder programs that calls on these waves run: one call per distinct
+    (batch, prefix length) shape on blank images, up to `threads` shapes at a time (XLA
+    compiles without holding Python's lock), the shapes that most waves need first; returns
+    the shapes warmed. With the persistent compilation cache on, a worker process whose first
+    call comes later loads the program instead of compiling it again. `stop` (a
+    threading.Event) ends it early."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import jax
+
+    by_shape: dict[tuple[int, int], list[list[str]]] = {}
+    for w in waves:
+        if w:
+            by_shape.setdefault(policy.call_shape(w), []).append(w)
+    s = policy.image_size
+
+    def one(item):
+        shape, ws = item
+        if stop is not None and stop.is_set():
+            return None
+        out = policy(np.zeros((len(ws[0]), s, s, 3), np.uint8), ws[0], jax.random.PRNGKey(0))
+        jax.block_until_ready(out.actions)
+        return shape
+
+    items = sorted(by_shape.items(), key=lambda kv: -len(kv[1]))
+    with ThreadPoolExecutor(max_workers=max(1, min(threads, len(items)))) as pool:
+        return [shape for shape in pool.map(one, items) if shape is not None]
+
+
+class _Prewarm:
+    """A parallel evaluation's parent, while its workers build their scenes: restores the
+    checkpoint and compiles the workers' decoder programs once, into the persistent cache, so
+    that each worker loads them rather than compiling them again (N workers compiled the same
+    programs N times, on the CPU cores their scenes' physics needed). The policy is kept for
+    the batch-1 timing afterwards. A failure here is logged and changes no result."""
+
+    def __init__(self, cfg: Config, ckpt: str, suite, groups: list[list[str]]):
+        import threading
+
+        self.cfg, self.ckpt, self.suite, self.groups = cfg, ckpt, suite, groups
+        self.policy = None
+        self.shapes: list[tuple[int, int]] = []
+        self.seconds = 0.0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="prewarm", daemon=True)
+
+    @staticmethod
+    def wanted() -> bool:
+        """Only with the persistent compilation cache on: without it nothing is shared."""
+        import jax
+
+        return bool(jax.config.jax_compilation_cache_dir)
+
+    def _run(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            ev = self.cfg.eval
+            self.policy = CheckpointPolicy(self.ckpt, mode=None if ev.mode == "auto" else ev.mode,
+                                           max_new_tokens=ev.max_new_tokens, temperature=ev.temperature)
+            waves = [w for g in self.groups for w in wave_instructions(self.suite, g, ev.seeds, ev.batch)]
+            self.shapes = warm_policy(self.policy, waves, self.stop)
+        except Exception as e:  # the workers compile for themselves
+            log.warning("compiling the policy ahead of the workers failed (%s: %s)", type(e).__name__, e)
+        self.seconds = time.perf_counter() - t0
+        log.info("policy programs compiled ahead of the workers: %s in %.1f s",
+                 ", ".join(f"batch {b} x prefix {p}" for b, p in self.shapes) or "none", self.seconds)
+
+    def start(self) -> "_Prewarm":
+        self.thread.start()
+        return self
+
+    def finish(self) -> None:
+        self.stop.set()
+        self.thread.join()
 
 
 def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, ckpt: Optional[str],
@@ -552,20 +655,32 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
                      "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else []))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
-    failed = run_all(cmds, stdout=subprocess.DEVNULL)
+    prewarm = None
+    if policy_kind == "checkpoint" and _Prewarm.wanted():
+        from ecot_jax.sim.tasks import get_suite
+
+        prewarm = _Prewarm(cfg, ckpt, get_suite(cfg.sim.suite), groups)
+    failed = run_all(cmds, stdout=subprocess.DEVNULL, on_start=prewarm.start if prewarm else None)
+    wall = time.perf_counter() - t0
+    if prewarm is not None:
+        prewarm.finish()
     if failed:
         raise UserError("evaluation worker(s) failed: " + "; ".join(failed))
     parts_res = []
     for part in parts:
         with open(os.path.join(part, "results.json")) as f:
             parts_res.append(json.load(f))
-    results = merge_results(parts_res, wall=time.perf_counter() - t0)
+    results = merge_results(parts_res, wall=wall)
+    if prewarm is not None:
+        results["timing"]["prewarm_s"] = prewarm.seconds
+        results["timing"]["prewarm_shapes"] = [list(s) for s in prewarm.shapes]
     sample = os.path.join(parts[0], SAMPLE_FILE)
     if os.path.exists(sample):
         os.replace(sample, os.path.join(out, SAMPLE_FILE))
     _write_results(out, results)
     if batch1_timing:
-        results = add_batch1_timing(out, cfg, policy_kind=policy_kind)
+        results = add_batch1_timing(out, cfg, policy_kind=policy_kind,
+                                    policy=prewarm.policy if prewarm is not None else None)
     vsrc = os.path.join(parts[0], "videos")  # worker 0's videos
     if os.path.isdir(vsrc):
         vdst = os.path.join(out, "videos")
@@ -593,6 +708,8 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     n = sum(p["timing"]["episodes"] for p in parts)
     timing = {"wall_time_s": wall, "episodes": n, "episodes_per_min": 60 * n / max(wall, 1e-9), "workers": len(parts)}
     ts = [p["timing"] for p in parts]
+    # where each worker's time went: restoring the policy, then per scene (compilation + episodes)
+    timing["worker_s"] = [{"setup_s": t.get("setup_s"), "scene_s": t.get("scene_s", {})} for t in ts]
     for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
         vals = [t[k] for t in ts if t.get(k) is not None]  # batch-1 latency: measured by the first worker only
         if vals:
@@ -653,12 +770,13 @@ def policy_timing(policy, cfg: Config, sample=None, repeats: int = 5) -> dict:
             "generated_tokens_batch1": float(np.mean(tokens))}
 
 
-def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint") -> dict:
+def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint", policy=None) -> dict:
     """Measure the batch-1 decision latency of the evaluation in `out` (its results.json names
     the checkpoint, step and mode) on its saved sample, and add it to results.json/md.
 
     For evaluations that ran beside other work on the device (parallel workers, a sweep's
-    training): run it when the device is otherwise idle."""
+    training): run it when the device is otherwise idle. `policy`: that checkpoint's policy,
+    already restored (else it is restored here)."""
     with open(os.path.join(out, "results.json")) as f:
         results = json.load(f)
     t0 = time.perf_counter()
@@ -667,7 +785,7 @@ def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint") ->
     else:
         if policy_kind == "noop":
             policy = NoopPolicy()
-        else:
+        elif policy is None:
             policy = CheckpointPolicy(results["checkpoint"], mode=results.get("mode"), step=results.get("step"),
                                       max_new_tokens=cfg.eval.max_new_tokens, temperature=cfg.eval.temperature)
         results["timing"].update(policy_timing(policy, cfg, _load_sample(out)))
@@ -698,9 +816,20 @@ def _write_results(out: str, results: dict) -> None:
             rec = r["tasks"].get(t)
             cells.append(f"{rec['successes']}/{rec['trials']}" if rec else "-")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    lines += ["", "## Timing", ""] + [f"- {k}: {v:.4g}" if isinstance(v, float) else f"- {k}: {v}"
-                                      for k, v in results["timing"].items()]
+    lines += ["", "## Timing", ""] + [_timing_line(k, v) for k, v in results["timing"].items()]
     atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
+
+
+def _timing_line(key: str, v) -> str:
+    if isinstance(v, float):
+        return f"- {key}: {v:.4g}"
+    if key == "scene_s":  # {scene: seconds}
+        return f"- {key}: " + ", ".join(f"{sc} {t:.1f}" for sc, t in v.items())
+    if key == "worker_s":  # per worker: setup and its scenes
+        return f"- {key}: " + "; ".join(
+            f"setup {w['setup_s']:.1f}" * (w.get("setup_s") is not None) + "".join(
+                f", {sc} {t:.1f}" for sc, t in w.get("scene_s", {}).items()) for w in v)
+    return f"- {key}: {v}"
 
 
 def _write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):

@@ -11,7 +11,7 @@ import os
 import signal
 import subprocess
 import sys
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 
 PARENT_ENV = "ECOT_PARENT_PID"
@@ -74,12 +74,27 @@ def task_groups(tasks: Sequence, n: int) -> list[list[str]]:
     return [[name for s in g for name in by_scene[s]] for g in balance({s: len(v) for s, v in by_scene.items()}, n)]
 
 
-def run_all(cmds: Sequence[Sequence[str]], grace_s: float = 8.0, **popen_kw) -> list[str]:
-    """Run the commands side by side and wait; returns one message per command that failed.
+def shared_device_env(env: Optional[dict] = None) -> dict:
+    """The environment of processes that share one accelerator: JAX's allocator takes memory
+    as it needs it instead of 75% of the card at start (which leaves the second process none),
+    unless the user chose a setting."""
+    env = dict(os.environ if env is None else env)
+    if "XLA_PYTHON_CLIENT_PREALLOCATE" not in env and "XLA_PYTHON_CLIENT_MEM_FRACTION" not in env:
+        env["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+    return env
+
+
+def run_all(cmds: Sequence[Sequence[str]], grace_s: float = 8.0, on_start: Optional[Callable[[], object]] = None,
+            **popen_kw) -> list[str]:
+    """Run the commands side by side (sharing the device: `shared_device_env`) and wait;
+    returns one message per command that failed. `on_start()` runs once all have started.
 
     On Ctrl-C (or `timeout -s INT`) the workers get SIGINT, `grace_s` seconds to save what they
     finished, then SIGKILL; the interruption is reported as a failure, not raised."""
+    popen_kw["env"] = shared_device_env(popen_kw.get("env"))
     procs = [popen(c, **popen_kw) for c in cmds]
+    if on_start is not None:
+        on_start()
     failed = []
     try:
         for p, c in zip(procs, cmds):

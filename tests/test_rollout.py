@@ -166,8 +166,44 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     again = add_batch1_timing(str(tmp_path / "b"), cfg)
     assert again["splits"] == b["splits"] and again["timing"]["decision_hz_batch1"] > 0
     assert again["timing"]["batch1_timing_s"] > 0
+    # where the time went: restoring the policy, then each scene (its compilation and episodes)
+    assert b["timing"]["setup_s"] > 0 and list(b["timing"]["scene_s"]) == ["kitchen_stove"]
+    assert "- scene_s: kitchen_stove " in (tmp_path / "b" / "results.md").read_text()
     with open(tmp_path / "b" / "results.json") as f:
         assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
+
+
+def test_warm_policy_compiles_what_the_waves_need(ecot_ckpt):
+    """A parallel evaluation's parent compiles its workers' decoder programs ahead of them:
+    every (batch, prefix) shape the waves call is compiled once, and the waves then compile
+    nothing more."""
+    import jax
+
+    from ecot_jax.rollout import CheckpointPolicy, wave_instructions, warm_policy
+    from ecot_jax.sim.tasks import get_suite
+
+    suite = get_suite("core")
+    whole = wave_instructions(suite, SCENE_TASKS, 2)
+    assert whole == [["turn on the stove"] * 2 + ["put the moka pot on the stove"] * 2]
+    waves = wave_instructions(suite, SCENE_TASKS, 2, batch=3)
+    assert [len(w) for w in waves] == [3, 1]
+    pol = CheckpointPolicy(ecot_ckpt[0], mode="direct")
+    shapes = warm_policy(pol, whole + waves)
+    assert sorted(shapes) == sorted({pol.call_shape(w) for w in whole + waves})
+    assert {b for b, _ in shapes} == {4, 1}  # batches round up to powers of two: 4 and 3 share one
+    n = pol.decoder.compiled_count()
+    img = np.full((1, pol.image_size, pol.image_size, 3), 90, np.uint8)
+    for w in whole + waves:
+        pol(np.repeat(img, len(w), axis=0), w, jax.random.PRNGKey(1))
+    assert pol.decoder.compiled_count() == n
+
+
+def test_workers_sharing_a_device_do_not_preallocate():
+    from ecot_jax.workers import shared_device_env
+
+    assert shared_device_env({})["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    assert shared_device_env({"XLA_PYTHON_CLIENT_PREALLOCATE": "true"})["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
+    assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in shared_device_env({"XLA_PYTHON_CLIENT_MEM_FRACTION": ".2"})
 
 
 @pytest.mark.parametrize("override, match", [

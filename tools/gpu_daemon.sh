@@ -22,7 +22,7 @@ if [ ! -f "$P/started" ]; then
   date +%s > "$P/started"
   # detached, a stage is not bound by one remote command's 10 minutes: roomier stage limits
   # (the quick sweep needs 15-20 minutes or more, a reasoning-mode 4,500-episode rollout up to 15)
-  export T_GEN=${T_GEN:-600} T_SWEEP=${T_SWEEP:-1800} T_ROLLOUT=${T_ROLLOUT:-1080}
+  export T_GEN=${T_GEN:-600} T_SWEEP=${T_SWEEP:-1800} T_ROLLOUT=${T_ROLLOUT:-1080} T_TRAIN=${T_TRAIN:-600}
   (cd /tmp/ecot_work && OUT="$P/out" ECOT_CACHE="$P/cache" SWEEP_OUT="$P/out/sweep_runs" \
      setsid nohup bash -c 'bash tools/gpu_session.sh "$@"; touch "'"$P"'/done"' _ "$@" \
      > "$P/daemon.log" 2>&1 < /dev/null &)

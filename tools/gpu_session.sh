@@ -14,8 +14,9 @@
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
-#   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention), cuBLAS for every GEMM
-#           (no Triton GEMMs), and remat save_attn_out
+#   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention) with a profile (top
+#           kernels), the layers unrolled (no scan: no stacked-activation copies), cuBLAS for every
+#           GEMM (no Triton GEMMs)
 #   embed   tools/bench_embed.py: the embedding gradient under repeated ids, plain scatter-add
 #           against embed_lookup's (thinking tokens and padding repeat one id)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
@@ -107,9 +108,9 @@ stage_simprof() {
 }
 stage_trainx() {
   local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
-  run trainx "$T_TRAIN" bash -c "$b --json $OUT/trainx/b64.json; \
-    $b --xla-flags=--xla_gpu_enable_triton_gemm=false --json $OUT/trainx/b64_cublas.json; \
-    $b --remat save_attn_out --json $OUT/trainx/b64_save_attn_out.json"
+  run trainx "$T_TRAIN" bash -c "$b --profile $OUT/trainx/prof --json $OUT/trainx/b64.json; \
+    $b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json; \
+    $b --xla-flags=--xla_gpu_enable_triton_gemm=false --json $OUT/trainx/b64_cublas.json"
 }
 
 # real batches of the quick sweep's data (after gen), alone on the card: vla, ecot and thinking at
