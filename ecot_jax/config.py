@@ -117,7 +117,7 @@ class ModelConfig:
     tied_embeddings: bool = True
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     param_dtype: str = "float32"
-    remat: str = "none"  # none | full | save_dots | save_attn_out
+    remat: str = "none"  # none | full | save_dots | save_dots_attn | save_attn_out
     scan_layers: bool = True
     attention: str = "auto"  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
     init_from: Optional[str] = None  # local HF Qwen2 checkpoint dir to load the LM from

@@ -92,12 +92,27 @@ def _loss_and_grads(cfg, params, images, tokens):
 def test_remat_policies_give_identical_gradients(f32):
     args = (nn.meta.unbox(f32["params"]), f32["images"], f32["tokens"])
     base_loss, base_g = _loss_and_grads(f32["cfg"], *args)
-    for policy in ("save_dots", "save_attn_out"):  # "full" is jax.checkpoint's default (saves nothing)
+    for policy in ("save_dots", "save_dots_attn", "save_attn_out"):  # "full" saves nothing (jax's default)
         cfg = preset_model_config("tiny", dtype="float32", remat=policy)
         loss, g = _loss_and_grads(cfg, *args)
         np.testing.assert_allclose(float(loss), float(base_loss), rtol=1e-6)
         for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(base_g)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+
+
+def test_save_dots_attn_keeps_cudnn_attention_outputs():
+    from ecot_jax.model.layers import save_dots_and_attention
+
+    class Prim:  # what jax.checkpoint hands a policy: the primitive (by name here) and its operands
+        def __init__(self, name):
+            self.name = name
+
+    assert save_dots_and_attention(Prim("dot_product_attention_fwd_wrapper"))
+    assert not save_dots_and_attention(Prim("exp"))
+    x = jnp.ones((2, 3))
+    dn_plain, dn_batched = (((1,), (0,)), ((), ())), (((1,), (1,)), ((0,), (0,)))
+    assert save_dots_and_attention(jax.lax.dot_general_p, x, x.T, dimension_numbers=dn_plain)
+    assert not save_dots_and_attention(jax.lax.dot_general_p, x, x, dimension_numbers=dn_batched)
 
 
 def test_unscanned_layers_equal_scanned(f32):

@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--mesh-data", type=int, default=-1)
     p.add_argument("--mesh-fsdp", type=int, default=1)
-    p.add_argument("--remat", default=None, help="model.remat override (none|full|save_dots|save_attn_out)")
+    p.add_argument("--remat", default=None, help="model.remat override (none|full|save_dots|save_dots_attn|save_attn_out)")
     p.add_argument("--attention", default=None, help="model.attention override (xla|cudnn)")
     p.add_argument("--data", default=None, help="dataset dir: also time real batches from the loader")
     p.add_argument("--recipe", default="vla")

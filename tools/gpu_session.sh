@@ -15,8 +15,9 @@
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
 #   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention) with a profile (top
-#           kernels), the layers unrolled (no scan: no stacked-activation copies), cuBLAS for every
-#           GEMM (no Triton GEMMs)
+#           kernels); remat save_dots_attn (cuDNN attention's outputs kept for the backward);
+#           Triton for every GEMM (XLA may then fuse the elementwise work around a GEMM into it);
+#           the layers unrolled (no scan: no stacked-activation copies)
 #   embed   tools/bench_embed.py: the embedding gradient under repeated ids, plain scatter-add
 #           against embed_lookup's (thinking tokens and padding repeat one id)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
@@ -109,8 +110,9 @@ stage_simprof() {
 stage_trainx() {
   local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
   run trainx "$T_TRAIN" bash -c "$b --profile $OUT/trainx/prof --json $OUT/trainx/b64.json; \
-    $b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json; \
-    $b --xla-flags=--xla_gpu_enable_triton_gemm=false --json $OUT/trainx/b64_cublas.json"
+    $b --remat save_dots_attn --json $OUT/trainx/b64_save_dots_attn.json; \
+    $b --xla-flags=--xla_gpu_triton_gemm_any=true --json $OUT/trainx/b64_triton_any.json; \
+    $b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json"
 }
 
 # real batches of the quick sweep's data (after gen), alone on the card: vla, ecot and thinking at

@@ -20,7 +20,7 @@ from ecot_jax.config import ConfigError, ModelConfig
 
 Dtype = Any
 
-REMAT_POLICIES = ("none", "full", "save_dots", "save_attn_out")
+REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
 ATTENTION_IMPLS = ("auto", "xla", "cudnn")
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
@@ -129,12 +129,28 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {cfg.dtype}")
 
 
+# cuDNN's fused attention: its forward kernel's outputs (the attention output and the softmax
+# statistics its backward kernel reads) come from these primitives, not from dot_general.
+CUDNN_ATTENTION_FWD = ("dot_product_attention_fwd_wrapper", "dot_product_attention_fwd")
+
+
+def save_dots_and_attention(prim, *args, **params) -> bool:
+    """`save_dots`, plus the outputs of cuDNN's fused attention forward: under `save_dots` alone
+    the backward pass runs each layer's attention forward again to get them back (a few MB per
+    layer saved against one more attention kernel per layer)."""
+    if getattr(prim, "name", None) in CUDNN_ATTENTION_FWD:
+        return True
+    return bool(jax.checkpoint_policies.dots_with_no_batch_dims_saveable(prim, *args, **params))
+
+
 def remat_policy(name: str) -> Optional[Callable]:
     """The `jax.checkpoint` policy of a `model.remat` name (None for 'full' = save nothing)."""
     if name == "full":
         return None
     if name == "save_dots":
         return jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+    if name == "save_dots_attn":
+        return save_dots_and_attention
     if name == "save_attn_out":
         return jax.checkpoint_policies.save_only_these_names("attn_out")
     raise ConfigError(f"model.remat={name!r} has no policy; valid: {', '.join(REMAT_POLICIES)}")
