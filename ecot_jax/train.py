@@ -575,7 +575,9 @@ class MetricsLog:
             try:
                 from tensorboardX import SummaryWriter
 
-                self.tb = SummaryWriter(os.path.join(out, "tb"))
+                # a resume hides the events an earlier run logged after this checkpoint (those
+                # steps are logged again), as metrics.jsonl is cut back to it
+                self.tb = SummaryWriter(os.path.join(out, "tb"), purge_step=resume_step + 1 if resume_step else None)
             except ImportError:
                 log.warning("tensorboardX not installed: no TensorBoard events")
 

@@ -272,3 +272,47 @@ def test_a_second_trainer_on_one_run_is_refused(data_dir, tmp_path):
             train(_cfg(str(out), ["train.steps=2"]), data_dir=data_dir, resume=True)
     finally:
         held.close()
+
+
+def _tb_events(logdir):
+    """(step, scalar tag or 'session_start') of every event in a run's TensorBoard files."""
+    import glob
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    out = []
+    for path in sorted(glob.glob(os.path.join(logdir, "events.out.tfevents.*"))):
+        data = open(path, "rb").read()
+        i = 0
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = Event.FromString(data[i + 12:i + 12 + n])
+            i += 12 + n + 4
+            if ev.HasField("session_log"):
+                out.append((ev.step, "session_start"))
+            out += [(ev.step, v.tag) for v in ev.summary.value]
+    return out
+
+
+def test_resume_purges_tensorboard_events_after_the_checkpoint(tmp_path):
+    """A resumed run's TensorBoard files tell TensorBoard to hide what the earlier run logged
+    after the checkpoint (metrics.jsonl is cut back the same way)."""
+    from ecot_jax.config import load_config
+    from ecot_jax.train import MetricsLog
+
+    cfg = load_config(overrides=["train.tensorboard=true"])
+    log1 = MetricsLog(str(tmp_path), cfg, resume_step=0, enabled=True)
+    for step in (10, 20, 30):
+        log1.write({"step": step, "loss": 1.0 / step})
+    log1.close()
+    first = _tb_events(str(tmp_path / "tb"))
+    assert [s for s, t in first if t == "train/loss"] == [10, 20, 30]
+    assert not any(t == "session_start" for _, t in first)
+    log2 = MetricsLog(str(tmp_path), cfg, resume_step=20, enabled=True)  # resumed from checkpoint 20
+    log2.write({"step": 30, "loss": 0.5})
+    log2.close()
+    events = _tb_events(str(tmp_path / "tb"))
+    assert (21, "session_start") in events  # TensorBoard purges steps >= 21 of the earlier files
+    with open(tmp_path / "metrics.jsonl") as f:
+        assert [json.loads(line)["step"] for line in f] == [10, 20, 30]
