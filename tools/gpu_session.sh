@@ -17,7 +17,8 @@
 #   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention) with a profile (top
 #           kernels); remat save_dots_attn (cuDNN attention's outputs kept for the backward);
 #           Triton for every GEMM (XLA may then fuse the elementwise work around a GEMM into it);
-#           the layers unrolled (no scan: no stacked-activation copies)
+#           the layers unrolled (no scan: no stacked-activation copies); TRAINX picks them
+#           (default "base attn triton unrolled")
 #   embed   tools/bench_embed.py: the embedding gradient under repeated ids, plain scatter-add
 #           against embed_lookup's (thinking tokens and padding repeat one id)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
@@ -107,12 +108,19 @@ stage_simprof() {
   run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
     --profile "$OUT/simprof/prof"
 }
-stage_trainx() {
+stage_trainx() {  # the variants named in TRAINX, in order
   local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
-  run trainx "$T_TRAIN" bash -c "$b --profile $OUT/trainx/prof --json $OUT/trainx/b64.json; \
-    $b --remat save_dots_attn --json $OUT/trainx/b64_save_dots_attn.json; \
-    $b --xla-flags=--xla_gpu_triton_gemm_any=true --json $OUT/trainx/b64_triton_any.json; \
-    $b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json"
+  local cmds="" v
+  for v in ${TRAINX:-base attn triton unrolled}; do
+    case "$v" in
+      base) cmds+="$b --profile $OUT/trainx/prof --json $OUT/trainx/b64.json; " ;;
+      attn) cmds+="$b --remat save_dots_attn --json $OUT/trainx/b64_save_dots_attn.json; " ;;
+      triton) cmds+="$b --xla-flags=--xla_gpu_triton_gemm_any=true --json $OUT/trainx/b64_triton_any.json; " ;;
+      unrolled) cmds+="$b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json; " ;;
+      *) echo "unknown trainx variant $v" ;;
+    esac
+  done
+  run trainx "$T_TRAIN" bash -c "$cmds"
 }
 
 # real batches of the quick sweep's data (after gen), alone on the card: vla, ecot and thinking at
