@@ -180,6 +180,7 @@ class EvalConfig:
     mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
     batch: int = 0  # environments per wave; 0 -> all at once
     workers: int = 1  # processes the scenes are spread over (they compile side by side)
+    prewarm: bool = True  # workers > 1: the parent compiles the policy's programs once, for all (compilation cache)
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
     max_new_tokens: int = 400
     temperature: float = 0.0

@@ -656,7 +656,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
                      "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else []))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
     prewarm = None
-    if policy_kind == "checkpoint" and _Prewarm.wanted():
+    if policy_kind == "checkpoint" and cfg.eval.prewarm and _Prewarm.wanted():
         from ecot_jax.sim.tasks import get_suite
 
         prewarm = _Prewarm(cfg, ckpt, get_suite(cfg.sim.suite), groups)
