@@ -658,7 +658,11 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
     prewarm = None
     if policy_kind == "checkpoint" and cfg.eval.prewarm and _Prewarm.wanted():
         from ecot_jax.sim.tasks import get_suite
+        from ecot_jax.workers import shared_device_env
 
+        # this process now uses the device beside its workers: it must not take 75% of it
+        # (JAX reads the setting when the device is first used, which is in the prewarm)
+        os.environ.update(shared_device_env())
         prewarm = _Prewarm(cfg, ckpt, get_suite(cfg.sim.suite), groups)
     failed = run_all(cmds, stdout=subprocess.DEVNULL, on_start=prewarm.start if prewarm else None)
     wall = time.perf_counter() - t0

@@ -198,6 +198,27 @@ def test_warm_policy_compiles_what_the_waves_need(ecot_ckpt):
     assert pol.decoder.compiled_count() == n
 
 
+def test_parallel_checkpoint_rollout_prewarms_the_workers_policy(ecot_ckpt, tmp_path, monkeypatch):
+    """Two workers evaluate a checkpoint: the parent compiles their decoder program ahead of
+    them (and then shares the device, so it must not preallocate), and reports where each
+    worker's time went."""
+    from ecot_jax.rollout import evaluate
+    from ecot_jax.sim.tasks import get_suite
+
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    tasks = SCENE_TASKS + [t.name for t in get_suite("core").tasks_in_scene("kitchen_microwave")]
+    cfg = _cfg(["sim.max_steps=20", "eval.mode=direct", "eval.workers=2", "eval.tasks=[" + ", ".join(tasks) + "]"])
+    res = evaluate(cfg, policy_kind="checkpoint", checkpoint=ecot_ckpt[0], out=str(tmp_path), progress=False)
+    t = res["timing"]
+    assert res["splits"]["standard"]["episodes"] == 2 * len(tasks) and t["workers"] == 2
+    assert t["prewarm_shapes"] and all(b == 4 for b, _ in t["prewarm_shapes"])  # 2 tasks x 2 seeds per scene
+    assert t["prewarm_s"] > 0 and t["decision_hz_batch1"] > 0
+    assert sorted(sc for w in t["worker_s"] for sc in w["scene_s"]) == ["kitchen_microwave", "kitchen_stove"]
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    assert "- worker_s: setup " in (tmp_path / "results.md").read_text()
+
+
 def test_workers_sharing_a_device_do_not_preallocate():
     from ecot_jax.workers import shared_device_env
 
