@@ -454,8 +454,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     for split in splits:
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
-            tasks = [(i, t) for i, t in enumerate(suite.tasks_in_scene(scene)) if t.name in wanted]
-            if not tasks:
+            waves = scene_waves(suite, scene, wanted, seeds, ev.batch)
+            if not waves:
                 continue
             if scene not in runners:
                 runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
@@ -467,33 +467,30 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
                     runner.expert = make_expert(runner.env, noise=0.0)
                 expert = runner.expert
-            tix = np.repeat([i for i, _ in tasks], len(seeds)).astype(np.int32)
-            sds = np.tile(seeds, len(tasks)).astype(np.int32)
-            wave = ev.batch or len(tix)
             t_scene = time.perf_counter()
-            bar = tqdm(total=len(tix), desc=f"{split}:{scene}", disable=not progress, dynamic_ncols=True)
-            for w0 in range(0, len(tix), wave):
-                sl = slice(w0, w0 + wave)
-                res = run_episodes(runner, policy, tix[sl], sds[sl], split, rng_seed=cfg.train.seed + w0,
-                                   video=min(videos_left, len(tix[sl])),
+            bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
+                       dynamic_ncols=True)
+            for w0, tix, sds in waves:
+                res = run_episodes(runner, policy, tix, sds, split, rng_seed=cfg.train.seed + w0,
+                                   video=min(videos_left, len(tix)),
                                    expert=expert,
                                    on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n))
-                for ti, ok in zip(tix[sl], res["success"]):
+                for ti, ok in zip(tix, res["success"]):
                     name = runner.env.tasks[int(ti)].name
                     rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
                     rec["successes"] += int(ok)
                     rec["trials"] += 1
-                total_decisions += res["timed_decisions"] * len(tix[sl])
+                total_decisions += res["timed_decisions"] * len(tix)
                 total_policy_time += res["policy_time"]
                 first_calls += res["first_call_s"]
                 sample = res["sample"] if sample is None else sample
                 all_tokens.append(res["tokens"])
-                n_episodes += len(tix[sl])
+                n_episodes += len(tix)
                 if res["frames"] and videos_left > 0:
                     n = min(videos_left, res["frames"][0].shape[0])
-                    video_records.append((split, scene, tix[sl][:n], sds[sl][:n], res, n, runner))
+                    video_records.append((split, scene, tix[:n], sds[:n], res, n, runner))
                     videos_left -= n
-                bar.update(len(tix[sl]))
+                bar.update(len(tix))
             bar.close()
             # per scene: its programs' compilation (first split) and its episodes
             scene_s[scene] = scene_s.get(scene, 0.0) + time.perf_counter() - t_scene
@@ -529,19 +526,25 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     return results
 
 
+def scene_waves(suite, scene: str, wanted, seeds: np.ndarray, batch: int = 0):
+    """The waves `evaluate` runs in one scene (each split the same): its wanted tasks x seeds,
+    in waves of `batch` environments (0 = the whole scene), as (offset, task indices within the
+    scene, seeds) per wave; [] when no task of the scene is wanted."""
+    idx = [i for i, t in enumerate(suite.tasks_in_scene(scene)) if t.name in wanted]
+    if not idx:
+        return []
+    tix = np.repeat(idx, len(seeds)).astype(np.int32)
+    sds = np.tile(seeds, len(idx)).astype(np.int32)
+    step = batch or len(tix)
+    return [(w0, tix[w0:w0 + step], sds[w0:w0 + step]) for w0 in range(0, len(tix), step)]
+
+
 def wave_instructions(suite, task_names, n_seeds: int, batch: int = 0) -> list[list[str]]:
-    """The instructions of every wave `evaluate` runs for these tasks of `suite` (per split the
-    same): per scene, its tasks' instructions repeated per seed, cut into waves of `batch`
-    (0 = the whole scene)."""
-    wanted = set(task_names)
-    waves = []
-    for scene in suite.scenes:
-        instr = [t.instruction for t in suite.tasks_in_scene(scene) if t.name in wanted for _ in range(n_seeds)]
-        if not instr:
-            continue
-        step = batch or len(instr)
-        waves += [instr[i:i + step] for i in range(0, len(instr), step)]
-    return waves
+    """The instructions of every wave `evaluate` runs for these tasks of `suite` with seeds
+    0..n_seeds-1 (what its policy calls are given)."""
+    wanted, seeds = set(task_names), np.arange(n_seeds)
+    return [[suite.tasks_in_scene(scene)[i].instruction for i in tix]
+            for scene in suite.scenes for _, tix, _ in scene_waves(suite, scene, wanted, seeds, batch)]
 
 
 def warm_policy(policy, waves: list[list[str]], stop=None, threads: int = 4) -> list[tuple[int, int]]:
@@ -825,14 +828,16 @@ def _write_results(out: str, results: dict) -> None:
 
 
 def _timing_line(key: str, v) -> str:
+    def seconds(d):  # {name: seconds}
+        return [f"{name} {t:.1f}" for name, t in d.items()]
+
     if isinstance(v, float):
         return f"- {key}: {v:.4g}"
-    if key == "scene_s":  # {scene: seconds}
-        return f"- {key}: " + ", ".join(f"{sc} {t:.1f}" for sc, t in v.items())
-    if key == "worker_s":  # per worker: setup and its scenes
-        return f"- {key}: " + "; ".join(
-            f"setup {w['setup_s']:.1f}" * (w.get("setup_s") is not None) + "".join(
-                f", {sc} {t:.1f}" for sc, t in w.get("scene_s", {}).items()) for w in v)
+    if key == "scene_s":
+        return f"- {key}: " + ", ".join(seconds(v))
+    if key == "worker_s":  # per worker: its setup, then its scenes
+        return f"- {key}: " + "; ".join(", ".join(seconds({"setup": w["setup_s"]} if w.get("setup_s") is not None else {})
+                                                  + seconds(w.get("scene_s", {}))) for w in v)
     return f"- {key}: {v}"
 
 
