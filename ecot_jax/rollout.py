@@ -70,6 +70,12 @@ class NoopPolicy:
         return PolicyOutput(np.broadcast_to(NOOP_ACTION, (b, self.chunk, 7)).copy(), {"tokens": np.zeros(b, np.int32)})
 
 
+def round_batch(n: int) -> int:
+    """The smallest 2^k or 3 * 2^(k-1) that holds n rows (1, 2, 3, 4, 6, 8, 12, 16, 24, ...)."""
+    p = 2 ** math.ceil(math.log2(max(n, 1)))
+    return p * 3 // 4 if p >= 4 and p * 3 // 4 >= n else p
+
+
 class CheckpointPolicy:
     """A trained VLA restored from a self-describing checkpoint directory."""
 
@@ -164,9 +170,11 @@ class CheckpointPolicy:
 
     def call_shape(self, instructions) -> tuple[int, int]:
         """(batch, prefix length) of the decoder program that a call on these instructions
-        runs: the batch is rounded up to a power of two and the prefix length likewise, so that
-        scenes of different sizes (and a last, smaller wave) share the decoder's compilations."""
-        bp = int(2 ** math.ceil(math.log2(max(len(instructions), 1))))
+        runs: the batch is rounded up to the next power of two or 1.5 times one (so at most a
+        third of a call is padding: 300 environments run as 384, not 512), the prefix length to
+        a power of two, so that scenes of different sizes (and a last, smaller wave) share the
+        decoder's compilations."""
+        bp = round_batch(len(instructions))
         longest = max(len(self.prefix(s)) for s in instructions)
         return bp, int(2 ** math.ceil(math.log2(max(longest, 8))))
 

@@ -121,6 +121,25 @@ def test_sampling_and_compile_reuse(setup):
     assert s["dec"].compiled_count() == n0  # temperature and rng are traced: no recompilation
 
 
+def test_kv_segments_give_the_same_generation(setup):
+    """A loop whose cache grows in segments of 4 tokens decodes exactly as one full-cache loop,
+    greedy and sampled, for rows that run past every segment boundary (min_new forces 6 reasoning
+    tokens, so reasoning rows fill all 14 slots) and for a direct-mode row that stops early."""
+    s = setup
+    seg = Decoder(s["cfg"], VOCAB, IMAGE, ACTION_BASE, NUM_CODES, MARKER, EOS, banned_ids=BANNED, kv_segment=4)
+    assert seg.segments(MAX_NEW) == [4, 8, MAX_NEW] and seg.segments(6) == [6] and seg.segments(10) == [4, 10]
+    assert s["dec"].segments(MAX_NEW) == [MAX_NEW]
+    for temp, min_new in ((0.0, 6), (1.5, 6), (0.0, MIN_NEW)):
+        args = (s["params"], s["images"], s["prefix"], LENGTHS, jax.random.PRNGKey(4), MAX_NEW, temp, min_new)
+        a, b = (jax.tree_util.tree_map(np.asarray, d(*args)) for d in (s["dec"], seg))
+        for name in a._fields:
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{name} at T={temp}")
+        if min_new == 6:
+            assert a.steps == MAX_NEW - 1  # the loop crossed both segment boundaries
+    with pytest.raises(ValueError, match="kv_segment"):
+        Decoder(s["cfg"], VOCAB, IMAGE, ACTION_BASE, NUM_CODES, MARKER, EOS, kv_segment=-1)
+
+
 def test_bad_arguments(setup):
     s = setup
     with pytest.raises(ValueError, match="max_new_tokens"):

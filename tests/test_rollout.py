@@ -183,14 +183,14 @@ def test_warm_policy_compiles_what_the_waves_need(ecot_ckpt):
     from ecot_jax.sim.tasks import get_suite
 
     suite = get_suite("core")
-    whole = wave_instructions(suite, SCENE_TASKS, 2)
-    assert whole == [["turn on the stove"] * 2 + ["put the moka pot on the stove"] * 2]
-    waves = wave_instructions(suite, SCENE_TASKS, 2, batch=3)
-    assert [len(w) for w in waves] == [3, 1]
+    whole = wave_instructions(suite, SCENE_TASKS, 3)
+    assert whole == [["turn on the stove"] * 3 + ["put the moka pot on the stove"] * 3]
+    waves = wave_instructions(suite, SCENE_TASKS, 3, batch=5)
+    assert [len(w) for w in waves] == [5, 1]
     pol = CheckpointPolicy(ecot_ckpt[0], mode="direct")
     shapes = warm_policy(pol, whole + waves)
     assert sorted(shapes) == sorted({pol.call_shape(w) for w in whole + waves})
-    assert {b for b, _ in shapes} == {4, 1}  # batches round up to powers of two: 4 and 3 share one
+    assert {b for b, _ in shapes} == {6, 1}  # batches round up to 2^k or 1.5 * 2^k: 6 and 5 share one
     n = pol.decoder.compiled_count()
     img = np.full((1, pol.image_size, pol.image_size, 3), 90, np.uint8)
     for w in whole + waves:
@@ -217,6 +217,17 @@ def test_parallel_checkpoint_rollout_prewarms_the_workers_policy(ecot_ckpt, tmp_
     assert sorted(sc for w in t["worker_s"] for sc in w["scene_s"]) == ["kitchen_microwave", "kitchen_stove"]
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
     assert "- worker_s: setup " in (tmp_path / "results.md").read_text()
+
+
+def test_policy_batches_round_to_few_shapes_with_little_padding():
+    from ecot_jax.rollout import round_batch
+
+    assert [round_batch(n) for n in (0, 1, 2, 3, 4, 5, 7, 9, 13, 150, 200, 300, 385)] == \
+        [1, 1, 2, 3, 4, 6, 8, 12, 16, 192, 256, 384, 512]
+    for n in range(1, 3000):
+        b = round_batch(n)
+        assert n <= b < 1.5 * n or b == n, (n, b)
+        assert b & (b - 1) == 0 or (b // 3) & (b // 3 - 1) == 0 and b % 3 == 0, (n, b)
 
 
 def test_workers_sharing_a_device_do_not_preallocate():

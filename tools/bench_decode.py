@@ -63,12 +63,14 @@ def bench_preset(name: str, args) -> list[dict]:
     bytes_per = jnp.dtype(cfg.dtype).itemsize
     all_bytes = sum(counts.values()) * bytes_per
     lm_bytes = (counts["lm"] + counts["embeddings"]) * bytes_per
-    dec = Decoder(cfg, vocab, image, action_base, num_codes, marker, eos)
+    decs = {k: Decoder(cfg, vocab, image, action_base, num_codes, marker, eos, kv_segment=k)
+            for k in args.kv_segment}
+    dec = decs[args.kv_segment[0]]
     params = dec.prepare_params(jax.jit(lambda r: init_params(r, cfg, vocab, image))(jax.random.PRNGKey(0)))
     rng = np.random.default_rng(0)
     rows = []
 
-    def run(mode: str, batch: int, n: int):
+    def run(mode: str, batch: int, n: int, dec=dec):
         prompt = rng.integers(0, action_base - 8, (batch, args.prompt_len)).astype(np.int32)
         if mode == "direct":
             prefix, max_new, min_new = np.concatenate([prompt, np.full((batch, 1), marker, np.int32)], 1), 8, 0
@@ -94,11 +96,12 @@ def bench_preset(name: str, args) -> list[dict]:
                    prefix_len=int(prefix.shape[1]), generated=generated, latency_ms=sec * 1e3,
                    control_hz=1.0 / sec, decisions_per_s=batch / sec,
                    ms_per_token=(sec * 1e3 / generated), floor_ms=floor * 1e3, compile_s=first - sec,
-                   params=sum(counts.values()))
+                   params=sum(counts.values()), kv_segment=dec.kv_segment)
         rows.append(row)
         print(f"{name:<8} {row['mode']:<13} B={batch:<5} prefix={row['prefix_len']:<4} gen={generated:<4} "
               f"{row['latency_ms']:9.2f} ms ({row['control_hz']:8.1f} Hz, {row['decisions_per_s']:9.1f} dec/s, "
-              f"{row['ms_per_token']:.3f} ms/tok) floor {row['floor_ms']:.2f} ms  [compile {row['compile_s']:.1f}s]",
+              f"{row['ms_per_token']:.3f} ms/tok) floor {row['floor_ms']:.2f} ms  [compile {row['compile_s']:.1f}s]"
+              + (f"  kv_segment={dec.kv_segment}" if mode == "reason" else ""),
               flush=True)
 
     run("direct", 1, 0)
@@ -108,7 +111,8 @@ def bench_preset(name: str, args) -> list[dict]:
     for b in args.batches:
         run("direct", b, 0)
         if args.batched_reasoning:
-            run("reason", b, args.reasoning_tokens)
+            for d in decs.values():
+                run("reason", b, args.reasoning_tokens, d)
     return rows
 
 
@@ -133,6 +137,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--prompt-len", type=int, default=32, help="prompt tokens (instruction) per row")
     p.add_argument("--vocab", type=int, default=0, help="vocabulary (default: the preset's)")
     p.add_argument("--image-size", type=int, default=0, help="image size (default: the preset's)")
+    p.add_argument("--kv-segment", default="128",
+                   help="decode-loop cache segments to compare in batched reasoning mode (comma-separated; "
+                        "0 = one segment, the whole cache); the first also times batch 1")
     p.add_argument("--attention", default="xla", choices=["xla", "cudnn"], help="prefill attention kernel")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--out", default=None, help="JSON file for the rows")
@@ -143,6 +150,12 @@ def main(argv: Optional[list[str]] = None) -> int:
             raise UserError(f"unknown preset {name!r}; valid: {', '.join(MODEL_PRESETS)}")
     args.thinking = _ints(args.thinking, "thinking") if args.thinking else []
     args.batches = _ints(args.batches, "batches") if args.batches else []
+    try:
+        args.kv_segment = [int(x) for x in args.kv_segment.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--kv-segment must be comma-separated integers >= 0, got {args.kv_segment!r}") from None
+    if not args.kv_segment or min(args.kv_segment) < 0:
+        raise UserError(f"--kv-segment must be comma-separated integers >= 0, got {args.kv_segment}")
     if args.reasoning_tokens <= 0 or args.prompt_len <= 0 or args.repeats <= 0 or args.bandwidth <= 0:
         raise UserError("--reasoning-tokens, --prompt-len, --repeats and --bandwidth must be positive")
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)

@@ -90,6 +90,12 @@ stage_decode() {
     --out "$OUT/decode/decode.json"
 }
 
+# reasoning-mode decoding of the `small` policy at rollout batches, whole cache vs growing segments
+stage_decseg() {
+  run decseg "$T_DECODE" python3 tools/bench_decode.py --presets small --thinking "" --batches 256,512 \
+    --batched-reasoning --reasoning-tokens 300 --kv-segment 128,0,64 --out "$OUT/decseg/decseg.json"
+}
+
 stage_train() {
   run train "$T_TRAIN" python3 tools/bench_train.py --presets minivla --batch 32 64 --seq 256 --image-size 224 \
     --steps 6 --json "$OUT/train/train.json"
@@ -152,7 +158,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simx|simstove|simprof|render|decode|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

@@ -13,6 +13,11 @@ Rules per row (the recipes module builds the prefixes):
 Rows have their own prefix lengths (right-padded prefixes): row b's first generated token
 sits at position P + len_b, overwriting the padding's cache slots as it goes.
 
+Each generated token reads the whole KV cache that the loop carries, so a long generation
+(reasoning, up to 400 tokens) runs in segments of `kv_segment` tokens whose caches grow:
+segment j carries image + prefix + (j + 1) * kv_segment slots, not the full image + prefix +
+max_new_tokens. Early tokens then read a fraction of the final cache; the results are the same.
+
     dec = Decoder(cfg.model, vocab, image_size, action_base, 256, marker_id, eos_id)
     out = dec(params, images, prefix_tokens, prefix_lengths, rng, max_new_tokens=400)
     out.codes  # int32 [B, 7]
@@ -48,7 +53,9 @@ class Decoder:
 
     def __init__(self, model_cfg: ModelConfig, vocab_size: int, image_size: int, action_base: int,
                  num_codes: int, marker_id: int, eos_id: int, banned_ids: Sequence[int] = (),
-                 num_actions: int = 7):
+                 num_actions: int = 7, kv_segment: int = 128):
+        if kv_segment < 0:
+            raise ValueError(f"kv_segment={kv_segment} must be >= 0 (0: one segment, the full cache)")
         if not (0 <= action_base and action_base + num_codes <= vocab_size and num_codes > 0):
             raise ValueError(f"action ids [{action_base}, {action_base + num_codes}) must lie in the "
                              f"vocabulary [0, {vocab_size})")
@@ -64,6 +71,7 @@ class Decoder:
         self.marker_id, self.eos_id = int(marker_id), int(eos_id)
         self.num_actions = int(num_actions)
         self.banned_ids = tuple(int(i) for i in banned_ids)
+        self.kv_segment = int(kv_segment)
         self.model = VLA(model_cfg, vocab_size, image_size)
         self.num_image_tokens = num_patches(model_cfg, image_size)
         self.dtype = to_dtype(model_cfg.dtype)
@@ -105,6 +113,14 @@ class Decoder:
         return self._generate_jit._cache_size()
 
     # -- internals -------------------------------------------------------------------------
+    def segments(self, max_new_tokens: int) -> list[int]:
+        """The generated-token counts at which the decode loop's cache grows (the last is
+        `max_new_tokens`): multiples of `kv_segment`, a short tail merged into the last."""
+        seg = self.kv_segment
+        if seg <= 0:
+            return [max_new_tokens]
+        return [e for e in range(seg, max_new_tokens - seg // 2, seg)] + [max_new_tokens]
+
     def _cast(self, params):
         params = nn.meta.unbox(params)
         return jax.tree_util.tree_map(
@@ -149,10 +165,13 @@ class Decoder:
         params = self._cast(params)
         b, lp = prefix.shape
         p = self.num_image_tokens
-        s = p + lp + max_new_tokens
+        ends = self.segments(max_new_tokens)
         logits, (k, v) = self.model.apply(params, images, prefix, lengths, method=VLA.prefill)
-        pad = ((0, 0), (0, 0), (0, s - (p + lp)), (0, 0), (0, 0))
-        cache = (jnp.pad(k, pad), jnp.pad(v, pad))
+
+        def grow(cache, size):  # pad the cache's slot axis to `size`
+            pad = ((0, 0), (0, 0), (0, size - cache[0].shape[2]), (0, 0), (0, 0))
+            return jnp.pad(cache[0], pad), jnp.pad(cache[1], pad)
+
         last = jnp.take_along_axis(prefix, jnp.maximum(lengths - 1, 0)[:, None], axis=1)[:, 0]
         st = dict(out=jnp.full((b, max_new_tokens), self.eos_id, jnp.int32),
                   n_gen=jnp.zeros((b,), jnp.int32),
@@ -163,10 +182,6 @@ class Decoder:
         st = self._select(logits, st, 0, temperature, rng, max_new_tokens, min_new_tokens)
         rows = jnp.arange(b)
 
-        def cond(carry):
-            i, st, _ = carry
-            return (i < max_new_tokens) & ~jnp.all(st["done"])
-
         def body(carry):
             i, st, cache = carry
             pos = p + lengths + i - 1  # absolute position of the token being fed (token i-1)
@@ -176,5 +191,15 @@ class Decoder:
             st = self._select(logits, st, i, temperature, rng, max_new_tokens, min_new_tokens)
             return i + 1, st, cache
 
-        i, st, _ = jax.lax.while_loop(cond, body, (jnp.int32(1), st, cache))
+        # token i (fed as i at step i + 1) is written at slot <= p + lp + i - 1, so a segment
+        # that ends once `end` tokens exist needs p + lp + end - 1 slots
+        i, cache = jnp.int32(1), (k, v)
+        for end in ends:
+            cache = grow(cache, p + lp + end)
+
+            def cond(carry, end=end):
+                i, st, _ = carry
+                return (i < end) & ~jnp.all(st["done"])
+
+            i, st, cache = jax.lax.while_loop(cond, body, (i, st, cache))
         return Decoded(tokens=st["out"], num_tokens=st["n_gen"], codes=st["codes"], steps=i - 1)
