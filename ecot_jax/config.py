@@ -276,7 +276,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "data": dict(demos_per_task=50, suite="libero90"),
     },
     "minivla": {
-        "model": dict(preset="minivla", **MODEL_PRESETS["minivla"], remat="save_dots"),
+        "model": dict(preset="minivla", **MODEL_PRESETS["minivla"], remat="save_dots_attn"),
         "sim": dict(image_size=224),
         "train": dict(steps=200000, batch_size=128, learning_rate=2e-4, warmup_steps=2000, log_every=100,
                       ckpt_every=5000, mesh=dict(data=1, fsdp=-1)),

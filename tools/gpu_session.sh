@@ -14,11 +14,11 @@
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
-#   trainx  minivla MFU at batch 64: the preset (save_dots, cuDNN attention) with a profile (top
-#           kernels); remat save_dots_attn (cuDNN attention's outputs kept for the backward);
+#   trainx  minivla MFU at batch 64: the preset (save_dots_attn, cuDNN attention) with a profile
+#           (top kernels); `dots`: remat save_dots (attention recomputed in the backward);
 #           Triton for every GEMM (XLA may then fuse the elementwise work around a GEMM into it);
 #           the layers unrolled (no scan: no stacked-activation copies); TRAINX picks them
-#           (default "base attn triton unrolled")
+#           (default "base triton unrolled")
 #   embed   tools/bench_embed.py: the embedding gradient under repeated ids, plain scatter-add
 #           against embed_lookup's (thinking tokens and padding repeat one id)
 #   gen     demonstrations for experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh gen)
@@ -28,6 +28,8 @@
 #   sweep   experiments/libero90_gpu_quick.yaml (tools/gpu_sweep.sh sweep)
 #   rollout 4,500-episode rollouts of the sweep's vla (direct) and ecot (reason) checkpoints
 #   rolld / rollr  the same, direct (vla) only / reason (ecot) only, each with its own time limit
+#   rolldw  rolld again, its programs now in the compilation cache (a second evaluation's cost;
+#           prints whether its results equal rolld's)
 # Per-stage time limits (seconds) come from T_<STAGE> (defaults below). XLA's compilation cache
 # lives in $ECOT_CACHE (default ./.gpucache), so a later call on the same machine reuses it.
 set -u
@@ -114,13 +116,13 @@ stage_simprof() {
   run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
     --profile "$OUT/simprof/prof"
 }
-stage_trainx() {  # the variants named in TRAINX, in order
+stage_trainx() {  # the variants named in TRAINX, in order (base: the preset, save_dots_attn)
   local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
   local cmds="" v
-  for v in ${TRAINX:-base attn triton unrolled}; do
+  for v in ${TRAINX:-base triton unrolled}; do
     case "$v" in
       base) cmds+="$b --profile $OUT/trainx/prof --json $OUT/trainx/b64.json; " ;;
-      attn) cmds+="$b --remat save_dots_attn --json $OUT/trainx/b64_save_dots_attn.json; " ;;
+      dots) cmds+="$b --remat save_dots --json $OUT/trainx/b64_save_dots.json; " ;;
       triton) cmds+="$b --xla-flags=--xla_gpu_triton_gemm_any=true --json $OUT/trainx/b64_triton_any.json; " ;;
       unrolled) cmds+="$b --set model.scan_layers=false --json $OUT/trainx/b64_unrolled.json; " ;;
       *) echo "unknown trainx variant $v" ;;
@@ -148,6 +150,7 @@ stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
 stage_rolld() { run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
+stage_rolldw() { run rolldw "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolldw; }
 stage_rollr() { run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
@@ -158,7 +161,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
