@@ -310,6 +310,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     env, sim_cfg = runner.env, runner.sim_cfg
     instructions = [env.tasks[int(t)].instruction for t in task_idx]
     chunk = 1 if expert is not None else int(getattr(policy, "chunk", 1))
+    t_enter = time.perf_counter()
+    ready_s = None  # reset, settle and the first render (with their compilation): until the first decision
     state = runner.reset(task_idx, seeds, split, chunk=chunk)
     b = len(task_idx)
     succeeded = jnp.zeros((b,), bool)
@@ -333,6 +335,9 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
                 overlays.append([""] * min(video, b))
                 frame_steps.append(t)
             rng, k = jax.random.split(rng)
+            if ready_s is None:
+                jax.block_until_ready(state)
+                ready_s = time.perf_counter() - t_enter
             t0 = time.perf_counter()
             es, action, _ = expert.act(es, state, k)
             jax.block_until_ready(action)
@@ -342,6 +347,9 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
         else:
             images = runner.render(state)
             rng, k = jax.random.split(rng)
+            if ready_s is None:
+                jax.block_until_ready(images)
+                ready_s = time.perf_counter() - t_enter
             t0 = time.perf_counter()
             out = policy(images, instructions, k)
             jax.block_until_ready(out.actions)
@@ -384,7 +392,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
         policy_time, timed = first_call_s, decisions
     return {"success": np.asarray(succeeded), "success_step": success_step, "decisions": decisions,
             "policy_time": policy_time, "timed_decisions": timed, "first_call_s": first_call_s, "tokens": np.concatenate(tokens) if tokens else np.zeros(0),
-            "frames": frames, "overlays": overlays, "frame_steps": frame_steps, "steps": t, "sample": sample}
+            "frames": frames, "overlays": overlays, "frame_steps": frame_steps, "steps": t, "sample": sample,
+            "ready_s": ready_s if ready_s is not None else time.perf_counter() - t_enter}
 
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
@@ -459,12 +468,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     sample = None
     runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
     scene_s: dict[str, float] = {}
+    scene_ready_s: dict[str, float] = {}  # per scene: building it and its first wave's reset, until the first decision
     for split in splits:
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
             waves = scene_waves(suite, scene, wanted, seeds, ev.batch)
             if not waves:
                 continue
+            t_build = time.perf_counter()
             if scene not in runners:
                 runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
             runner = runners[scene]
@@ -483,6 +494,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                                    video=min(videos_left, len(tix)),
                                    expert=expert,
                                    on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n))
+                if w0 == 0:
+                    scene_ready_s[scene] = scene_ready_s.get(scene, 0.0) + t_scene - t_build + res["ready_s"]
                 for ti, ok in zip(tix, res["success"]):
                     name = runner.env.tasks[int(ti)].name
                     rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
@@ -500,8 +513,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                     videos_left -= n
                 bar.update(len(tix))
             bar.close()
-            # per scene: its programs' compilation (first split) and its episodes
-            scene_s[scene] = scene_s.get(scene, 0.0) + time.perf_counter() - t_scene
+            # per scene: building it and its programs' compilation (first split), and its episodes
+            scene_s[scene] = scene_s.get(scene, 0.0) + time.perf_counter() - t_build
         succ = sum(r["successes"] for r in per_task.values())
         trials = sum(r["trials"] for r in per_task.values())
         p = succ / max(trials, 1)
@@ -511,7 +524,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                  100 * results["splits"][split]["stderr"], trials)
     wall = time.perf_counter() - t_start
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9),
-              "setup_s": t_start - t_setup, "scene_s": scene_s}
+              "setup_s": t_start - t_setup, "scene_s": scene_s, "scene_ready_s": scene_ready_s}
     # Decision rates leave out each wave's first call (it may compile); first_calls_s is theirs.
     chunk = 1 if policy is None else policy.chunk
     tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
@@ -723,8 +736,10 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     n = sum(p["timing"]["episodes"] for p in parts)
     timing = {"wall_time_s": wall, "episodes": n, "episodes_per_min": 60 * n / max(wall, 1e-9), "workers": len(parts)}
     ts = [p["timing"] for p in parts]
-    # where each worker's time went: restoring the policy, then per scene (compilation + episodes)
-    timing["worker_s"] = [{"setup_s": t.get("setup_s"), "scene_s": t.get("scene_s", {})} for t in ts]
+    # where each worker's time went: restoring the policy, then per scene (compilation + episodes),
+    # of which the time until the scene's first decision (its programs' compilation, reset, settle)
+    timing["worker_s"] = [{"setup_s": t.get("setup_s"), "scene_s": t.get("scene_s", {}),
+                           "scene_ready_s": t.get("scene_ready_s", {})} for t in ts]
     for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
         vals = [t[k] for t in ts if t.get(k) is not None]  # batch-1 latency: measured by the first worker only
         if vals:
@@ -841,11 +856,16 @@ def _timing_line(key: str, v) -> str:
 
     if isinstance(v, float):
         return f"- {key}: {v:.4g}"
-    if key == "scene_s":
+    def scenes(w):  # a scene's seconds, with its time to the first decision
+        ready = w.get("scene_ready_s", {})
+        return [f"{name} {t:.1f}" + (f" (first decision at {ready[name]:.1f})" if name in ready else "")
+                for name, t in w.get("scene_s", {}).items()]
+
+    if key in ("scene_s", "scene_ready_s"):
         return f"- {key}: " + ", ".join(seconds(v))
     if key == "worker_s":  # per worker: its setup, then its scenes
         return f"- {key}: " + "; ".join(", ".join(seconds({"setup": w["setup_s"]} if w.get("setup_s") is not None else {})
-                                                  + seconds(w.get("scene_s", {}))) for w in v)
+                                                  + scenes(w)) for w in v)
     return f"- {key}: {v}"
 
 

@@ -169,6 +169,9 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     # where the time went: restoring the policy, then each scene (its compilation and episodes)
     assert b["timing"]["setup_s"] > 0 and list(b["timing"]["scene_s"]) == ["kitchen_stove"]
     assert "- scene_s: kitchen_stove " in (tmp_path / "b" / "results.md").read_text()
+    # of which the time until its first decision (building the scene, compiling, reset, settle)
+    ready, total = b["timing"]["scene_ready_s"]["kitchen_stove"], b["timing"]["scene_s"]["kitchen_stove"]
+    assert 0 < ready < total
     with open(tmp_path / "b" / "results.json") as f:
         assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
 
@@ -216,7 +219,9 @@ def test_parallel_checkpoint_rollout_prewarms_the_workers_policy(ecot_ckpt, tmp_
     assert t["prewarm_s"] > 0 and t["decision_hz_batch1"] > 0
     assert sorted(sc for w in t["worker_s"] for sc in w["scene_s"]) == ["kitchen_microwave", "kitchen_stove"]
     assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
-    assert "- worker_s: setup " in (tmp_path / "results.md").read_text()
+    assert all(0 < w["scene_ready_s"][sc] < w["scene_s"][sc] for w in t["worker_s"] for sc in w["scene_s"])
+    md = (tmp_path / "results.md").read_text()
+    assert "- worker_s: setup " in md and " (first decision at " in md
 
 
 def test_policy_batches_round_to_few_shapes_with_little_padding():
