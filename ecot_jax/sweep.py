@@ -326,12 +326,14 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
         log.info("[%s] trained already: skipping training", run["name"])
         with open(summary_file) as f:
             summary = json.load(f)
-        train_time = float(summary.get("wall_time_s", 0.0))  # as long as it took where it trained
+        # as long as it took where it trained, over all its calls (older summaries: the last call)
+        train_time = float(summary.get("run_wall_time_s", summary.get("wall_time_s", 0.0)))
     else:
         resume = os.path.isdir(os.path.join(run_dir, "checkpoints"))
         summary = train(cfg, data_dir=plan.get("data"), resume=resume)
         did_work = True
-        train_time = time.time() - t0
+        # a resumed run: its earlier calls' time too
+        train_time = max(time.time() - t0, float(summary.get("run_wall_time_s", 0.0)))
     if train_only:
         return None
     t_eval = time.time()

@@ -550,13 +550,18 @@ def checkpoint_manager(out: str, cfg: Config):
 
 
 class MetricsLog:
-    """metrics.jsonl (truncated to the resume step) and TensorBoard, on process 0 only."""
+    """metrics.jsonl (truncated to the resume step) and TensorBoard, on process 0 only.
 
-    def __init__(self, out: str, cfg: Config, resume_step: int, enabled: bool):
+    Each record carries `elapsed_s`: the run's wall time over all its calls (a resume continues
+    from the elapsed time logged at its checkpoint step; the steps it runs again count again)."""
+
+    def __init__(self, out: str, cfg: Config, resume_step: int, enabled: bool, t_start: Optional[float] = None):
         self.enabled = enabled
         self.path = os.path.join(out, "metrics.jsonl")
         self.tb = None
         self.last: dict = {}  # the last record kept from an earlier run (a resume)
+        self.t_start = time.time() if t_start is None else t_start
+        self.base_s = 0.0  # the earlier calls' elapsed time, up to the resume step
         if not enabled:
             return
         if os.path.exists(self.path):
@@ -571,6 +576,7 @@ class MetricsLog:
                         keep.append(line)
                         self.last = rec
             atomic_write_text(self.path, "".join(keep))
+            self.base_s = float(self.last.get("elapsed_s", 0.0))
         if cfg.train.tensorboard:
             try:
                 from tensorboardX import SummaryWriter
@@ -581,9 +587,14 @@ class MetricsLog:
             except ImportError:
                 log.warning("tensorboardX not installed: no TensorBoard events")
 
+    def elapsed(self) -> float:
+        """The run's wall time so far, over all its calls."""
+        return self.base_s + time.time() - self.t_start
+
     def write(self, rec: dict) -> None:
         if not self.enabled:
             return
+        rec = {**rec, "elapsed_s": self.elapsed()}
         with open(self.path, "a") as f:
             f.write(json.dumps(rec) + "\n")
         if self.tb is not None:
@@ -699,7 +710,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     total_steps = sum(s for _, s in stages)
     log.info("recipe %s: stages %s; global batch %d; mesh %s", rname, stages, global_batch, describe_mesh(mesh))
 
-    mlog = MetricsLog(out, cfg, start_step, enabled=is_main)
+    mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
     n_img = (cfg.sim.image_size // cfg.model.patch) ** 2
 
@@ -799,6 +810,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary["metrics"] = last_metrics or mlog.last
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
     summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
+    summary["run_wall_time_s"] = mlog.elapsed()  # the run's, over all its calls
     if is_main:
         atomic_write_text(os.path.join(out, "train_summary.json"), json.dumps(summary, indent=1, default=str))
     return summary

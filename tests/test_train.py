@@ -102,12 +102,18 @@ def test_resume_gives_the_same_losses(data_dir, tmp_path):
     full = _cfg(str(tmp_path / "full"), extra)
     train(full, data_dir=data_dir)
     part = _cfg(str(tmp_path / "part"), extra)
-    train(part, data_dir=data_dir, stop_after=5)  # "interrupted" after step 5; last checkpoint at 4
-    train(part, data_dir=data_dir, resume=True)
+    first = train(part, data_dir=data_dir, stop_after=5)  # "interrupted" after step 5; last checkpoint at 4
+    second = train(part, data_dir=data_dir, resume=True)
     a, b = dict(_losses(full.out)), dict(_losses(part.out))
     assert sorted(a) == sorted(b) == list(range(1, 9))
     for s in a:
         assert abs(a[s] - b[s]) < 1e-6, (s, a[s], b[s])
+    # the run's wall time counts both calls: the resume continues from step 4's elapsed time
+    with open(os.path.join(part.out, "metrics.jsonl")) as f:
+        elapsed = [r["elapsed_s"] for r in map(json.loads, f)]
+    assert all(x < y for x, y in zip(elapsed, elapsed[1:])) and elapsed[3] < first["run_wall_time_s"]
+    assert second["run_wall_time_s"] > second["wall_time_s"] + elapsed[3] - 1e-6
+    assert first["run_wall_time_s"] == pytest.approx(first["wall_time_s"], abs=1e-3)
     # Resuming a finished run trains nothing and reports the run's last metrics.
     again = train(part, data_dir=data_dir, resume=True)
     assert again["final_step"] == 8 and abs(again["metrics"]["loss"] - b[8]) < 1e-9
