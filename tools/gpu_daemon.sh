@@ -14,7 +14,7 @@
 set -u
 OUT=${OUT:?set OUT}
 P=${PERSIST:-/tmp/ecot_persist}
-WAIT=${WAIT:-560}
+WAIT=${WAIT:-180}  # session 12: an H100 taken back 5 min into a 540-s call returned nothing
 if [ ! -f "$P/started" ]; then
   [ $# -gt 0 ] || { echo "no pipeline running and no stages given"; exit 2; }
   mkdir -p "$P/out"
