@@ -851,16 +851,16 @@ def _write_results(out: str, results: dict) -> None:
 
 
 def _timing_line(key: str, v) -> str:
-    def seconds(d):  # {name: seconds}
-        return [f"{name} {t:.1f}" for name, t in d.items()]
+    def seconds(d, ready=None):  # {name: seconds}, with a scene's time to its first decision
+        ready = ready or {}
+        return [f"{name} {t:.1f}" + (f" (first decision at {ready[name]:.1f})" if name in ready else "")
+                for name, t in d.items()]
+
+    def scenes(w):
+        return seconds(w.get("scene_s", {}), w.get("scene_ready_s"))
 
     if isinstance(v, float):
         return f"- {key}: {v:.4g}"
-    def scenes(w):  # a scene's seconds, with its time to the first decision
-        ready = w.get("scene_ready_s", {})
-        return [f"{name} {t:.1f}" + (f" (first decision at {ready[name]:.1f})" if name in ready else "")
-                for name, t in w.get("scene_s", {}).items()]
-
     if key in ("scene_s", "scene_ready_s"):
         return f"- {key}: " + ", ".join(seconds(v))
     if key == "worker_s":  # per worker: its setup, then its scenes

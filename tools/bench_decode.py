@@ -32,13 +32,13 @@ from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
 from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402
 
 
-def _ints(text: str, name: str) -> list[int]:
+def _ints(text: str, name: str, minimum: int = 1) -> list[int]:
     try:
         vals = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise UserError(f"--{name} must be comma-separated integers, got {text!r}") from None
-    if any(v <= 0 for v in vals):
-        raise UserError(f"--{name} values must be positive, got {text!r}")
+    if any(v < minimum for v in vals):
+        raise UserError(f"--{name} values must be >= {minimum}, got {text!r}")
     return vals
 
 
@@ -150,12 +150,9 @@ def main(argv: Optional[list[str]] = None) -> int:
             raise UserError(f"unknown preset {name!r}; valid: {', '.join(MODEL_PRESETS)}")
     args.thinking = _ints(args.thinking, "thinking") if args.thinking else []
     args.batches = _ints(args.batches, "batches") if args.batches else []
-    try:
-        args.kv_segment = [int(x) for x in args.kv_segment.split(",") if x.strip()]
-    except ValueError:
-        raise UserError(f"--kv-segment must be comma-separated integers >= 0, got {args.kv_segment!r}") from None
-    if not args.kv_segment or min(args.kv_segment) < 0:
-        raise UserError(f"--kv-segment must be comma-separated integers >= 0, got {args.kv_segment}")
+    args.kv_segment = _ints(args.kv_segment, "kv-segment", minimum=0)
+    if not args.kv_segment:
+        raise UserError("--kv-segment needs at least one value (0: the whole cache)")
     if args.reasoning_tokens <= 0 or args.prompt_len <= 0 or args.repeats <= 0 or args.bandwidth <= 0:
         raise UserError("--reasoning-tokens, --prompt-len, --repeats and --bandwidth must be positive")
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)

@@ -112,15 +112,15 @@ class Decoder:
         """How many shapes have been compiled so far."""
         return self._generate_jit._cache_size()
 
-    # -- internals -------------------------------------------------------------------------
     def segments(self, max_new_tokens: int) -> list[int]:
         """The generated-token counts at which the decode loop's cache grows (the last is
         `max_new_tokens`): multiples of `kv_segment`, a short tail merged into the last."""
         seg = self.kv_segment
         if seg <= 0:
             return [max_new_tokens]
-        return [e for e in range(seg, max_new_tokens - seg // 2, seg)] + [max_new_tokens]
+        return list(range(seg, max_new_tokens - seg // 2, seg)) + [max_new_tokens]
 
+    # -- internals -------------------------------------------------------------------------
     def _cast(self, params):
         params = nn.meta.unbox(params)
         return jax.tree_util.tree_map(
@@ -191,8 +191,8 @@ class Decoder:
             st = self._select(logits, st, i, temperature, rng, max_new_tokens, min_new_tokens)
             return i + 1, st, cache
 
-        # token i (fed as i at step i + 1) is written at slot <= p + lp + i - 1, so a segment
-        # that ends once `end` tokens exist needs p + lp + end - 1 slots
+        # token i (fed at step i + 1) is written at slot <= p + lp + i - 1, so a segment that
+        # ends once `end` tokens exist fits in p + lp + end slots
         i, cache = jnp.int32(1), (k, v)
         for end in ends:
             cache = grow(cache, p + lp + end)
