@@ -181,6 +181,11 @@ class EvalConfig:
     batch: int = 0  # environments per wave; 0 -> all at once
     workers: int = 1  # processes the scenes are spread over (they compile side by side)
     prewarm: bool = True  # workers > 1: the parent compiles the policy's programs once, for all (compilation cache)
+    # workers > 1: scenes that build and compile their programs at once; the others wait, so that
+    # the first scenes step on the device while the rest compile on the host. 0 = auto: a quarter
+    # of the CPU cores (at least 2) on an accelerator, no limit on the CPU (stepping there needs
+    # the same cores as compiling)
+    compile_slots: int = 0
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
     max_new_tokens: int = 400
     temperature: float = 0.0
@@ -374,7 +379,7 @@ _AT_MOST_WHY = {"tokenizer.vq_codes": "each code is a token of the vocabulary; M
                 "tokenizer.bins": "each bin is a token of the vocabulary; OpenVLA uses 256"}
 _AT_LEAST_0 = ("sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
                "train.weight_decay", "train.grad_clip", "train.mesh.shard_threshold", "eval.seed_start",
-               "eval.batch", "eval.temperature", "eval.video", "sweep.gpus_per_run", "tokenizer.vq_commitment",
+               "eval.batch", "eval.temperature", "eval.video", "eval.compile_slots", "sweep.gpus_per_run", "tokenizer.vq_commitment",
                "tokenizer.vq_dead_threshold", "recipe.think_min")
 _POSITIVE = ("sim.physics_dt", "sim.action_pos_scale", "sim.action_rot_scale", "train.learning_rate",
              "tokenizer.vq_lr")

@@ -301,9 +301,11 @@ class SceneRunner:
 
 def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,
                  rng_seed: int = 0, video: int = 0, expert=None,
-                 on_chunk: Optional[Callable[[int, int], None]] = None) -> dict:
+                 on_chunk: Optional[Callable[[int, int], None]] = None,
+                 on_ready: Optional[Callable[[], None]] = None) -> dict:
     """Run one wave of episodes to success or `max_steps`; returns per-episode results.
-    `on_chunk(steps so far, episodes solved so far)` is called after every executed chunk."""
+    `on_chunk(steps so far, episodes solved so far)` is called after every executed chunk,
+    `on_ready()` once the first decision's inputs are ready (the scene's programs compiled)."""
     import jax
     import jax.numpy as jnp
 
@@ -338,6 +340,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             if ready_s is None:
                 jax.block_until_ready(state)
                 ready_s = time.perf_counter() - t_enter
+                if on_ready is not None:
+                    on_ready()
             t0 = time.perf_counter()
             es, action, _ = expert.act(es, state, k)
             jax.block_until_ready(action)
@@ -350,6 +354,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             if ready_s is None:
                 jax.block_until_ready(images)
                 ready_s = time.perf_counter() - t_enter
+                if on_ready is not None:
+                    on_ready()
             t0 = time.perf_counter()
             out = policy(images, instructions, k)
             jax.block_until_ready(out.actions)
@@ -461,7 +467,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     seeds = np.arange(ev.seed_start, ev.seed_start + ev.seeds)
     t_start = time.perf_counter()
     results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
-                               "seeds": int(ev.seeds), "seed_start": int(ev.seed_start), "splits": {}}
+                               "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
+                               "device": _device_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "splits": {}}
     total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
@@ -469,15 +476,23 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
     scene_s: dict[str, float] = {}
     scene_ready_s: dict[str, float] = {}  # per scene: building it and its first wave's reset, until the first decision
+    compile_wait_s: dict[str, float] = {}  # per scene: waiting for a compile slot (parallel workers)
+    slots = _compile_slots(ev.compile_slots)
     for split in splits:
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
             waves = scene_waves(suite, scene, wanted, seeds, ev.batch)
             if not waves:
                 continue
+            if scene not in runners:  # a new scene compiles: within a slot, until its first decision
+                compile_wait_s[scene] = slots.acquire()
             t_build = time.perf_counter()
-            if scene not in runners:
-                runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
+            try:
+                if scene not in runners:
+                    runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
+            except BaseException:
+                slots.release()
+                raise
             runner = runners[scene]
             expert = None
             if policy_kind == "expert":
@@ -490,10 +505,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
                        dynamic_ncols=True)
             for w0, tix, sds in waves:
-                res = run_episodes(runner, policy, tix, sds, split, rng_seed=cfg.train.seed + w0,
-                                   video=min(videos_left, len(tix)),
-                                   expert=expert,
-                                   on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n))
+                try:
+                    res = run_episodes(runner, policy, tix, sds, split, rng_seed=cfg.train.seed + w0,
+                                       video=min(videos_left, len(tix)),
+                                       expert=expert,
+                                       on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n),
+                                       on_ready=slots.release)
+                finally:
+                    slots.release()
                 if w0 == 0:
                     scene_ready_s[scene] = scene_ready_s.get(scene, 0.0) + t_scene - t_build + res["ready_s"]
                 for ti, ok in zip(tix, res["success"]):
@@ -525,6 +544,9 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     wall = time.perf_counter() - t_start
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9),
               "setup_s": t_start - t_setup, "scene_s": scene_s, "scene_ready_s": scene_ready_s}
+    if slots.active:
+        timing["compile_slots"] = slots.n
+        timing["compile_wait_s"] = compile_wait_s
     # Decision rates leave out each wave's first call (it may compile); first_calls_s is theirs.
     chunk = 1 if policy is None else policy.chunk
     tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
@@ -688,7 +710,12 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         # (JAX reads the setting when the device is first used, which is in the prewarm)
         os.environ.update(shared_device_env())
         prewarm = _Prewarm(cfg, ckpt, get_suite(cfg.sim.suite), groups)
-    failed = run_all(cmds, stdout=subprocess.DEVNULL, on_start=prewarm.start if prewarm else None)
+    from ecot_jax.workers import SLOTS_ENV
+
+    slot_dir = os.path.join(parts_dir, "slots")  # the workers' compile slots (eval.compile_slots)
+    os.makedirs(slot_dir, exist_ok=True)
+    failed = run_all(cmds, stdout=subprocess.DEVNULL, on_start=prewarm.start if prewarm else None,
+                     env=dict(os.environ, **{SLOTS_ENV: slot_dir}))
     wall = time.perf_counter() - t0
     if prewarm is not None:
         prewarm.finish()
@@ -719,6 +746,26 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
     return results
 
 
+def _compile_slots(n: int):
+    """A parallel evaluation worker's compile slots (workers.CompileSlots; inactive elsewhere).
+    n = eval.compile_slots; 0 = auto: a quarter of the CPU cores (at least 2) on an accelerator,
+    none on the CPU, where the stepping scenes need the cores that compiling would take."""
+    import jax
+
+    from ecot_jax.workers import CompileSlots
+
+    if n <= 0:
+        n = 0 if jax.default_backend() == "cpu" else max(2, (os.cpu_count() or 8) // 4)
+    return CompileSlots.from_env(n)
+
+
+def _device_name() -> str:
+    """The device the evaluation ran on, e.g. 'gpu:NVIDIA H100 80GB HBM3' (timings depend on it)."""
+    import jax
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"
+
+
 def merge_results(parts: list[dict], wall: float) -> dict:
     """Merge the results.json of workers that evaluated disjoint task sets."""
     first = parts[0]
@@ -739,7 +786,10 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     # where each worker's time went: restoring the policy, then per scene (compilation + episodes),
     # of which the time until the scene's first decision (its programs' compilation, reset, settle)
     timing["worker_s"] = [{"setup_s": t.get("setup_s"), "scene_s": t.get("scene_s", {}),
-                           "scene_ready_s": t.get("scene_ready_s", {})} for t in ts]
+                           "scene_ready_s": t.get("scene_ready_s", {}),
+                           **({"compile_wait_s": t["compile_wait_s"]} if "compile_wait_s" in t else {})} for t in ts]
+    if any("compile_slots" in t for t in ts):
+        timing["compile_slots"] = max(t.get("compile_slots", 0) for t in ts)
     for k in ("decision_latency_batch1_s", "decision_hz_batch1", "control_hz_batch1", "actions_per_decision"):
         vals = [t[k] for t in ts if t.get(k) is not None]  # batch-1 latency: measured by the first worker only
         if vals:
@@ -846,22 +896,26 @@ def _write_results(out: str, results: dict) -> None:
             rec = r["tasks"].get(t)
             cells.append(f"{rec['successes']}/{rec['trials']}" if rec else "-")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    lines += ["", "## Timing", ""] + [_timing_line(k, v) for k, v in results["timing"].items()]
+    dev = results.get("device")
+    flags = f" (XLA_FLAGS `{results['xla_flags']}`)" if results.get("xla_flags") else ""
+    lines += ["", "## Timing", ""] + ([f"- device: {dev}{flags}"] if dev else [])
+    lines += [_timing_line(k, v) for k, v in results["timing"].items()]
     atomic_write_text(os.path.join(out, "results.md"), "\n".join(lines) + "\n")
 
 
 def _timing_line(key: str, v) -> str:
-    def seconds(d, ready=None):  # {name: seconds}, with a scene's time to its first decision
-        ready = ready or {}
+    def seconds(d, ready=None, wait=None):  # {name: seconds}, with a scene's time to its first decision
+        ready, wait = ready or {}, wait or {}
         return [f"{name} {t:.1f}" + (f" (first decision at {ready[name]:.1f})" if name in ready else "")
+                + (f" after {wait[name]:.1f} waiting to compile" if wait.get(name, 0) >= 0.05 else "")
                 for name, t in d.items()]
 
     def scenes(w):
-        return seconds(w.get("scene_s", {}), w.get("scene_ready_s"))
+        return seconds(w.get("scene_s", {}), w.get("scene_ready_s"), w.get("compile_wait_s"))
 
     if isinstance(v, float):
         return f"- {key}: {v:.4g}"
-    if key in ("scene_s", "scene_ready_s"):
+    if key in ("scene_s", "scene_ready_s", "compile_wait_s"):
         return f"- {key}: " + ", ".join(seconds(v))
     if key == "worker_s":  # per worker: its setup, then its scenes
         return f"- {key}: " + "; ".join(", ".join(seconds({"setup": w["setup_s"]} if w.get("setup_s") is not None else {})

@@ -11,10 +11,64 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from typing import Callable, Optional, Sequence
 
 
 PARENT_ENV = "ECOT_PARENT_PID"
+SLOTS_ENV = "ECOT_COMPILE_SLOTS"  # a directory of lock files, shared by one parent's workers
+
+
+class CompileSlots:
+    """At most `n` of a parent's worker processes compiling at once (`n` <= 0: no limit).
+
+    A slot is an exclusive `flock` on one of n files in a directory the parent made and named in
+    $ECOT_COMPILE_SLOTS: the kernel releases it when its holder exits, even by SIGKILL, so a
+    worker that dies never leaves the others waiting. Why limit compilation: on an accelerator,
+    N scenes compiling side by side all become ready at about the same time, N times later, and
+    the device idles until then; with a few at a time the first scenes step on the device while
+    the later ones compile on the host."""
+
+    def __init__(self, directory: Optional[str], n: int):
+        self.dir, self.n = directory, int(n)
+        self._fd: Optional[int] = None
+
+    @classmethod
+    def from_env(cls, n: int) -> "CompileSlots":
+        return cls(os.environ.get(SLOTS_ENV), n)
+
+    @property
+    def active(self) -> bool:
+        return bool(self.dir) and self.n > 0
+
+    def acquire(self, poll_s: float = 0.2) -> float:
+        """Wait for a slot (no-op when inactive or already held); returns the seconds waited."""
+        if not self.active or self._fd is not None:
+            return 0.0
+        t0 = time.perf_counter()
+        while not self._try_all():
+            time.sleep(poll_s)
+        return time.perf_counter() - t0
+
+    def _try_all(self) -> bool:
+        """Take the first free slot, if any (without waiting)."""
+        import fcntl
+
+        for i in range(self.n):
+            fd = os.open(os.path.join(self.dir, f"slot{i}"), os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                os.close(fd)
+                continue
+            self._fd = fd
+            return True
+        return False
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops its flock
+            self._fd = None
 
 
 def die_with_parent_if_asked() -> None:

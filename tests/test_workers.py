@@ -108,8 +108,12 @@ def test_rollout_with_two_workers_covers_every_task(tmp_path):
     tasks = ["kitchen_stove/turn_on_the_stove", "kitchen_stove/put_the_moka_pot_on_the_stove"] + \
         [t.name for t in suite.tasks_in_scene("kitchen_microwave")]
     cfg = load_config(overrides=["sim.suite=core", "sim.image_size=32", "sim.max_steps=30", "eval.seeds=2",
-                                 "eval.workers=2", "eval.tasks=[" + ", ".join(tasks) + "]"])
+                                 "eval.workers=2", "eval.compile_slots=1", "eval.tasks=[" + ", ".join(tasks) + "]"])
     res = evaluate(cfg, policy_kind="noop", out=str(tmp_path / "ev"), progress=False)
+    # one compile slot: the scenes built one at a time, and each worker says how long it waited
+    assert res["timing"]["compile_slots"] == 1
+    assert sorted(sc for w in res["timing"]["worker_s"] for sc in w["compile_wait_s"]) == \
+        ["kitchen_microwave", "kitchen_stove"]
     st = res["splits"]["standard"]
     assert sorted(st["tasks"]) == sorted(tasks)
     assert all(v == {"successes": 0, "trials": 2} for v in st["tasks"].values())
@@ -220,3 +224,33 @@ def test_children_end_with_their_parent():
     while alive(child) and time.time() < deadline:
         time.sleep(0.1)
     assert not alive(child)
+
+
+def test_compile_slots_admit_n_holders_and_free_a_slot_on_release(tmp_path):
+    """At most n holders at a time (flock on n files); a waiter gets the slot a holder releases,
+    and closing the descriptor (as a dying process does) is the release."""
+    import threading
+    import time
+
+    from ecot_jax.workers import CompileSlots
+
+    assert not CompileSlots(None, 2).active and CompileSlots(None, 2).acquire() == 0.0
+    assert not CompileSlots(str(tmp_path), 0).active
+    a, b, c = (CompileSlots(str(tmp_path), 2) for _ in range(3))
+    a.acquire()
+    b.acquire()
+    waited = []
+    th = threading.Thread(target=lambda: waited.append(c.acquire(poll_s=0.02)))
+    th.start()
+    time.sleep(0.4)
+    assert th.is_alive() and not waited  # both slots are held
+    b.release()
+    th.join(5)
+    assert waited and waited[0] >= 0.3
+    b.release()  # releasing twice is harmless
+    assert not CompileSlots(str(tmp_path), 2)._try_all()  # a and c hold both
+    a.release()
+    c.release()
+    d = CompileSlots(str(tmp_path), 2)
+    assert d.acquire() < 0.1
+    d.release()

@@ -142,7 +142,7 @@ def main(argv=None) -> int:
               flush=True)
     if args.json:
         out = {"suite": args.suite, "scene": scene, "device": f"{dev.platform}:{dev.device_kind}",
-               "jax": jax.__version__, "expert": args.expert, "opts": args.opt, "disable": args.disable,
+               "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "expert": args.expert, "opts": args.opt, "disable": args.disable,
                "rows": rows}
         d = os.path.dirname(os.path.abspath(args.json))
         fd, tmp = tempfile.mkstemp(dir=d, suffix=".json")

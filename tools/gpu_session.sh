@@ -14,6 +14,11 @@
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
+#   simcb   XLA's command buffers (CUDA graphs) against the launch-bound MJX step of one libero90
+#           scene at a rollout's batch (256); SIMCB_VARIANTS picks (default "default cb"; also
+#           cbunroll: the same with unrolled loops, noautotune: compile time without autotuning).
+#           Later rollout stages (rolld, rollr, rolldw) run under the fastest command-buffer
+#           flags if they beat the default by >= 15% ($SIM_FLAGS)
 #   trainx  minivla MFU at batch 64: the preset (save_dots_attn, cuDNN attention) with a profile
 #           (top kernels); `dots`: remat save_dots (attention recomputed in the backward);
 #           Triton for every GEMM (XLA may then fuse the elementwise work around a GEMM into it);
@@ -116,6 +121,35 @@ stage_simprof() {
   run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
     --profile "$OUT/simprof/prof"
 }
+export CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+declare -A SIMCB=([default]="" [cb]="$CB" [cbunroll]="$CB --xla_gpu_command_buffer_unroll_loops=true"
+                  [off]="--xla_gpu_enable_command_buffer=" [noautotune]="--xla_gpu_autotune_level=0")
+stage_simcb() {
+  local b="python3 tools/bench_sim.py --suite libero90 --scene kitchen_scene1 --batch 256 --steps 20"
+  local cmds="" v
+  for v in ${SIMCB_VARIANTS:-default cb}; do
+    cmds+="echo '## $v: ${SIMCB[$v]}'; XLA_FLAGS='${SIMCB[$v]}' $b --json $OUT/simcb/$v.json; "
+  done
+  run simcb "$T_SIM" bash -c "$cmds"
+  # the fastest variant's flags for the rollout stages, if >= 15% faster than the default
+  SIM_FLAGS=$(python3 - "$OUT/simcb" <<'PY'
+import json, os, sys
+flags = {"cb": os.environ["CB"], "cbunroll": os.environ["CB"] + " --xla_gpu_command_buffer_unroll_loops=true"}
+r = {}
+for v in ["default", *flags]:
+    try:
+        r[v] = json.load(open(os.path.join(sys.argv[1], v + ".json")))["rows"][0]["control_steps_per_s"]
+    except Exception:
+        pass
+best = max((v for v in flags if v in r), key=r.get, default=None)
+if "default" in r and best and r[best] >= 1.15 * r["default"]:
+    print(flags[best])
+PY
+)
+  export SIM_FLAGS
+  echo "=== simcb: rollouts run with XLA_FLAGS='${SIM_FLAGS}'" | tee -a "$SUMMARY"
+}
+
 stage_trainx() {  # the variants named in TRAINX, in order (base: the preset, save_dots_attn)
   local b="python3 tools/bench_train.py --presets minivla --seq 256 --image-size 224 --steps 6 --batch 64"
   local cmds="" v
@@ -149,9 +183,10 @@ stage_embed() {
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
-stage_rolld() { run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
-stage_rolldw() { run rolldw "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolldw; }
-stage_rollr() { run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
+# under simcb's pick ($SIM_FLAGS), when it ran and found one
+stage_rolld() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
+stage_rolldw() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolldw "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolldw; }
+stage_rollr() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
@@ -161,7 +196,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simcb|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
