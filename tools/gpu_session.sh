@@ -35,6 +35,9 @@
 #   rolld / rollr  the same, direct (vla) only / reason (ecot) only, each with its own time limit
 #   rolldw  rolld again, its programs now in the compilation cache (a second evaluation's cost;
 #           prints whether its results equal rolld's)
+#   rolld20 rolld with all 20 scenes compiling at once (eval.compile_slots=20, as before session
+#           13), in a compilation cache of its own (cold, like rolld's first run): the same-card
+#           baseline for the compile slots; after rolld, it prints whether its results equal rolld's
 # Per-stage time limits (seconds) come from T_<STAGE> (defaults below). XLA's compilation cache
 # lives in $ECOT_CACHE (default ./.gpucache), so a later call on the same machine reuses it.
 set -u
@@ -186,6 +189,7 @@ stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout
 # under simcb's pick ($SIM_FLAGS), when it ran and found one
 stage_rolld() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
 stage_rolldw() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolldw "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolldw; }
+stage_rolld20() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolld20 "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld20; }
 stage_rollr() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
@@ -196,7 +200,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simcb|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

@@ -5,7 +5,8 @@
 #   bash tools/gpu_sweep.sh OUTDIR rollout   # 4,500-episode evaluations (90 tasks x 50 seeds):
 #                                            # rolld (vla, direct) then rollr (ecot, reason),
 #                                            # one worker per scene (ROLL_WORKERS, default 20);
-#                                            # rolldw: rolld again with its programs cached
+#                                            # rolldw: rolld again with its programs cached;
+#                                            # rolld20: rolld with all 20 scenes compiling at once
 # The sweep carries over between machines: runs that finished on an earlier machine (their
 # train_summary.json, eval_*/results.json and sweep_record.json, as the snapshots of
 # tools/gpu_daemon.sh bring them back) are put back from $SWEEP_SEED (default
@@ -46,23 +47,27 @@ for part in "$@"; do
         mkdir -p "$D/runs"
         for r in "$S"/runs/*/; do n=$(basename "$r"); cp "$r/sweep_record.json" "$D/runs/$n.json" 2>/dev/null; done
       done ;;
-    rollout|rolld|rollr|rolldw)
-      case "$part" in rolld|rolldw) ms="direct:vla" ;; rollr) ms="reason:ecot" ;; *) ms="direct:vla reason:ecot" ;; esac
+    rollout|rolld|rollr|rolldw|rolld20)
+      case "$part" in rolld|rolldw|rolld20) ms="direct:vla" ;; rollr) ms="reason:ecot" ;; *) ms="direct:vla reason:ecot" ;; esac
       # rolldw: rolld again once its programs are in the compilation cache (the cost of a second
-      # evaluation on the same machine); its results must equal rolld's (same seeds)
-      sfx=""; [ "$part" = rolldw ] && sfx=_warm
+      # evaluation on the same machine); its results must equal rolld's (same seeds).
+      # rolld20: rolld with every scene compiling at once (eval.compile_slots=20, the behaviour
+      # before session 13), for a same-card baseline: its own, cold, compilation cache
+      sfx="" extra="" jit=${JAX_COMPILATION_CACHE_DIR:-}
+      [ "$part" = rolldw ] && sfx=_warm
+      [ "$part" = rolld20 ] && sfx=_slots20 extra="--set eval.compile_slots=20" jit=$(mktemp -d /tmp/jit_rolld20.XXXX)
       for m in $ms; do
         mode=${m%%:*} run=${m##*:} ck=$S
         # a run carried over from another machine has its record but no checkpoint: train it apart
         [ -f "$S/runs/$run/train_summary.json" ] && [ ! -d "$S/runs/$run/checkpoints" ] && ck=${S}_ckpt
         python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
-        python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
-          --mode "$mode" --workers "${ROLL_WORKERS:-20}" --out "$D/rollout_$mode$sfx" && \
+        env ${jit:+JAX_COMPILATION_CACHE_DIR=$jit} python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
+          --mode "$mode" --workers "${ROLL_WORKERS:-20}" $extra --out "$D/rollout_$mode$sfx" && \
           rm -rf "$D/rollout_$mode$sfx/videos"
         if [ -n "$sfx" ] && [ -f "$D/rollout_$mode/results.json" ]; then
-          python3 -c "import json,sys; a,b=(json.load(open(f))['splits'] for f in sys.argv[1:]); \
-print('warm rerun: same results' if a == b else 'warm rerun: RESULTS DIFFER')" \
-            "$D/rollout_$mode/results.json" "$D/rollout_$mode$sfx/results.json"
+          python3 -c "import json,sys; a,b=(json.load(open(f))['splits'] for f in sys.argv[1:3]); \
+print(sys.argv[3], 'same results as rolld' if a == b else 'RESULTS DIFFER from rolld')" \
+            "$D/rollout_$mode/results.json" "$D/rollout_$mode$sfx/results.json" "rerun $part:"
         fi
       done ;;
     *) echo "unknown part $part" ;;
