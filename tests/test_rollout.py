@@ -222,6 +222,8 @@ def test_parallel_checkpoint_rollout_prewarms_the_workers_policy(ecot_ckpt, tmp_
     assert all(0 < w["scene_ready_s"][sc] < w["scene_s"][sc] for w in t["worker_s"] for sc in w["scene_s"])
     md = (tmp_path / "results.md").read_text()
     assert "- worker_s: setup " in md and " (first decision at " in md
+    assert res["device"].startswith("cpu:") and "- device: cpu:" in md  # what the timings were measured on
+    assert "compile_slots" not in t  # auto on the CPU: no limit (stepping needs the same cores)
 
 
 def test_policy_batches_round_to_few_shapes_with_little_padding():
