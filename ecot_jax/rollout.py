@@ -486,52 +486,48 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                 continue
             if scene not in runners:  # a new scene compiles: within a slot, until its first decision
                 compile_wait_s[scene] = slots.acquire()
-            t_build = time.perf_counter()
-            try:
+            try:  # the slot goes back at the first decision (on_ready), or on any failure before it
+                t_build = time.perf_counter()
                 if scene not in runners:
                     runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
-            except BaseException:
-                slots.release()
-                raise
-            runner = runners[scene]
-            expert = None
-            if policy_kind == "expert":
-                if runner.expert is None:
-                    from ecot_jax.sim.expert import make_expert
+                runner = runners[scene]
+                expert = None
+                if policy_kind == "expert":
+                    if runner.expert is None:
+                        from ecot_jax.sim.expert import make_expert
 
-                    runner.expert = make_expert(runner.env, noise=0.0)
-                expert = runner.expert
-            t_scene = time.perf_counter()
-            bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
-                       dynamic_ncols=True)
-            for w0, tix, sds in waves:
-                try:
+                        runner.expert = make_expert(runner.env, noise=0.0)
+                    expert = runner.expert
+                t_scene = time.perf_counter()
+                bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
+                           dynamic_ncols=True)
+                for w0, tix, sds in waves:
                     res = run_episodes(runner, policy, tix, sds, split, rng_seed=cfg.train.seed + w0,
                                        video=min(videos_left, len(tix)),
                                        expert=expert,
                                        on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n),
                                        on_ready=slots.release)
-                finally:
-                    slots.release()
-                if w0 == 0:
-                    scene_ready_s[scene] = scene_ready_s.get(scene, 0.0) + t_scene - t_build + res["ready_s"]
-                for ti, ok in zip(tix, res["success"]):
-                    name = runner.env.tasks[int(ti)].name
-                    rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
-                    rec["successes"] += int(ok)
-                    rec["trials"] += 1
-                total_decisions += res["timed_decisions"] * len(tix)
-                total_policy_time += res["policy_time"]
-                first_calls += res["first_call_s"]
-                sample = res["sample"] if sample is None else sample
-                all_tokens.append(res["tokens"])
-                n_episodes += len(tix)
-                if res["frames"] and videos_left > 0:
-                    n = min(videos_left, res["frames"][0].shape[0])
-                    video_records.append((split, scene, tix[:n], sds[:n], res, n, runner))
-                    videos_left -= n
-                bar.update(len(tix))
-            bar.close()
+                    if w0 == 0:
+                        scene_ready_s[scene] = scene_ready_s.get(scene, 0.0) + t_scene - t_build + res["ready_s"]
+                    for ti, ok in zip(tix, res["success"]):
+                        name = runner.env.tasks[int(ti)].name
+                        rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
+                        rec["successes"] += int(ok)
+                        rec["trials"] += 1
+                    total_decisions += res["timed_decisions"] * len(tix)
+                    total_policy_time += res["policy_time"]
+                    first_calls += res["first_call_s"]
+                    sample = res["sample"] if sample is None else sample
+                    all_tokens.append(res["tokens"])
+                    n_episodes += len(tix)
+                    if res["frames"] and videos_left > 0:
+                        n = min(videos_left, res["frames"][0].shape[0])
+                        video_records.append((split, scene, tix[:n], sds[:n], res, n, runner))
+                        videos_left -= n
+                    bar.update(len(tix))
+                bar.close()
+            finally:
+                slots.release()
             # per scene: building it and its programs' compilation (first split), and its episodes
             scene_s[scene] = scene_s.get(scene, 0.0) + time.perf_counter() - t_build
         succ = sum(r["successes"] for r in per_task.values())

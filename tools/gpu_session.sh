@@ -124,9 +124,9 @@ stage_simprof() {
   run simprof "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 --steps 4 \
     --profile "$OUT/simprof/prof"
 }
-export CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+CB="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 declare -A SIMCB=([default]="" [cb]="$CB" [cbunroll]="$CB --xla_gpu_command_buffer_unroll_loops=true"
-                  [off]="--xla_gpu_enable_command_buffer=" [noautotune]="--xla_gpu_autotune_level=0")
+                  [noautotune]="--xla_gpu_autotune_level=0")
 stage_simcb() {
   local b="python3 tools/bench_sim.py --suite libero90 --scene kitchen_scene1 --batch 256 --steps 20"
   local cmds="" v
@@ -134,19 +134,20 @@ stage_simcb() {
     cmds+="echo '## $v: ${SIMCB[$v]}'; XLA_FLAGS='${SIMCB[$v]}' $b --json $OUT/simcb/$v.json; "
   done
   run simcb "$T_SIM" bash -c "$cmds"
-  # the fastest variant's flags for the rollout stages, if >= 15% faster than the default
+  # the fastest command-buffer variant's flags (as its JSON recorded them) for the rollout
+  # stages, if >= 15% faster than the default
   SIM_FLAGS=$(python3 - "$OUT/simcb" <<'PY'
 import json, os, sys
-flags = {"cb": os.environ["CB"], "cbunroll": os.environ["CB"] + " --xla_gpu_command_buffer_unroll_loops=true"}
 r = {}
-for v in ["default", *flags]:
+for v in ("default", "cb", "cbunroll"):
     try:
-        r[v] = json.load(open(os.path.join(sys.argv[1], v + ".json")))["rows"][0]["control_steps_per_s"]
-    except Exception:
+        j = json.load(open(os.path.join(sys.argv[1], v + ".json")))
+        r[v] = (j["rows"][0]["control_steps_per_s"], j["xla_flags"])
+    except (OSError, KeyError, IndexError, ValueError):
         pass
-best = max((v for v in flags if v in r), key=r.get, default=None)
-if "default" in r and best and r[best] >= 1.15 * r["default"]:
-    print(flags[best])
+best = max((v for v in r if v != "default"), key=lambda v: r[v][0], default=None)
+if "default" in r and best and r[best][0] >= 1.15 * r["default"][0]:
+    print(r[best][1])
 PY
 )
   export SIM_FLAGS
@@ -186,11 +187,12 @@ stage_embed() {
 stage_gen() { run gen "$T_GEN" bash tools/gpu_sweep.sh "$OUT/gen" gen; }
 stage_sweep() { run sweep "$T_SWEEP" bash tools/gpu_sweep.sh "$OUT/sweep" sweep; }
 stage_rollout() { run rollout "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollout; }
-# under simcb's pick ($SIM_FLAGS), when it ran and found one
-stage_rolld() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolld "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld; }
-stage_rolldw() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolldw "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolldw; }
-stage_rolld20() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rolld20 "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rolld20; }
-stage_rollr() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run rollr "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" rollr; }
+# one gpu_sweep.sh rollout part, under simcb's pick ($SIM_FLAGS) when it ran and found one
+roll_stage() { XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}}" run "$1" "$T_ROLLOUT" bash tools/gpu_sweep.sh "$OUT/rollout" "$1"; }
+stage_rolld() { roll_stage rolld; }
+stage_rolldw() { roll_stage rolldw; }
+stage_rolld20() { roll_stage rolld20; }
+stage_rollr() { roll_stage rollr; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
