@@ -14,6 +14,7 @@
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
 #   simprof a profile of the sim step (top kernels)
+#   simcomp tools/bench_compile.py: a libero90 scene's build, trace, compile and first run, cold (batch 256)
 #   simcb   XLA's command buffers (CUDA graphs) against the launch-bound MJX step of one libero90
 #           scene at a rollout's batch (256); SIMCB_VARIANTS picks (default "default cb"; also
 #           cbunroll: the same with unrolled loops, noautotune: compile time without autotuning).
@@ -116,6 +117,12 @@ stage_simx() {
   run simx "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_table --batch 8192 32768 \
     --steps 20 --physics-dt 0.01 --json "$OUT/simx/sim_dt01.json"
 }
+# one scene's time to its first decision in a rollout, in parts (build, trace and lower,
+# XLA compile, one run; the chunk program and the renderer), cold, at a rollout's batch
+stage_simcomp() {
+  run simcomp "${T_SIMCOMP:-240}" python3 tools/bench_compile.py --suite libero90 --scene kitchen_scene1 living_room_scene2 \
+    --batch 256 --json "$OUT/simcomp/compile.json"
+}
 stage_simstove() {
   run simstove "$T_SIM" python3 tools/bench_sim.py --suite core --scene kitchen_stove --batch 8192 --steps 20 \
     --json "$OUT/simstove/sim_stove.json"
@@ -202,7 +209,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
