@@ -15,7 +15,6 @@ compile is cold.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -46,7 +45,7 @@ def bench_scene(suite: str, scene: str, batch: int, chunk: int) -> dict:
         "chunk": (runner._run_chunk, (state, actions, ok, np.int32(chunk))),
         "render": (runner.render, (state,)),
     }
-    row = {"scene": scene, "batch": batch, "chunk": chunk, "tasks": n_tasks, "build_s": build_s}
+    row = {"scene": scene, "batch": batch, "chunk_steps": chunk, "tasks": n_tasks, "build_s": build_s}
     for name, (fn, args) in programs.items():
         lowered, lower_s = _timed(lambda: fn.lower(*args))
         compiled, compile_s = _timed(lowered.compile)
@@ -67,19 +66,18 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.batch < 1 or args.chunk < 1:
         p.error(f"--batch and --chunk must be >= 1, got {args.batch} and {args.chunk}")
+    from ecot_jax.fsutil import atomic_write_json
+    from ecot_jax.rollout import _device_name as device_name  # results.json's device string
     from ecot_jax.sim.tasks import get_suite
 
-    known = sorted({t.scene for t in get_suite(args.suite).tasks})
+    known = get_suite(args.suite).scenes
     bad = [s for s in args.scene if s not in known]
     if bad:
         p.error(f"--scene {', '.join(bad)}: not a scene of suite {args.suite}; its scenes: {', '.join(known)}")
-    dev = jax.devices()[0]
     rows = [bench_scene(args.suite, s, args.batch, args.chunk) for s in args.scene]
-    res = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
+    res = {"device": device_name(), "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+        atomic_write_json(args.json, res, indent=1)
     print(f"device {res['device']}, jax {res['jax']}, batch {args.batch}, chunk {args.chunk}")
     print(f"{'scene':24s} {'build':>6s} | {'chunk: lower':>12s} {'compile':>8s} {'run':>6s} | "
           f"{'render: lower':>13s} {'compile':>8s} {'run':>6s} | {'total':>6s}")

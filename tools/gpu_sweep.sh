@@ -53,15 +53,16 @@ for part in "$@"; do
       # evaluation on the same machine); its results must equal rolld's (same seeds).
       # rolld20: rolld with every scene compiling at once (eval.compile_slots=20, the behaviour
       # before session 13), for a same-card baseline: its own, cold, compilation cache
-      sfx="" extra="" jit=${JAX_COMPILATION_CACHE_DIR:-}
+      sfx="" extra="" cache=""
       [ "$part" = rolldw ] && sfx=_warm
-      [ "$part" = rolld20 ] && sfx=_slots20 extra="--set eval.compile_slots=20" jit=$(mktemp -d /tmp/jit_rolld20.XXXX)
+      [ "$part" = rolld20 ] && sfx=_slots20 extra="--set eval.compile_slots=20" \
+        cache="JAX_COMPILATION_CACHE_DIR=$(mktemp -d /tmp/jit_rolld20.XXXX)"
       for m in $ms; do
         mode=${m%%:*} run=${m##*:} ck=$S
         # a run carried over from another machine has its record but no checkpoint: train it apart
         [ -f "$S/runs/$run/train_summary.json" ] && [ ! -d "$S/runs/$run/checkpoints" ] && ck=${S}_ckpt
         python3 -m ecot_jax.sweep "$Y" --only "$run" --train-only --out "$ck" || continue
-        env ${jit:+JAX_COMPILATION_CACHE_DIR=$jit} python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
+        env $cache python3 -m ecot_jax.rollout --checkpoint "$ck/runs/$run" --suite libero90 --seeds 50 --split standard \
           --mode "$mode" --workers "${ROLL_WORKERS:-20}" $extra --out "$D/rollout_$mode$sfx" && \
           rm -rf "$D/rollout_$mode$sfx/videos"
         if [ -n "$sfx" ] && [ -f "$D/rollout_$mode/results.json" ]; then
