@@ -12,7 +12,6 @@ raises `ConfigError` naming the key, the expected type and the nearest valid key
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import math
 import types

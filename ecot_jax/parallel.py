@@ -12,6 +12,7 @@ The one place that knows how arrays are laid out over devices:
   sharded over ("data", "fsdp") along the leading axis.
 - `maybe_initialize_distributed(...)`: `jax.distributed.initialize` from flags or the usual
   cluster environment variables (SLURM, OpenMPI, TPU pods are detected by JAX itself).
+- `device_name()`: the string that results and benchmarks record as the device they ran on.
 """
 
 from __future__ import annotations
@@ -287,3 +288,10 @@ def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processe
 
 def describe_mesh(mesh: Mesh) -> str:
     return " x ".join(f"{a}={mesh.shape[a]}" for a in mesh.axis_names) + f" ({mesh.devices.size} devices)"
+
+
+def device_name() -> str:
+    """The device a measurement ran on, e.g. 'gpu:NVIDIA H100 80GB HBM3': results.json and the
+    benchmarks' JSON record it, since their timings depend on it."""
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"

@@ -41,7 +41,6 @@ prints what the model sees for N sampled steps.
 from __future__ import annotations
 
 import functools
-import json
 import logging
 import os
 import sys

@@ -90,7 +90,7 @@ class CheckpointPolicy:
         from ecot_jax.config import Config as _Config
         from ecot_jax.model.decode import Decoder
         from ecot_jax.tokenize.text import TextTokenizer
-        from ecot_jax.train import Trainer, checkpoint_manager, padded_vocab
+        from ecot_jax.train import Trainer, checkpoint_manager
         from ecot_jax.parallel import make_mesh
         from ecot_jax.config import MeshConfig
 
@@ -408,9 +408,9 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
     `batch1_timing=False` skips the batch-1 latency measurement (and its decoder compilation):
     the parallel evaluation's workers other than the first."""
-    import jax
     from tqdm import tqdm
 
+    from ecot_jax.parallel import device_name
     from ecot_jax.sim.tasks import get_suite
 
     t_setup = time.perf_counter()
@@ -468,7 +468,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     t_start = time.perf_counter()
     results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
                                "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
-                               "device": _device_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "splits": {}}
+                               "device": device_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "splits": {}}
     total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
@@ -753,13 +753,6 @@ def _compile_slots(n: int):
     if n <= 0:
         n = 0 if jax.default_backend() == "cpu" else max(2, (os.cpu_count() or 8) // 4)
     return CompileSlots.from_env(n)
-
-
-def _device_name() -> str:
-    """The device the evaluation ran on, e.g. 'gpu:NVIDIA H100 80GB HBM3' (timings depend on it)."""
-    import jax
-    d = jax.devices()[0]
-    return f"{d.platform}:{d.device_kind}"
 
 
 def merge_results(parts: list[dict], wall: float) -> dict:

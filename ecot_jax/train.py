@@ -220,7 +220,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     # -- actions ---------------------------------------------------------------------------
     if tc.action == "vq":
         from ecot_jax.tokenize.bins import normalize
-        from ecot_jax.tokenize.vq import VQTokenizer
+        from ecot_jax.tokenize.vq import VQTokenizer, gripper_dim_from_stats, format_gripper_accuracy
 
         codes_file = action_codes_path(cfg, cache, action_dir)
         if not os.path.exists(codes_file):
@@ -231,7 +231,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
                 vq = VQTokenizer.load(action_dir)
             else:
                 log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
-                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first)
+                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first, gripper_dim=gripper_dim_from_stats(ds.stats))
                 tmp = action_dir + f".tmp{os.getpid()}" if jax.process_count() == 1 else action_dir + ".tmp"
                 if first:
                     shutil.rmtree(tmp, ignore_errors=True)
@@ -241,9 +241,9 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
                     with open(os.path.join(tmp, "metrics.json"), "w") as f:
                         json.dump(metrics, f, indent=1)
                     os.replace(tmp, action_dir)
-                log.info("VQ held-out l1 %.4f, level-0 codebook usage %.2f, gripper sign accuracy %.4f",
+                log.info("VQ held-out l1 %.4f, level-0 codebook usage %.2f, gripper sign accuracy %s",
                          metrics.get("l1", float("nan")), (metrics.get("codebook_usage") or [float("nan")])[0],
-                         metrics.get("gripper_sign_accuracy", float("nan")))
+                         format_gripper_accuracy(metrics))
                 _barrier("vq-saved")
             codes = np.asarray(vq.encode(chunks), np.int32)
             if first:
@@ -706,8 +706,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     if global_batch % (batch_divisor(mesh) * cfg.train.grad_accum):
         raise UserError(f"train.batch_size={cfg.train.batch_size} (x{mult} for {rname}) must be divisible by "
                         f"data*fsdp={batch_divisor(mesh)} times train.grad_accum={cfg.train.grad_accum}")
-    local_batch = global_batch // jax.process_count()
-    total_steps = sum(s for _, s in stages)
     log.info("recipe %s: stages %s; global batch %d; mesh %s", rname, stages, global_batch, describe_mesh(mesh))
 
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)

@@ -101,6 +101,14 @@ def test_metrics_contents(fitted, chunks):
     assert mm["l1"] == pytest.approx(float(np.mean(np.abs(rec - x))), rel=1e-5)
     assert mm["gripper_sign_accuracy"] == pytest.approx(float(np.mean((rec[..., 6] > 0) == (x[..., 6] > 0))))
     assert mm["codebook_usage"][0] == pytest.approx(len(np.unique(codes[:, 0])) / vq.num_codes)
+    # Actions with no gripper (stats that normalise every dimension): the gripper metric is
+    # absent rather than read off a continuous dimension.
+    six = compute_action_stats(np.random.default_rng(0).normal(0, 0.1, (500, 6)), mask=[True] * 6)
+    assert vqlib.gripper_dim_from_stats(six) is None
+    assert vqlib.gripper_dim_from_stats(compute_action_stats(np.zeros((4, 6)))) == 5  # default: the last
+    none = compute_metrics(vq, x, gripper_dim=None)
+    assert none["gripper_dim"] is None and none["gripper_sign_accuracy"] is None and none["l1"] == mm["l1"]
+    assert vqlib.format_gripper_accuracy(none).startswith("n/a")
 
 
 def test_save_load(fitted, chunks, tmp_path):

@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     if args.batch < 1 or args.chunk < 1:
         p.error(f"--batch and --chunk must be >= 1, got {args.batch} and {args.chunk}")
     from ecot_jax.fsutil import atomic_write_json
-    from ecot_jax.rollout import _device_name as device_name  # results.json's device string
+    from ecot_jax.parallel import device_name  # results.json's device string
     from ecot_jax.sim.tasks import get_suite
 
     known = get_suite(args.suite).scenes

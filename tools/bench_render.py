@@ -12,7 +12,6 @@ per (batch, size) and, with --json FILE, writes the rows as JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -123,11 +122,13 @@ def main(argv=None) -> int:
 
     import jax
 
+    from ecot_jax.fsutil import atomic_write_json
+    from ecot_jax.parallel import device_name
     from ecot_jax.sim.render import Renderer
 
     m, camera = load_model(args.scene, args.objects)
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform} {dev.device_kind} | jax {jax.__version__} | scene "
+    dev = device_name()
+    print(f"device: {dev} | jax {jax.__version__} | scene "
           f"{args.scene} | {m.ngeom} geoms", flush=True)
     pool_x, pool_m = random_poses(m, 64)
     rows = []
@@ -151,15 +152,12 @@ def main(argv=None) -> int:
             best, med = min(times), float(np.median(times))
             row = dict(batch=b, size=size, visible_geoms=n_vis, compile_s=round(compile_s, 2),
                        best_ms=round(best * 1e3, 3), median_ms=round(med * 1e3, 3),
-                       fps=round(b / best, 1), device=f"{dev.platform}:{dev.device_kind}")
+                       fps=round(b / best, 1), device=dev)
             rows.append(row)
             print(f"| {b} | {size} | {n_vis} | {compile_s:.1f} | {best * 1e3:.2f} | "
                   f"{med * 1e3:.2f} | {b / best:,.0f} |", flush=True)
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(rows, f, indent=1)
-        os.replace(tmp, args.json)
+        atomic_write_json(args.json, rows, indent=1)
     return 0
 
 

@@ -13,10 +13,8 @@ physics steps/s = control steps/s * substeps.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -25,6 +23,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ecot_jax.config import SimConfig  # noqa: E402
+from ecot_jax.fsutil import atomic_write_json  # noqa: E402
+from ecot_jax.parallel import device_name  # noqa: E402
 from bench_util import Compiles  # noqa: E402
 
 
@@ -128,8 +128,8 @@ def main(argv=None) -> int:
                 raise SystemExit(f"error: --disable {fl!r}: no such MuJoCo disable flag")
             env.mj_model.opt.disableflags |= int(getattr(mujoco.mjtDisableBit, name))
         env.mjx_model = mjx.put_model(env.mj_model, impl="jax")
-    dev = jax.devices()[0]
-    print(f"# {args.suite}/{scene} on {dev.platform} ({dev.device_kind}); ngeom {env.mj_model.ngeom}, "
+    dev = device_name()
+    print(f"# {args.suite}/{scene} on {dev}; ngeom {env.mj_model.ngeom}, "
           f"pairs {env.mj_model.npair}, nv {env.mj_model.nv}, substeps {env.substeps}, "
           f"solver {int(env.mj_model.opt.solver)} it {env.mj_model.opt.iterations} ls {env.mj_model.opt.ls_iterations}"
           f"{' ' + ' '.join(args.opt + args.disable) if args.opt or args.disable else ''}", flush=True)
@@ -141,14 +141,10 @@ def main(argv=None) -> int:
         print(f"{b:7d} {r['control_steps_per_s']:12.0f} {r['physics_steps_per_s']:12.0f} {r['compile_s']:9.1f}",
               flush=True)
     if args.json:
-        out = {"suite": args.suite, "scene": scene, "device": f"{dev.platform}:{dev.device_kind}",
+        out = {"suite": args.suite, "scene": scene, "device": dev,
                "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "expert": args.expert, "opts": args.opt, "disable": args.disable,
                "rows": rows}
-        d = os.path.dirname(os.path.abspath(args.json))
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, args.json)
+        atomic_write_json(args.json, out, indent=1)
     return 0
 
 

@@ -29,7 +29,6 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
           image_size: int, attention: str | None, data: str | None = None, recipe: str = "vla",
           profile: str | None = None, extra_sets: tuple[str, ...] = ()) -> dict:
     import jax
-    import jax.numpy as jnp
 
     from ecot_jax.config import load_config
     from ecot_jax.model.vla import count_params, model_flops_per_token

@@ -13,7 +13,6 @@ a run on top of the base (default variants: `restart` and `no_restart`).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -24,6 +23,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ecot_jax.config import Config, ConfigError, apply_override  # noqa: E402
+from ecot_jax.fsutil import atomic_write_json  # noqa: E402
+from ecot_jax.parallel import device_name  # noqa: E402
 from ecot_jax.tokenize import vq as vqlib  # noqa: E402
 
 DEFAULT_VARIANTS = ["restart:tokenizer.vq_dead_code_restart=true",
@@ -65,14 +66,13 @@ def main(argv=None) -> int:
 
     if args.data:
         chunks, stats, source = vqlib.load_training_chunks(args.data, base.data.chunk)
-        gripper_dim = vqlib._gripper_dim(stats)
+        gripper_dim = vqlib.gripper_dim_from_stats(stats)
         data_desc = f"{args.data} ({source} stats), {chunks.shape[0]} chunks"
     else:
         chunks = vqlib.synthetic_chunks(args.n, seed=args.seed, chunk_len=base.data.chunk)
         gripper_dim = -1
         data_desc = f"synthetic (seed {args.seed}), {chunks.shape[0]} chunks"
-    dev = jax.devices()[0]
-    print(f"device: {dev.platform} {dev.device_kind} x{jax.device_count()}; data: {data_desc}")
+    print(f"device: {device_name()} x{jax.device_count()}; data: {data_desc}")
 
     results = {}
     for name, cfg in configs:
@@ -100,16 +100,12 @@ def main(argv=None) -> int:
         usage = m["codebook_usage"]
         print(f"{name:>12}: held-out l1 {m['l1']:.4f}  mse {m['mse']:.5f}  usage L0 {usage[0]:.3f} "
               f"(min {min(usage):.3f})  perplexity L0 {m['perplexity'][0]:.1f}  gripper sign acc "
-              f"{m['gripper_sign_accuracy']:.4f}  train {m['train']['seconds']:.1f}s "
+              f"{vqlib.format_gripper_accuracy(m)}  train {m['train']['seconds']:.1f}s "
               f"({m['train']['steps_per_s']:.0f} steps/s)  enc/dec 4096: {enc_ms:.2f}/{dec_ms:.2f} ms",
               flush=True)
         print(f"{'':>12}  l1 per dim {np.round(m['l1_per_dim'], 4).tolist()}", flush=True)
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump({"device": f"{dev.platform} {dev.device_kind}", "data": data_desc, "results": results}, f,
-                      indent=1)
-        os.replace(tmp, args.json)
+        atomic_write_json(args.json, {"device": device_name(), "data": data_desc, "results": results}, indent=1)
     return 0
 
 

@@ -19,7 +19,7 @@ def table(res: dict, threshold: float) -> str:
     for s in splits:
         for r in res["splits"][s]["tasks"]:
             rows.setdefault(r["name"], {"scene": r["scene"], "instruction": r["instruction"]})[s] = r
-    out = [f"| scene | instruction | " + " | ".join(splits) + " |", "|---|---|" + "---:|" * len(splits)]
+    out = ["| scene | instruction | " + " | ".join(splits) + " |", "|---|---|" + "---:|" * len(splits)]
     for name, r in rows.items():
         cells = []
         for s in splits:

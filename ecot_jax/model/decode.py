@@ -25,11 +25,10 @@ max_new_tokens. Early tokens then read a fraction of the final cache; the result
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional, Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import flax.linen as nn
 
 from ecot_jax.config import ModelConfig

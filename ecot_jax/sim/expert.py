@@ -61,7 +61,6 @@ class Expert:
     def __init__(self, env: Env, noise: float = 0.05):
         self.env = env
         self.noise = float(noise)
-        ix = env.index
         cs = env.cs
         # point table: object bodies, then every part site used by a program
         self._bodies: list[int] = []
@@ -99,7 +98,6 @@ class Expert:
         return self._pt[key]
 
     def _points(self, d):
-        parts = []
         # order of insertion: keep a stable mapping by gathering both then indexing
         bx = d.xpos[self._body_ids] if len(self._bodies) else jnp.zeros((0, 3))
         sx = d.site_xpos[self._site_ids] if len(self._sites) else jnp.zeros((0, 3))
@@ -129,7 +127,7 @@ class Expert:
 
     def _compile(self, task: TaskSpec) -> _Ops:
         ops = _Ops()
-        env, cs, ix = self.env, self.env.cs, self.env.index
+        cs = self.env.cs
         ph = 0
         # A drawer that starts pulled out reaches the gripper's home height and sits next to
         # it: rise straight up first, or the first lateral move pushes the drawer shut.

@@ -326,8 +326,10 @@ class VQTokenizer:
     # -- training ----------------------------------------------------------------------
     @classmethod
     def fit(cls, chunks, cfg: TokenizerConfig, progress: bool = True,
-            stats: Optional[Mapping[str, Any]] = None, gripper_dim: int = -1) -> tuple["VQTokenizer", dict]:
-        """Train on normalised chunks [N, T, A]; returns (VQ, held-out metrics + training summary)."""
+            stats: Optional[Mapping[str, Any]] = None,
+            gripper_dim: Optional[int] = -1) -> tuple["VQTokenizer", dict]:
+        """Train on normalised chunks [N, T, A]; returns (VQ, held-out metrics + training summary).
+        `gripper_dim`: the action dimension whose sign is the gripper command (None: no gripper)."""
         _check_cfg(cfg)
         chunks = np.asarray(chunks, np.float32)
         if chunks.ndim != 3:
@@ -445,13 +447,13 @@ def _reconstruct_all(vq: VQTokenizer, chunks: np.ndarray):
     return np.concatenate(codes), np.concatenate(recs)
 
 
-def compute_metrics(vq: VQTokenizer, heldout_chunks, gripper_dim: int = -1) -> dict:
+def compute_metrics(vq: VQTokenizer, heldout_chunks, gripper_dim: Optional[int] = -1) -> dict:
     """Reconstruction and codebook metrics on normalised chunks [N, T, A].
 
     l1/mse: mean absolute/squared error in normalised units (overall, per dimension);
     codebook_usage: fraction of each level's codes used; perplexity: exp(entropy) of each
     level's code histogram; gripper_sign_accuracy: fraction of steps whose gripper sign
-    (> 0 = close) is reproduced.
+    (> 0 = close) is reproduced, None where the actions have no gripper (gripper_dim=None).
     """
     x = np.asarray(_check_chunks(heldout_chunks, vq.chunk_shape))
     if x.shape[0] == 0:
@@ -466,14 +468,14 @@ def compute_metrics(vq: VQTokenizer, heldout_chunks, gripper_dim: int = -1) -> d
         usage.append(float(np.mean(hist > 0)))
         nz = p[p > 0]
         perplexity.append(float(np.exp(-np.sum(nz * np.log(nz)))))
-    g = gripper_dim % x.shape[2]
+    g = None if gripper_dim is None else gripper_dim % x.shape[2]
     return {"n": int(x.shape[0]),
             "l1": float(np.mean(np.abs(err))), "mse": float(np.mean(err ** 2)),
             "l1_per_dim": np.mean(np.abs(err), axis=(0, 1)).tolist(),
             "mse_per_dim": np.mean(err ** 2, axis=(0, 1)).tolist(),
             "codebook_usage": usage, "perplexity": perplexity,
-            "gripper_dim": int(g),
-            "gripper_sign_accuracy": float(np.mean((rec[..., g] > 0) == (x[..., g] > 0)))}
+            "gripper_dim": None if g is None else int(g),
+            "gripper_sign_accuracy": None if g is None else float(np.mean((rec[..., g] > 0) == (x[..., g] > 0)))}
 
 
 def synthetic_chunks(n: int, seed: int = 0, chunk_len: int = 10, action_dim: int = 7,
@@ -501,10 +503,17 @@ def synthetic_chunks(n: int, seed: int = 0, chunk_len: int = 10, action_dim: int
 # --------------------------------------------------------------------------------------
 
 
-def _gripper_dim(stats: Mapping[str, Any]) -> int:
+def gripper_dim_from_stats(stats: Mapping[str, Any]) -> Optional[int]:
+    """The gripper's action dimension: the last one the stats leave unnormalised (its mask is
+    False: the gripper's -1/+1 command); None when every dimension is normalised (no gripper)."""
     mask = np.asarray((stats["action"] if "action" in stats else stats).get("mask", []), bool)
     off = np.flatnonzero(~mask)
-    return int(off[-1]) if off.size else -1
+    return int(off[-1]) if off.size else None
+
+
+def format_gripper_accuracy(metrics: Mapping[str, Any]) -> str:
+    acc = metrics.get("gripper_sign_accuracy")
+    return "n/a (no gripper dimension)" if acc is None else f"{acc:.4f}"
 
 
 def load_training_chunks(data: str, chunk: int):
@@ -578,7 +587,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     chunks, stats, source = load_training_chunks(data, cfg.data.chunk)
     if chunks.shape[0] < 2:
         raise UserError(f"--data {data}: only {chunks.shape[0]} chunks; need at least 2")
-    g = _gripper_dim(stats)
+    g = gripper_dim_from_stats(stats)
     vq, metrics = VQTokenizer.fit(chunks, cfg.tokenizer, progress=not args.no_progress, stats=stats,
                                   gripper_dim=g)
     metrics["data"] = {"path": os.path.abspath(data), "n_chunks": int(chunks.shape[0]),
@@ -587,7 +596,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     atomic_write_json(os.path.join(args.out, "action_stats.json"), _plain(stats), indent=1, newline=True)
     atomic_write_json(os.path.join(args.out, "metrics.json"), metrics, indent=1, newline=True)
     print(f"held-out l1 {metrics['l1']:.4f} mse {metrics['mse']:.5f} "
-          f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {metrics['gripper_sign_accuracy']:.4f} "
+          f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {format_gripper_accuracy(metrics)} "
           f"-> {args.out}")
     return 0
 
