@@ -13,7 +13,9 @@ failure after `sim.max_steps` steps. All tasks x seeds of a scene run as one bat
 environments (in waves of `--batch` when given), with one jitted policy call per query.
 
 Writes OUT/results.json (per split and task: successes and trials; per split: mean and
-standard error; timing), OUT/results.md, and with `--video K` K annotated episodes.
+standard error; timing), OUT/results.md, and with `--video K` K annotated episodes. Each
+finished wave goes to OUT/progress.jsonl as it ends; `--resume` continues an interrupted
+evaluation from it, to the results an uninterrupted run gives.
 
 Timing terms: a *decision* is one policy query (for checkpoints, 7 action tokens and, in
 reasoning mode, the reasoning before them); `decision_hz_batch1` is decisions per second for
@@ -403,11 +405,15 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
 
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
-             out: Optional[str] = None, progress: bool = True, batch1_timing: bool = True) -> dict:
+             out: Optional[str] = None, progress: bool = True, batch1_timing: bool = True,
+             resume: bool = False) -> dict:
     """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`.
 
-    `batch1_timing=False` skips the batch-1 latency measurement (and its decoder compilation):
-    the parallel evaluation's workers other than the first."""
+    Every finished wave is appended to `out`/progress.jsonl (`WaveJournal`); `resume=True`
+    skips the waves that an interrupted evaluation of the same policy and settings finished,
+    so its results equal an uninterrupted run's. `batch1_timing=False` skips the batch-1
+    latency measurement (and its decoder compilation): the parallel evaluation's workers other
+    than the first."""
     from tqdm import tqdm
 
     from ecot_jax.parallel import device_name
@@ -450,7 +456,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
         groups = task_groups([t for t in suite.tasks if t.name in wanted], ev.workers)
         if len(groups) > 1:
-            return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out, batch1_timing)
+            return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out, batch1_timing, resume)
     policy = None
     ckpt_info: dict = {"checkpoint": None, "step": None, "recipe": None, "mode": None}
     if policy_kind == "checkpoint":
@@ -469,6 +475,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
                                "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
                                "device": device_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "splits": {}}
+    journal = WaveJournal(out, _journal_key(cfg, results, splits, wanted), resume)
     total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
@@ -482,6 +489,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         per_task: dict[str, dict] = {}
         for scene in suite.scenes:
             waves = scene_waves(suite, scene, wanted, seeds, ev.batch)
+            names = [t.name for t in suite.tasks_in_scene(scene)]
+            for w0, tix, _ in waves:  # finished before an interruption: their results, as recorded
+                done = journal.done.get((split, scene, int(w0)))
+                if done is not None:
+                    _count(per_task, [names[int(i)] for i in tix], done)
+            waves = [w for w in waves if (split, scene, int(w[0])) not in journal.done]
             if not waves:
                 continue
             if scene not in runners:  # a new scene compiles: within a slot, until its first decision
@@ -509,11 +522,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                                        on_ready=slots.release)
                     if w0 == 0:
                         scene_ready_s[scene] = scene_ready_s.get(scene, 0.0) + t_scene - t_build + res["ready_s"]
-                    for ti, ok in zip(tix, res["success"]):
-                        name = runner.env.tasks[int(ti)].name
-                        rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
-                        rec["successes"] += int(ok)
-                        rec["trials"] += 1
+                    _count(per_task, [runner.env.tasks[int(ti)].name for ti in tix], res["success"])
+                    journal.add(split, scene, int(w0), res["success"])
                     total_decisions += res["timed_decisions"] * len(tix)
                     total_policy_time += res["policy_time"]
                     first_calls += res["first_call_s"]
@@ -537,9 +547,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                                     "episodes": trials, "tasks": dict(sorted(per_task.items()))}
         log.info("%s: success %.1f%% +/- %.1f (%d episodes)", split, 100 * p,
                  100 * results["splits"][split]["stderr"], trials)
+    journal.close()
     wall = time.perf_counter() - t_start
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9),
               "setup_s": t_start - t_setup, "scene_s": scene_s, "scene_ready_s": scene_ready_s}
+    if journal.resumed:
+        timing["resumed_episodes"] = journal.resumed  # recorded before the interruption: not timed here
     if slots.active:
         timing["compile_slots"] = slots.n
         timing["compile_wait_s"] = compile_wait_s
@@ -563,6 +576,91 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         _write_videos(out, *rec, policy=policy)
     log.info("results in %s", out)
     return results
+
+
+def _count(per_task: dict, task_names: list[str], success) -> None:
+    for name, ok in zip(task_names, success):
+        rec = per_task.setdefault(name, {"successes": 0, "trials": 0})
+        rec["successes"] += int(ok)
+        rec["trials"] += 1
+
+
+JOURNAL_FILE = "progress.jsonl"
+
+
+def _journal_key(cfg: Config, results: dict, splits, wanted) -> dict:
+    """What an evaluation's per-wave results depend on: a journal written under another key
+    cannot be resumed."""
+    ev = cfg.eval
+    return {"suite": results["suite"], "policy": results["policy"], "checkpoint": results["checkpoint"],
+            "step": results["step"], "mode": results["mode"], "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
+            "splits": list(splits), "tasks": sorted(wanted), "batch": int(ev.batch),
+            "max_new_tokens": int(ev.max_new_tokens), "temperature": float(ev.temperature),
+            "rng_seed": int(cfg.train.seed), "sim": json.loads(json.dumps(dataclasses.asdict(cfg.sim)))}
+
+
+class WaveJournal:
+    """OUT/progress.jsonl: a header line (the evaluation's key) and one line per finished wave
+    (split, scene, wave offset, per-episode success), each flushed and fsynced as it is
+    written, so that an evaluation stopped at any moment loses at most the waves in progress.
+    A wave's results depend only on its tasks, seeds, split and offset (each wave is seeded by
+    its own offset), so skipping the recorded waves gives an uninterrupted run's results. A
+    torn last line (a crash mid-write) is ignored. Without `resume`, an old journal is replaced."""
+
+    def __init__(self, out: str, key: dict, resume: bool):
+        self.path = os.path.join(out, JOURNAL_FILE)
+        self.done: dict[tuple[str, str, int], list[bool]] = {}
+        self.resumed = 0
+        if resume and os.path.exists(self.path):
+            self._load(key)
+        else:
+            if resume:
+                log.info("--resume: no %s in %s; evaluating from the start", JOURNAL_FILE, out)
+            from ecot_jax.fsutil import atomic_write_text
+
+            atomic_write_text(self.path, json.dumps({"key": key}) + "\n")
+        self._f = open(self.path, "a")
+
+    def _load(self, key: dict) -> None:
+        with open(self.path) as f:
+            lines = f.read().split("\n")
+        try:
+            old = json.loads(lines[0])["key"]
+        except (ValueError, KeyError, TypeError):
+            raise UserError(f"--resume: {self.path} is not an evaluation journal; remove it or run without --resume") from None
+        if old != key:
+            diff = sorted(k for k in set(old) | set(key) if old.get(k) != key.get(k))
+            raise UserError(f"--resume: {self.path} was written by an evaluation with other settings "
+                            f"({', '.join(f'{k}: {old.get(k)!r} there, {key.get(k)!r} now' for k in diff)}); "
+                            "resume with the same arguments, or run without --resume to start again")
+        body = [ln for ln in lines[1:] if ln.strip()]
+        for i, ln in enumerate(body):
+            try:
+                r = json.loads(ln)
+                wave, success = (str(r["split"]), str(r["scene"]), int(r["w0"])), [bool(x) for x in r["success"]]
+            except (ValueError, KeyError, TypeError):
+                if i == len(body) - 1:  # torn by an interruption mid-write: that wave runs again
+                    break
+                raise UserError(f"--resume: {self.path} line {i + 2} is corrupt; run without --resume to start again") from None
+            self.done[wave] = success
+        self.resumed = sum(len(s) for s in self.done.values())
+        if self.done:
+            log.info("--resume: %d waves (%d episodes) already evaluated in %s", len(self.done), self.resumed, self.path)
+        if lines[-1].strip():  # a torn last line: cut it off before appending after it
+            from ecot_jax.fsutil import atomic_write_text
+
+            atomic_write_text(self.path, "\n".join([lines[0]] + [json.dumps({"split": k[0], "scene": k[1], "w0": k[2], "success": v})
+                                                                 for k, v in self.done.items()]) + "\n")
+
+    def add(self, split: str, scene: str, w0: int, success) -> None:
+        s = [bool(x) for x in np.asarray(success)]
+        self._f.write(json.dumps({"split": split, "scene": scene, "w0": int(w0), "success": s}) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self.done[(split, scene, int(w0))] = s
+
+    def close(self) -> None:
+        self._f.close()
 
 
 def scene_waves(suite, scene: str, wanted, seeds: np.ndarray, batch: int = 0):
@@ -664,7 +762,7 @@ class _Prewarm:
 
 
 def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, ckpt: Optional[str],
-                       out: Optional[str], batch1_timing: bool = True) -> dict:
+                       out: Optional[str], batch1_timing: bool = True, resume: bool = False) -> dict:
     """Evaluate scene groups in separate processes (sharing the device) and merge their results.
 
     Each worker compiles its scenes' programs on its own CPU core, which is what dominates a
@@ -695,7 +793,8 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
             yaml.safe_dump(d, f, sort_keys=False)
         parts.append(os.path.join(parts_dir, f"k{k:02d}"))
         cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
-                     "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else []))
+                     "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else [])
+                    + (["--resume"] if resume else []))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
     prewarm = None
     if policy_kind == "checkpoint" and cfg.eval.prewarm and _Prewarm.wanted():
@@ -978,6 +1077,8 @@ def build_parser():
     p.add_argument("--video", type=int, default=None, metavar="K", help="write K annotated episodes as GIFs")
     p.add_argument("--workers", type=int, default=None,
                    help="processes to spread the scenes over (default eval.workers = 1)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted evaluation in --out: skip the waves its progress.jsonl records")
     p.add_argument("--no-batch1-timing", action="store_true", help=argparse.SUPPRESS)  # parallel workers 1..N-1
     return p
 
@@ -1007,7 +1108,7 @@ def main(argv=None):
     if out is None:
         cfg = cfg.replace(out=None)
     results = evaluate(cfg, policy_kind=args.policy, checkpoint=args.checkpoint, out=out,
-                       batch1_timing=not args.no_batch1_timing)
+                       batch1_timing=not args.no_batch1_timing, resume=args.resume)
     for split, r in results["splits"].items():
         print(f"{split:12s} success {100 * r['mean']:5.1f}% +/- {100 * r['stderr']:.1f}  ({r['episodes']} episodes)")
     return 0

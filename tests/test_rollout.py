@@ -174,6 +174,47 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     assert 0 < ready < total
     with open(tmp_path / "b" / "results.json") as f:
         assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
+    # --resume after a finished evaluation: every wave is in its journal, nothing runs again
+    from ecot_jax.cli import UserError
+
+    c = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "b"), progress=False,
+                 batch1_timing=False, resume=True)
+    assert c["splits"] == b["splits"] and c["timing"]["resumed_episodes"] == 4 and c["timing"]["episodes"] == 0
+    # ... and a journal of other settings is not resumed
+    with pytest.raises(UserError, match="other settings .*seeds: 2 there, 3 now"):
+        evaluate(_cfg(["sim.max_steps=20", "eval.mode=direct", "eval.seeds=3"]), policy_kind="checkpoint",
+                 checkpoint=run, out=str(tmp_path / "b"), progress=False, resume=True)
+
+
+def test_resume_skips_recorded_waves(tmp_path):
+    """An interrupted evaluation resumes from its journal: the recorded waves keep their results
+    (here a made-up success that a no-op policy cannot score) and are not run again; a torn last
+    line (an interruption mid-write) is dropped and its wave runs."""
+    from ecot_jax.cli import UserError
+    from ecot_jax.rollout import JOURNAL_FILE, WaveJournal, _journal_key, evaluate
+
+    cfg = _cfg(["sim.max_steps=10", "eval.batch=2"])  # two waves: one per task, seeds 0 and 1
+    key = _journal_key(cfg, {"suite": "core", "policy": "noop", "checkpoint": None, "step": None, "mode": None},
+                       ("standard",), set(SCENE_TASKS))
+    journal = tmp_path / JOURNAL_FILE
+    journal.write_text(json.dumps({"key": key}) + "\n"
+                       + json.dumps({"split": "standard", "scene": "kitchen_stove", "w0": 0, "success": [True, False]})
+                       + "\n" + '{"split": "standard", "scene": "kitchen_stove", "w0": 2, "succ')
+    res = evaluate(cfg, policy_kind="noop", out=str(tmp_path), progress=False, batch1_timing=False, resume=True)
+    tasks = res["splits"]["standard"]["tasks"]
+    assert tasks[SCENE_TASKS[0]] == {"successes": 1, "trials": 2}  # from the journal
+    assert tasks[SCENE_TASKS[1]] == {"successes": 0, "trials": 2}  # run now
+    assert res["timing"]["resumed_episodes"] == 2 and res["timing"]["episodes"] == 2
+    lines = [json.loads(ln) for ln in journal.read_text().splitlines()]
+    assert lines[0] == {"key": key} and [(r["w0"], r["success"]) for r in lines[1:]] == [(0, [True, False]),
+                                                                                       (2, [False, False])]
+    # without --resume the journal starts again; a journal that is not one is refused
+    fresh = WaveJournal(str(tmp_path), key, resume=False)
+    fresh.close()
+    assert fresh.done == {} and journal.read_text() == json.dumps({"key": key}) + "\n"
+    journal.write_text("not json\n")
+    with pytest.raises(UserError, match="not an evaluation journal"):
+        evaluate(cfg, policy_kind="noop", out=str(tmp_path), progress=False, batch1_timing=False, resume=True)
 
 
 def test_warm_policy_compiles_what_the_waves_need(ecot_ckpt):
