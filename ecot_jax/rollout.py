@@ -42,6 +42,7 @@ import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
 from ecot_jax.config import SPLITS, Config, ConfigError
+from ecot_jax.fsutil import atomic_write_text
 
 log = logging.getLogger("ecot_jax.rollout")
 
@@ -490,11 +491,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         for scene in suite.scenes:
             waves = scene_waves(suite, scene, wanted, seeds, ev.batch)
             names = [t.name for t in suite.tasks_in_scene(scene)]
-            for w0, tix, _ in waves:  # finished before an interruption: their results, as recorded
-                done = journal.done.get((split, scene, int(w0)))
-                if done is not None:
-                    _count(per_task, [names[int(i)] for i in tix], done)
-            waves = [w for w in waves if (split, scene, int(w[0])) not in journal.done]
+            todo = []
+            for w in waves:  # those finished before an interruption count as recorded
+                done = journal.done.get((split, scene, int(w[0])))
+                if done is None:
+                    todo.append(w)
+                else:
+                    _count(per_task, [names[int(i)] for i in w[1]], done)
+            waves = todo
             if not waves:
                 continue
             if scene not in runners:  # a new scene compiles: within a slot, until its first decision
@@ -616,10 +620,12 @@ class WaveJournal:
         else:
             if resume:
                 log.info("--resume: no %s in %s; evaluating from the start", JOURNAL_FILE, out)
-            from ecot_jax.fsutil import atomic_write_text
-
             atomic_write_text(self.path, json.dumps({"key": key}) + "\n")
         self._f = open(self.path, "a")
+
+    @staticmethod
+    def _line(wave: tuple[str, str, int], success: list[bool]) -> str:
+        return json.dumps({"split": wave[0], "scene": wave[1], "w0": wave[2], "success": success}) + "\n"
 
     def _load(self, key: dict) -> None:
         with open(self.path) as f:
@@ -647,17 +653,14 @@ class WaveJournal:
         if self.done:
             log.info("--resume: %d waves (%d episodes) already evaluated in %s", len(self.done), self.resumed, self.path)
         if lines[-1].strip():  # a torn last line: cut it off before appending after it
-            from ecot_jax.fsutil import atomic_write_text
-
-            atomic_write_text(self.path, "\n".join([lines[0]] + [json.dumps({"split": k[0], "scene": k[1], "w0": k[2], "success": v})
-                                                                 for k, v in self.done.items()]) + "\n")
+            atomic_write_text(self.path, lines[0] + "\n" + "".join(self._line(k, v) for k, v in self.done.items()))
 
     def add(self, split: str, scene: str, w0: int, success) -> None:
-        s = [bool(x) for x in np.asarray(success)]
-        self._f.write(json.dumps({"split": split, "scene": scene, "w0": int(w0), "success": s}) + "\n")
+        wave, s = (split, scene, int(w0)), [bool(x) for x in np.asarray(success)]
+        self._f.write(self._line(wave, s))
         self._f.flush()
         os.fsync(self._f.fileno())
-        self.done[(split, scene, int(w0))] = s
+        self.done[wave] = s
 
     def close(self) -> None:
         self._f.close()
@@ -963,8 +966,6 @@ def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint", po
 
 
 def _write_results(out: str, results: dict) -> None:
-    from ecot_jax.fsutil import atomic_write_text
-
     atomic_write_text(os.path.join(out, "results.json"), json.dumps(results, indent=1, default=float))
     lines = [f"# Rollout results: {results.get('policy')} on {results['suite']}", ""]
     seeds = f"seeds {results['seed_start']}..{results['seed_start'] + results['seeds'] - 1}"
