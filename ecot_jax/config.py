@@ -175,7 +175,7 @@ class EvalConfig:
 
     seeds: int = 50
     seed_start: int = 0
-    split: str = "standard"  # standard | perturb | distractors | all
+    split: str = "standard"  # standard | perturb | distractors | all | a comma-separated list of splits
     mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
     batch: int = 0  # environments per wave; 0 -> all at once
     workers: int = 1  # processes the scenes are spread over (they compile side by side)
@@ -386,8 +386,23 @@ _FRACTIONS = {"train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay
               "tokenizer.vq_holdout": (0.0, 1.0, False)}
 _CHOICES = {"sim.split": SPLITS, "sim.expert_labels": ("executed", "clean"),
             "tokenizer.action": ("vq", "bins"), "tokenizer.vq_commit_to": ("each_level", "final"),
-            "train.schedule": ("cosine", "constant"),
-            "eval.split": SPLITS + ("all",)}
+            "train.schedule": ("cosine", "constant")}
+
+
+def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
+    """The splits that `value` names: one split, `all` (the three), or a comma-separated list
+    (e.g. `standard,perturb`), in the order given, each once. ConfigError names a bad one."""
+    if str(value).strip() == "all":
+        return SPLITS
+    names = [p.strip() for p in str(value).split(",")]
+    out: list[str] = []
+    for n in names:
+        if n not in SPLITS:
+            raise ConfigError(f"{key}={value!r}: {n!r} is not a split; valid: {', '.join(SPLITS)}, all, or a "
+                              "comma-separated list such as standard,perturb" + _nearest_hint(n, SPLITS + ("all",)))
+        if n not in out:
+            out.append(n)
+    return tuple(out)
 
 
 def _get(cfg: Config, key: str) -> Any:
@@ -428,6 +443,7 @@ def check_values(cfg: Config) -> None:
         v = _get(cfg, key)
         if v not in valid:
             raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
+    parse_splits(cfg.eval.split)
     if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
         raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
                           f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")

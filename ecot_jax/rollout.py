@@ -15,7 +15,9 @@ environments (in waves of `--batch` when given), with one jitted policy call per
 Writes OUT/results.json (per split and task: successes and trials; per split: mean and
 standard error; timing), OUT/results.md, and with `--video K` K annotated episodes. Each
 finished wave goes to OUT/progress.jsonl as it ends; `--resume` continues an interrupted
-evaluation from it, to the results an uninterrupted run gives.
+evaluation from it, to the results an uninterrupted run gives (a finished one: nothing reruns;
+more splits than before: only the new splits run). `--split` takes one split, `all`, or a
+comma-separated list.
 
 Timing terms: a *decision* is one policy query (for checkpoints, 7 action tokens and, in
 reasoning mode, the reasoning before them); `decision_hz_batch1` is decisions per second for
@@ -41,7 +43,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import SPLITS, Config, ConfigError
+from ecot_jax.config import Config, ConfigError, parse_splits
 from ecot_jax.fsutil import atomic_write_text
 
 log = logging.getLogger("ecot_jax.rollout")
@@ -407,12 +409,14 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
              out: Optional[str] = None, progress: bool = True, batch1_timing: bool = True,
-             resume: bool = False) -> dict:
+             resume: bool | str = False) -> dict:
     """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`.
 
     Every finished wave is appended to `out`/progress.jsonl (`WaveJournal`); `resume=True`
     skips the waves that an interrupted evaluation of the same policy and settings finished,
-    so its results equal an uninterrupted run's. `batch1_timing=False` skips the batch-1
+    so its results equal an uninterrupted run's, and one that finished returns its results.json
+    untouched; `resume="auto"` does so only if the journal's settings match (else it starts
+    over: the sweep's re-runs). `batch1_timing=False` skips the batch-1
     latency measurement (and its decoder compilation): the parallel evaluation's workers other
     than the first."""
     from tqdm import tqdm
@@ -422,10 +426,10 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
 
     t_setup = time.perf_counter()
     ev = cfg.eval
-    splits = SPLITS if ev.split == "all" else (ev.split,)
-    for s in splits:
-        if s not in SPLITS:
-            raise UserError(f"--split {s!r}: valid splits are {', '.join(SPLITS)} or all")
+    try:
+        splits = parse_splits(ev.split, "--split (eval.split)")
+    except ConfigError as e:
+        raise UserError(str(e)) from None
     if ev.workers < 1:
         raise UserError(f"eval.workers={ev.workers} must be >= 1")
     for name, v, lo in (("--seeds (eval.seeds)", ev.seeds, 1), ("--batch (eval.batch)", ev.batch, 0),
@@ -476,7 +480,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     results: dict[str, Any] = {"suite": suite.name, "policy": policy_kind, **ckpt_info,
                                "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
                                "device": device_name(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "splits": {}}
-    journal = WaveJournal(out, _journal_key(cfg, results, splits, wanted), resume)
+    journal = WaveJournal(out, _journal_key(cfg, results, wanted), resume)
+    if journal.finished == list(splits) and os.path.exists(os.path.join(out, "results.json")):
+        log.info("--resume: %s finished already (%s): nothing to evaluate", out, ", ".join(splits))
+        journal.close()
+        with open(os.path.join(out, "results.json")) as f:
+            return json.load(f)
     total_decisions, total_policy_time, all_tokens, n_episodes, first_calls = 0, 0.0, [], 0, 0.0
     videos_left = ev.video
     video_records = []
@@ -551,7 +560,6 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                                     "episodes": trials, "tasks": dict(sorted(per_task.items()))}
         log.info("%s: success %.1f%% +/- %.1f (%d episodes)", split, 100 * p,
                  100 * results["splits"][split]["stderr"], trials)
-    journal.close()
     wall = time.perf_counter() - t_start
     timing = {"wall_time_s": wall, "episodes": n_episodes, "episodes_per_min": 60 * n_episodes / max(wall, 1e-9),
               "setup_s": t_start - t_setup, "scene_s": scene_s, "scene_ready_s": scene_ready_s}
@@ -566,6 +574,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     timing["actions_per_decision"] = chunk
     if sample is not None:
         _save_sample(out, sample)
+    else:  # a resumed evaluation whose waves all ran before: their saved sample
+        sample = _load_sample(out)
     if batch1_timing and policy is not None:
         timing.update(policy_timing(policy, cfg, sample))
     elif batch1_timing:  # the closed-loop expert reads the simulator's state, not an image
@@ -578,6 +588,7 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     _write_results(out, results)
     for rec in video_records:
         _write_videos(out, *rec, policy=policy)
+    journal.finish(list(splits))
     log.info("results in %s", out)
     return results
 
@@ -592,13 +603,14 @@ def _count(per_task: dict, task_names: list[str], success) -> None:
 JOURNAL_FILE = "progress.jsonl"
 
 
-def _journal_key(cfg: Config, results: dict, splits, wanted) -> dict:
+def _journal_key(cfg: Config, results: dict, wanted) -> dict:
     """What an evaluation's per-wave results depend on: a journal written under another key
-    cannot be resumed."""
+    cannot be resumed. The splits are not part of it (each wave's line names its split), so an
+    evaluation of other splits resumes the waves of the splits the two share."""
     ev = cfg.eval
     return {"suite": results["suite"], "policy": results["policy"], "checkpoint": results["checkpoint"],
             "step": results["step"], "mode": results["mode"], "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
-            "splits": list(splits), "tasks": sorted(wanted), "batch": int(ev.batch),
+            "tasks": sorted(wanted), "batch": int(ev.batch),
             "max_new_tokens": int(ev.max_new_tokens), "temperature": float(ev.temperature),
             "rng_seed": int(cfg.train.seed), "sim": json.loads(json.dumps(dataclasses.asdict(cfg.sim)))}
 
@@ -609,17 +621,22 @@ class WaveJournal:
     written, so that an evaluation stopped at any moment loses at most the waves in progress.
     A wave's results depend only on its tasks, seeds, split and offset (each wave is seeded by
     its own offset), so skipping the recorded waves gives an uninterrupted run's results. A
-    torn last line (a crash mid-write) is ignored. Without `resume`, an old journal is replaced."""
+    torn last line (a crash mid-write) is ignored. Once results.json is written, a last line
+    `{"finished": [splits]}` says so (`finished`), and resuming that evaluation reruns nothing.
 
-    def __init__(self, out: str, key: dict, resume: bool):
+    `resume`: False replaces an old journal; True resumes it and refuses (UserError) one
+    written with other settings; "auto" (the sweep's) resumes it if its settings match and
+    otherwise starts over."""
+
+    def __init__(self, out: str, key: dict, resume: bool | str):
         self.path = os.path.join(out, JOURNAL_FILE)
         self.done: dict[tuple[str, str, int], list[bool]] = {}
         self.resumed = 0
-        if resume and os.path.exists(self.path):
-            self._load(key)
-        else:
-            if resume:
+        self.finished: Optional[list[str]] = None  # the splits of a finished evaluation: its last line
+        if not (resume and os.path.exists(self.path) and self._load(key, strict=resume != "auto")):
+            if resume is True:
                 log.info("--resume: no %s in %s; evaluating from the start", JOURNAL_FILE, out)
+            self.done, self.finished = {}, None  # (a journal read in part, then found unusable)
             atomic_write_text(self.path, json.dumps({"key": key}) + "\n")
         self._f = open(self.path, "a")
 
@@ -627,43 +644,71 @@ class WaveJournal:
     def _line(wave: tuple[str, str, int], success: list[bool]) -> str:
         return json.dumps({"split": wave[0], "scene": wave[1], "w0": wave[2], "success": success}) + "\n"
 
-    def _load(self, key: dict) -> None:
+    def _load(self, key: dict, strict: bool) -> bool:
+        """Read the journal's waves; False (start over) if it is another evaluation's and not
+        `strict`, which raises UserError instead."""
         with open(self.path) as f:
             lines = f.read().split("\n")
         try:
-            old = json.loads(lines[0])["key"]
+            old = dict(json.loads(lines[0])["key"])
         except (ValueError, KeyError, TypeError):
+            if not strict:
+                return False
             raise UserError(f"--resume: {self.path} is not an evaluation journal; remove it or run without --resume") from None
+        old.pop("splits", None)  # journals before the splits left the key: their lines name the split
         if old != key:
             diff = sorted(k for k in set(old) | set(key) if old.get(k) != key.get(k))
+            what = ", ".join(f"{k}: {old.get(k)!r} there, {key.get(k)!r} now" for k in diff)
+            if not strict:
+                log.info("%s was written by an evaluation with other settings (%s): evaluating from the start",
+                         self.path, ", ".join(diff))
+                return False
             raise UserError(f"--resume: {self.path} was written by an evaluation with other settings "
-                            f"({', '.join(f'{k}: {old.get(k)!r} there, {key.get(k)!r} now' for k in diff)}); "
-                            "resume with the same arguments, or run without --resume to start again")
+                            f"({what}); resume with the same arguments, or run without --resume to start again")
         body = [ln for ln in lines[1:] if ln.strip()]
+        finished = None
         for i, ln in enumerate(body):
             try:
                 r = json.loads(ln)
+                if "finished" in r:
+                    finished = [str(x) for x in r["finished"]]
+                    continue
                 wave, success = (str(r["split"]), str(r["scene"]), int(r["w0"])), [bool(x) for x in r["success"]]
             except (ValueError, KeyError, TypeError):
                 if i == len(body) - 1:  # torn by an interruption mid-write: that wave runs again
                     break
+                if not strict:
+                    return False
                 raise UserError(f"--resume: {self.path} line {i + 2} is corrupt; run without --resume to start again") from None
             self.done[wave] = success
+            finished = None  # waves after a finished line: another evaluation of more splits began
+        self.finished = finished
         self.resumed = sum(len(s) for s in self.done.values())
         if self.done:
             log.info("--resume: %d waves (%d episodes) already evaluated in %s", len(self.done), self.resumed, self.path)
         if lines[-1].strip():  # a torn last line: cut it off before appending after it
             atomic_write_text(self.path, lines[0] + "\n" + "".join(self._line(k, v) for k, v in self.done.items()))
+        return True
+
+    def _write(self, line: str) -> None:
+        self._f.write(line)
+        self._f.flush()
+        os.fsync(self._f.fileno())
 
     def add(self, split: str, scene: str, w0: int, success) -> None:
         wave, s = (split, scene, int(w0)), [bool(x) for x in np.asarray(success)]
-        self._f.write(self._line(wave, s))
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        self._write(self._line(wave, s))
         self.done[wave] = s
 
+    def finish(self, splits: list[str]) -> None:
+        """Record that the evaluation of `splits` wrote its results, and close the journal."""
+        self._write(json.dumps({"finished": list(splits)}) + "\n")
+        self.finished = list(splits)
+        self.close()
+
     def close(self) -> None:
-        self._f.close()
+        if not self._f.closed:
+            self._f.close()
 
 
 def scene_waves(suite, scene: str, wanted, seeds: np.ndarray, batch: int = 0):
@@ -765,7 +810,7 @@ class _Prewarm:
 
 
 def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, ckpt: Optional[str],
-                       out: Optional[str], batch1_timing: bool = True, resume: bool = False) -> dict:
+                       out: Optional[str], batch1_timing: bool = True, resume: bool | str = False) -> dict:
     """Evaluate scene groups in separate processes (sharing the device) and merge their results.
 
     Each worker compiles its scenes' programs on its own CPU core, which is what dominates a
@@ -797,7 +842,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         parts.append(os.path.join(parts_dir, f"k{k:02d}"))
         cmds.append([sys.executable, "-m", "ecot_jax.rollout", "--config", cfg_path, "--policy", policy_kind,
                      "--out", parts[-1], "--no-batch1-timing"] + (["--checkpoint", ckpt] if ckpt else [])
-                    + (["--resume"] if resume else []))
+                    + ({True: ["--resume"], "auto": ["--resume-if-same"]}.get(resume, [])))
         log.info("worker %d: %d tasks -> %s", k, len(names), parts[-1])
     prewarm = None
     if policy_kind == "checkpoint" and cfg.eval.prewarm and _Prewarm.wanted():
@@ -812,6 +857,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
 
     slot_dir = os.path.join(parts_dir, "slots")  # the workers' compile slots (eval.compile_slots)
     os.makedirs(slot_dir, exist_ok=True)
+    before = [_read_bytes(os.path.join(part, "results.json")) for part in parts] if resume else None
     failed = run_all(cmds, stdout=subprocess.DEVNULL, on_start=prewarm.start if prewarm else None,
                      env=dict(os.environ, **{SLOTS_ENV: slot_dir}))
     wall = time.perf_counter() - t0
@@ -819,6 +865,14 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         prewarm.finish()
     if failed:
         raise UserError("evaluation worker(s) failed: " + "; ".join(failed))
+    final = os.path.join(out, "results.json")
+    if before is not None and None not in before and os.path.exists(final) and before == [
+            _read_bytes(os.path.join(part, "results.json")) for part in parts]:
+        # every worker's part had finished already (each returned its results untouched)
+        log.info("--resume: %s finished already: nothing to evaluate", out)
+        shutil.rmtree(slot_dir, ignore_errors=True)
+        with open(final) as f:
+            return json.load(f)
     parts_res = []
     for part in parts:
         with open(os.path.join(part, "results.json")) as f:
@@ -839,9 +893,19 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
         vdst = os.path.join(out, "videos")
         shutil.rmtree(vdst, ignore_errors=True)
         os.replace(vsrc, vdst)
-    shutil.rmtree(parts_dir, ignore_errors=True)
+    # the parts' journals and results stay (small), so that --resume of this finished evaluation
+    # reruns nothing; the next evaluation without --resume replaces them
+    shutil.rmtree(slot_dir, ignore_errors=True)
     log.info("results of %d workers in %s", len(parts), out)
     return results
+
+
+def _read_bytes(path: str) -> Optional[bytes]:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        return None
 
 
 def _compile_slots(n: int):
@@ -1070,7 +1134,8 @@ def build_parser():
     p.add_argument("--suite", default=None, help="task suite (default: the checkpoint's sim.suite, else sim.suite)")
     p.add_argument("--seeds", type=int, default=None, help="trials per task (default eval.seeds = 50)")
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default 0)")
-    p.add_argument("--split", default=None, help="standard | perturb | distractors | all")
+    p.add_argument("--split", default=None,
+                   help="standard | perturb | distractors | all, or a comma-separated list (standard,perturb)")
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="task names (default: all)")
     p.add_argument("--mode", default=None, help="direct | reason | thinking:N (default: the recipe's own)")
     p.add_argument("--policy", default="checkpoint", choices=("checkpoint", "expert", "noop"))
@@ -1081,6 +1146,8 @@ def build_parser():
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted evaluation in --out: skip the waves its progress.jsonl records")
     p.add_argument("--no-batch1-timing", action="store_true", help=argparse.SUPPRESS)  # parallel workers 1..N-1
+    # a sweep's parallel workers: resume a journal of the same settings, else start over
+    p.add_argument("--resume-if-same", action="store_true", help=argparse.SUPPRESS)
     return p
 
 
@@ -1109,7 +1176,8 @@ def main(argv=None):
     if out is None:
         cfg = cfg.replace(out=None)
     results = evaluate(cfg, policy_kind=args.policy, checkpoint=args.checkpoint, out=out,
-                       batch1_timing=not args.no_batch1_timing, resume=args.resume)
+                       batch1_timing=not args.no_batch1_timing,
+                       resume="auto" if args.resume_if_same and not args.resume else args.resume)
     for split, r in results["splits"].items():
         print(f"{split:12s} success {100 * r['mean']:5.1f}% +/- {100 * r['stderr']:.1f}  ({r['episodes']} episodes)")
     return 0

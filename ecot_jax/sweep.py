@@ -23,7 +23,7 @@ An experiment file:
 Each run trains (`ecot_jax.train.train`) into OUT/runs/NAME and is then evaluated for each of
 its modes and the listed splits into OUT/runs/NAME/eval_MODE. A run whose outputs exist is
 skipped, so an interrupted sweep resumes where it stopped (a half-trained run resumes from
-its checkpoint). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
+its checkpoint, a half-evaluated one from its evaluation's journal, `rollout --resume`). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
 given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the runs
 share every visible device: one trains at a time, with the device to itself, while up to N-1
 finished runs are evaluated beside it (evaluation is mostly the host's work). A run that fails
@@ -280,7 +280,7 @@ def estimate(plan: dict) -> list[dict]:
 
 def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
     ev = plan["eval"]
-    sets = [f"eval.mode={mode}", "eval.split=all" if len(plan["splits"]) == 3 else f"eval.split={plan['splits'][0]}"]
+    sets = [f"eval.mode={mode}", "eval.split=" + ",".join(plan["splits"])]
     for k in ("seeds", "seed_start", "batch", "video", "max_new_tokens", "workers"):
         if k in ev:
             sets.append(f"eval.{k}={ev[k]}")
@@ -349,19 +349,9 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
             log.info("[%s] %s evaluated already: skipping", run["name"], mode)
         else:
             did_work = True
-            splits = plan["splits"]
-            merged = None
-            for split in (splits if len(splits) not in (1, 3) else [None]):
-                c = ecfg if split is None else ecfg.replace(eval=dataclasses.replace(ecfg.eval, split=split))
-                res = evaluate(c, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False,
-                               batch1_timing=batch1_timing)
-                if merged is None:
-                    merged = res
-                else:
-                    merged["splits"].update(res["splits"])
-            from ecot_jax.rollout import _write_results
-
-            _write_results(eval_dir, merged)
+            # an evaluation interrupted earlier (same settings) resumes from its journal
+            evaluate(ecfg, policy_kind="checkpoint", checkpoint=run_dir, out=eval_dir, progress=False,
+                     batch1_timing=batch1_timing, resume="auto")
         with open(res_file) as f:
             evals[mode] = json.load(f)
     rec_file = os.path.join(run_dir, "sweep_record.json")

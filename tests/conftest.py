@@ -36,7 +36,8 @@ def write_synthetic_dataset(path: str, episodes_per_task: int = 2, steps: int = 
     Four tasks, each with its own image colour and its own constant motion (so each task's
     10-step chunks are the same until the episode's last 9 steps, whose padded chunks the
     image's step-dependent band tells apart); every step carries a reasoning record (one step
-    per task left without, to exercise the "no reasoning" paths).
+    per task left without, to exercise the "no reasoning" paths). A nonzero `seed` turns each
+    task's motion a little (a different dataset of the same kind); seed 0 is the one above.
     """
     import numpy as np
 
@@ -50,6 +51,8 @@ def write_synthetic_dataset(path: str, episodes_per_task: int = 2, steps: int = 
              ("put the ketchup in the basket", (200, 200, 40), [0.3, 0.3, 0.3])]
     w = DatasetWriter(path, image_size=image_size, overwrite=True)
     for ti, (instr, colour, direction) in enumerate(tasks):
+        if seed:
+            direction = list(np.asarray(direction) + rng.uniform(-0.2, 0.2, 3))
         for d in range(episodes_per_task):
             img = np.zeros((steps, image_size, image_size, 3), np.uint8)
             img[:] = colour

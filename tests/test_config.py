@@ -94,6 +94,7 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     ("tokenizer.vq_holdout=1", "tokenizer.vq_holdout=1.0 must lie in [0, 1)"),
     ("sim.expert_labels=noisy", "valid: executed, clean"),
     ("sim.split=standrd", "(nearest: standard)"),
+    ("eval.split=standard,perturbed", "'perturbed' is not a split; valid: standard, perturb, distractors, all"),
     ("sim.physics_dt=0.03", "into whole substeps"),
     ("sim.control_hz=0", "sim.control_hz=0 must be >= 1"),
     ("sim.image_size=100", "multiple of model.patch=16"),
@@ -111,6 +112,14 @@ def test_out_of_range_values_are_named(override, needle):
         load_config(overrides=[override])
     assert needle in str(e.value)
     load_config(overrides=["sim.physics_dt=0.01", "sim.image_size=32", "train.mesh.fsdp=-1", "train.mesh.data=1"])  # valid ones pass
+
+
+def test_eval_splits_parse():
+    from ecot_jax.config import SPLITS, load_config, parse_splits
+
+    assert parse_splits("all") == SPLITS and parse_splits("perturb") == ("perturb",)
+    assert parse_splits(" distractors, standard,distractors") == ("distractors", "standard")
+    assert load_config(overrides=["eval.split=standard,perturb"]).eval.split == "standard,perturb"
 
 
 def test_demonstration_settings_name_their_own_cache():

@@ -26,9 +26,7 @@ def _direct_expert_successes(cfg):
 
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
-    from ecot_jax.sim.tasks import get_suite
 
-    suite = get_suite("core")
     scene = SCENE_TASKS[0].split("/")[0]
     env = make_env("core", scene, cfg.sim)
     names = [t.name for t in env.tasks]
@@ -174,12 +172,14 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     assert 0 < ready < total
     with open(tmp_path / "b" / "results.json") as f:
         assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
-    # --resume after a finished evaluation: every wave is in its journal, nothing runs again
+    # --resume after a finished evaluation: nothing runs again, its results stay as they are
     from ecot_jax.cli import UserError
 
+    before = (tmp_path / "b" / "results.json").read_text()
     c = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "b"), progress=False,
                  batch1_timing=False, resume=True)
-    assert c["splits"] == b["splits"] and c["timing"]["resumed_episodes"] == 4 and c["timing"]["episodes"] == 0
+    assert c == json.loads(before) and (tmp_path / "b" / "results.json").read_text() == before
+    assert c["splits"] == b["splits"] and c["timing"]["episodes"] == 4 and "resumed_episodes" not in c["timing"]
     # ... and a journal of other settings is not resumed
     with pytest.raises(UserError, match="other settings .*seeds: 2 there, 3 now"):
         evaluate(_cfg(["sim.max_steps=20", "eval.mode=direct", "eval.seeds=3"]), policy_kind="checkpoint",
@@ -195,7 +195,7 @@ def test_resume_skips_recorded_waves(tmp_path):
 
     cfg = _cfg(["sim.max_steps=10", "eval.batch=2"])  # two waves: one per task, seeds 0 and 1
     key = _journal_key(cfg, {"suite": "core", "policy": "noop", "checkpoint": None, "step": None, "mode": None},
-                       ("standard",), set(SCENE_TASKS))
+                       set(SCENE_TASKS))
     journal = tmp_path / JOURNAL_FILE
     journal.write_text(json.dumps({"key": key}) + "\n"
                        + json.dumps({"split": "standard", "scene": "kitchen_stove", "w0": 0, "success": [True, False]})
@@ -206,8 +206,31 @@ def test_resume_skips_recorded_waves(tmp_path):
     assert tasks[SCENE_TASKS[1]] == {"successes": 0, "trials": 2}  # run now
     assert res["timing"]["resumed_episodes"] == 2 and res["timing"]["episodes"] == 2
     lines = [json.loads(ln) for ln in journal.read_text().splitlines()]
-    assert lines[0] == {"key": key} and [(r["w0"], r["success"]) for r in lines[1:]] == [(0, [True, False]),
-                                                                                       (2, [False, False])]
+    assert lines[0] == {"key": key} and [(r["w0"], r["success"]) for r in lines[1:-1]] == [(0, [True, False]),
+                                                                                         (2, [False, False])]
+    assert lines[-1] == {"finished": ["standard"]}
+    # resuming the finished evaluation reruns nothing and leaves its results as they are
+    results = (tmp_path / "results.json").read_text()
+    again = evaluate(cfg, policy_kind="noop", out=str(tmp_path), progress=False, batch1_timing=False, resume=True)
+    assert again == json.loads(results) and (tmp_path / "results.json").read_text() == results
+    # more splits: the recorded split's waves are kept and only the new split's run
+    two = evaluate(cfg.replace(eval=dataclasses.replace(cfg.eval, split="standard,perturb")), policy_kind="noop",
+                   out=str(tmp_path), progress=False, batch1_timing=False, resume=True)
+    assert list(two["splits"]) == ["standard", "perturb"] and two["splits"]["standard"] == res["splits"]["standard"]
+    assert two["timing"]["resumed_episodes"] == 4 and two["timing"]["episodes"] == 4
+    assert two["splits"]["perturb"]["episodes"] == 4
+    # the sweep's "auto": a journal of other settings starts over instead of being refused
+    other = dict(key, seeds=3)
+    auto = WaveJournal(str(tmp_path), other, resume="auto")
+    auto.close()
+    assert auto.done == {} and journal.read_text() == json.dumps({"key": other}) + "\n"
+    with pytest.raises(UserError, match="seeds: 3 there, 2 now"):
+        WaveJournal(str(tmp_path), key, resume=True)
+    wave = json.dumps({"split": "standard", "scene": "kitchen_stove", "w0": 0, "success": [True, True]})
+    journal.write_text("\n".join([json.dumps({"key": key}), wave, "{torn", wave]) + "\n")
+    auto = WaveJournal(str(tmp_path), key, resume="auto")  # a corrupt middle line: start over
+    auto.close()
+    assert auto.done == {} and journal.read_text() == json.dumps({"key": key}) + "\n"
     # without --resume the journal starts again; a journal that is not one is refused
     fresh = WaveJournal(str(tmp_path), key, resume=False)
     fresh.close()

@@ -3,7 +3,6 @@
 import json
 import os
 import re
-import shutil
 
 import pytest
 import yaml
@@ -166,6 +165,18 @@ def test_smoke_slice_produces_table_and_plot(tmp_path, capsys):
     assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
     assert os.path.getmtime(out / "runs" / "vla" / "train_summary.json") == mtime
     assert (vla / "sweep_record.json").read_text() == record  # the finished run keeps its own times
+    # An evaluation interrupted after its last wave, before its results: the re-run resumes it
+    # from its journal (the wave is not run again).
+    ev_dir = vla / "eval_direct"
+    done = json.loads((ev_dir / "results.json").read_text())
+    lines = (ev_dir / "progress.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1]) == {"finished": spec["eval"]["splits"]}
+    (ev_dir / "progress.jsonl").write_text("\n".join(lines[:-1]) + "\n")
+    os.remove(ev_dir / "results.json")
+    assert main([str(exp), "--only", "vla", "--out", str(out)]) == 0
+    again = json.loads((ev_dir / "results.json").read_text())
+    assert again["splits"] == done["splits"] and again["timing"]["resumed_episodes"] == 1
+    assert again["timing"]["episodes"] == 0
     # evaluations without a batch-1 latency (a shared device defers it) get it measured afterwards
     import ecot_jax.sweep as sweep_mod
 

@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from conftest import run_py, write_synthetic_dataset
+from conftest import write_synthetic_dataset
 
 FAST = ["model.preset=tiny", "sim.image_size=32", "model.patch=16", "train.batch_size=8", "train.log_every=1",
         "train.warmup_steps=5", "tokenizer.text_vocab=300", "tokenizer.vq_codes=32", "tokenizer.vq_latent=32",
@@ -58,7 +58,7 @@ def test_model_learns_actions(recipe, data_dir, tmp_path):
 
     cfg = _cfg(str(tmp_path / recipe), ["train.steps=300", "train.batch_size=16", "train.learning_rate=3e-3", f"recipe.name={recipe}",
                                         "train.ckpt_every=1000", "train.log_every=10"])
-    summary = train(cfg, data_dir=data_dir)
+    train(cfg, data_dir=data_dir)
     with open(os.path.join(cfg.out, "metrics.jsonl")) as f:
         recs = [json.loads(l) for l in f]
     best = max(r["action_acc"] for r in recs[-3:])
@@ -251,6 +251,7 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
         want = np.asarray(toks.action.encode(normalize(ds.action_chunks(chunk=cfg.data.chunk), ds.stats)))
         np.testing.assert_array_equal(toks.action_codes, want)
     np.testing.assert_array_equal(ua.action_codes, ta.action_codes)
+    assert not np.array_equal(ua.action_codes, ub.action_codes)  # b's motions are not a's
 
     # a user's tokenizer.json: the action codes follow tokenizer.bins, not a default of 256
     from tokenizers import Tokenizer, models, pre_tokenizers, trainers

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from safetensors.numpy import save_file
 
-from ecot_jax.config import ConfigError, ModelConfig
+from ecot_jax.config import ConfigError
 from ecot_jax.model.lm import LM
-from ecot_jax.model.vla import VLA, init_params, preset_model_config
+from ecot_jax.model.vla import init_params, preset_model_config
 from ecot_jax.model.weights import (
     apply_hf_config, hf_to_lm_params, lm_config_from_hf, load_checkpoint_tensors, load_hf_lm, merge_lm_params,
     read_safetensors)

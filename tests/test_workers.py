@@ -119,7 +119,13 @@ def test_rollout_with_two_workers_covers_every_task(tmp_path):
     assert all(v == {"successes": 0, "trials": 2} for v in st["tasks"].values())
     assert res["timing"]["workers"] == 2 and res["timing"]["episodes"] == 2 * len(tasks)
     assert json.loads((tmp_path / "ev" / "results.json").read_text())["splits"]["standard"]["episodes"] == 8
-    assert not (tmp_path / "ev" / ".parts").exists()
+    # the workers' parts stay (journals, results), their compile slots do not
+    assert (tmp_path / "ev" / ".parts" / "k01" / "progress.jsonl").exists()
+    assert not (tmp_path / "ev" / ".parts" / "slots").exists()
+    # resuming the finished evaluation: each worker finds its part finished; nothing changes
+    before = (tmp_path / "ev" / "results.json").read_text()
+    again = evaluate(cfg, policy_kind="noop", out=str(tmp_path / "ev"), progress=False, resume=True)
+    assert (tmp_path / "ev" / "results.json").read_text() == before and again == json.loads(before)
 
 
 def test_check_resume_skips_finished_scenes_and_refuses_other_settings(tmp_path):
