@@ -53,7 +53,7 @@ from typing import Any, Optional
 from ecot_jax import workers
 from ecot_jax.cli import UserError, main_wrapper
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
-from ecot_jax.config import SPLITS, Config, ConfigError, load_config, read_yaml_file
+from ecot_jax.config import SPLITS, Config, ConfigError, load_config, parse_splits, read_yaml_file
 
 log = logging.getLogger("ecot_jax.sweep")
 
@@ -204,11 +204,12 @@ def load_plan(path: str) -> dict:
                 recipes.parse_mode(m)
             except ValueError as e:
                 raise UserError(f"{path}: run {name}: {e}") from None
-        runs.append({"name": name, "recipe": r["recipe"], "modes": modes, "cfg": cfg})
+        runs.append({"name": name, "recipe": r["recipe"], "modes": list(dict.fromkeys(modes)), "cfg": cfg})
     splits = ev.get("splits") or ["standard"]
     for s in splits:
-        if s not in SPLITS:
-            raise UserError(f"{path}: eval.splits: {s!r} is not one of {', '.join(SPLITS)}")
+        if s not in SPLITS + ("all",):
+            raise UserError(f"{path}: eval.splits: {s!r} is not one of {', '.join(SPLITS)} (or all)")
+    splits = list(parse_splits(",".join(splits)))  # `all` is the three; each split once
     plan = {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
             "data": spec.get("data"), "runs": runs, "path": path}
     _check_evaluations(plan)

@@ -94,6 +94,11 @@ def test_single_names_where_lists_are_expected(tmp_path):
     plan = load_plan(str(p))
     assert plan["runs"][0]["modes"] == ["reason"] and plan["splits"] == ["standard"]
     assert plan["eval"]["tasks"] == ["kitchen_stove/turn_on_the_stove"]
+    p.write_text("eval: {splits: all}\nruns: [{recipe: vla, modes: [direct, direct]}]\n")
+    plan = load_plan(str(p))
+    assert plan["splits"] == ["standard", "perturb", "distractors"] and plan["runs"][0]["modes"] == ["direct"]
+    p.write_text("eval: {splits: [perturb, standard, perturb]}\nruns: [{recipe: vla}]\n")
+    assert load_plan(str(p))["splits"] == ["perturb", "standard"]
     p.write_text("grid: {recipe: [dropout], modes: [direct, reason]}\n")
     runs = load_plan(str(p))["runs"]
     assert [(r["name"], r["modes"]) for r in runs] == [("dropout_direct", ["direct"]), ("dropout_reason", ["reason"])]
