@@ -392,11 +392,9 @@ _CHOICES = {"sim.split": SPLITS, "sim.expert_labels": ("executed", "clean"),
 def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
     """The splits that `value` names: one split, `all` (the three), or a comma-separated list
     (e.g. `standard,perturb`), in the order given, each once. ConfigError names a bad one."""
-    if str(value).strip() == "all":
-        return SPLITS
     names = [p.strip() for p in str(value).split(",")]
     out: list[str] = []
-    for n in names:
+    for n in [s for p in names for s in (SPLITS if p == "all" else (p,))]:
         if n not in SPLITS:
             raise ConfigError(f"{key}={value!r}: {n!r} is not a split; valid: {', '.join(SPLITS)}, all, or a "
                               "comma-separated list such as standard,perturb" + _nearest_hint(n, SPLITS + ("all",)))

@@ -104,14 +104,14 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
 
 
 def parse_splits(values: list[str]) -> list[str]:
-    out = []
-    for v in values:
-        for s in (SPLITS if v == "all" else [v]):
-            if s not in SPLITS:
-                raise UserError(f"--split {s!r} is not valid; choose from {', '.join(SPLITS)} or all")
-            if s not in out:
-                out.append(s)
-    return out
+    """--split's values (each a split, `all`, or a comma-separated list), each split once."""
+    from ecot_jax.config import ConfigError
+    from ecot_jax.config import parse_splits as parse
+
+    try:
+        return list(parse(",".join(values), "--split"))
+    except ConfigError as e:
+        raise UserError(str(e)) from None
 
 
 def merge(parts: list[dict], scenes: list[str]) -> dict:
@@ -178,7 +178,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p = make_parser("python -m ecot_jax.sim.check", "Run the scripted expert on every task of a suite.")
     p.add_argument("--suite", default=None, help="suite name (default: sim.suite)")
     p.add_argument("--split", nargs="+", default=None,
-                   help=f"one or more of {', '.join(SPLITS)}, or all (default: sim.split)")
+                   help=f"one or more of {', '.join(SPLITS)} (or a comma-separated list), or all (default: sim.split)")
     p.add_argument("--seeds", type=int, default=20)
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument("--json", default=None, metavar="FILE")
