@@ -23,8 +23,9 @@ An experiment file:
 Each run trains (`ecot_jax.train.train`) into OUT/runs/NAME and is then evaluated for each of
 its modes and the listed splits into OUT/runs/NAME/eval_MODE. A run whose outputs exist is
 skipped, so an interrupted sweep resumes where it stopped (a half-trained run resumes from
-its checkpoint, a half-evaluated one from its evaluation's journal, `rollout --resume`). With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each
-given `sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the runs
+its checkpoint, a half-evaluated one from its evaluation's journal, as `rollout --resume`).
+With `sweep.parallel_runs: N` runs go to N subprocesses side by side, each given
+`sweep.gpus_per_run` GPUs through CUDA_VISIBLE_DEVICES; with `gpus_per_run: 0` the runs
 share every visible device: one trains at a time, with the device to itself, while up to N-1
 finished runs are evaluated beside it (evaluation is mostly the host's work). A run that fails
 gets one more try alone, resuming from its checkpoint.
