@@ -206,11 +206,10 @@ def load_plan(path: str) -> dict:
             except ValueError as e:
                 raise UserError(f"{path}: run {name}: {e}") from None
         runs.append({"name": name, "recipe": r["recipe"], "modes": list(dict.fromkeys(modes)), "cfg": cfg})
-    splits = ev.get("splits") or ["standard"]
-    for s in splits:
-        if s not in SPLITS + ("all",):
-            raise UserError(f"{path}: eval.splits: {s!r} is not one of {', '.join(SPLITS)} (or all)")
-    splits = list(parse_splits(",".join(splits)))  # `all` is the three; each split once
+    try:  # `all` is the three; each split once
+        splits = list(parse_splits(",".join(str(s) for s in ev.get("splits") or ["standard"]), "eval.splits"))
+    except ConfigError as e:
+        raise UserError(f"{path}: {e}") from None
     plan = {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
             "data": spec.get("data"), "runs": runs, "path": path}
     _check_evaluations(plan)

@@ -29,6 +29,7 @@ from typing import Optional
 import jax
 import numpy as np
 
+from ecot_jax import config
 from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
 from ecot_jax.fsutil import atomic_write_json
 from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
@@ -105,12 +106,9 @@ def run_scene(env, expert, seeds: np.ndarray, split: str, key, max_steps: int, s
 
 def parse_splits(values: list[str]) -> list[str]:
     """--split's values (each a split, `all`, or a comma-separated list), each split once."""
-    from ecot_jax.config import ConfigError
-    from ecot_jax.config import parse_splits as parse
-
     try:
-        return list(parse(",".join(values), "--split"))
-    except ConfigError as e:
+        return list(config.parse_splits(",".join(values), "--split"))
+    except config.ConfigError as e:
         raise UserError(str(e)) from None
 
 
