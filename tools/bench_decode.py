@@ -13,11 +13,9 @@ bandwidth.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
-import tempfile
 import time
 from typing import Optional
 
@@ -27,7 +25,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench_util import run_info  # noqa: E402
 from ecot_jax.cli import UserError, main_wrapper  # noqa: E402
+from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
 from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402
 
@@ -116,15 +116,6 @@ def bench_preset(name: str, args) -> list[dict]:
     return rows
 
 
-def write_atomic(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=d)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 @main_wrapper
 def main(argv: Optional[list[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -160,8 +151,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     for name in presets:
         rows.extend(bench_preset(name, args))
     if args.out:
-        write_atomic(args.out, json.dumps(dict(device=str(jax.devices()[0].device_kind), jax=jax.__version__,
-                                               bandwidth=args.bandwidth, rows=rows), indent=1))
+        atomic_write_json(args.out, dict(**run_info(), bandwidth=args.bandwidth, rows=rows), indent=1)
     return 0
 
 

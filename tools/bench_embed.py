@@ -11,7 +11,6 @@ repeated ids (openxla/xla#46225); on a CPU both are cheap.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -22,7 +21,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from bench_util import run_info  # noqa: E402
 from ecot_jax.cli import UserError, main_wrapper  # noqa: E402
+from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.model.layers import embed_lookup  # noqa: E402
 
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
     gather32 = grad_fn(lambda t, i: jnp.take(t, i, axis=0))
     summed = grad_fn(embed_lookup)  # on a CPU: the plain scatter (platform_dependent)
     err = float(jnp.max(jnp.abs(summed(table, g) - gather32(table, g))))
-    res = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "batch": args.batch,
+    res = {**run_info(), "batch": args.batch,
            "length": args.length, "width": args.width, "vocab": args.vocab, "repeat": args.repeat,
            "gather_bf16_ms": 1e3 * _time(gather, table, g, iters=args.iters),
            "gather_f32_ms": 1e3 * _time(gather32, table, g, iters=args.iters),
@@ -80,8 +81,7 @@ def main(argv=None) -> int:
         print(f"  {k:<18} {res[k]:10.3f} ms")
     print(f"  max |difference| against the f32 gather's gradient: {err:.2e}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+        atomic_write_json(args.json, res, indent=1)
     return 0
 
 

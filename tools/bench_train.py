@@ -58,7 +58,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
             "loss_mask": np.ones((batch, seq), bool), "kind": kind}
     gb = host_local_to_global(host, mesh)
     key = jax.random.PRNGKey(0)
-    from bench_util import Compiles
+    from bench_util import Compiles, run_info
     for _ in range(3):
         state, m = step_fn(state, gb, key)
     jax.block_until_ready(m)
@@ -82,8 +82,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     fpt = model_flops_per_token(cfg.model, seq + n_img, trainer.vocab, image_size)
     pf = peak_flops()
     res = {"preset": preset, "sets": list(extra_sets), "attention": cfg.model.attention, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
-           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", "devices": jax.device_count(),
-           "device": jax.devices()[0].device_kind, "remat": cfg.model.remat, "step_time_s": dt,
+           "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", **run_info(), "remat": cfg.model.remat, "step_time_s": dt,
            "tokens_per_s": tokens / dt, "tokens_per_s_per_device": tokens / dt / jax.device_count(),
            "mfu": (tokens / dt * fpt / (pf * jax.device_count())) if pf else None}
     if data:
@@ -151,8 +150,8 @@ def main(argv=None) -> int:
             rows.append(r)
             print(json.dumps(r), flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        from ecot_jax.fsutil import atomic_write_json
+        atomic_write_json(args.json, rows, indent=1)
     print(f"\n{'preset':8s} {'params':>10s} {'batch':>5s} {'mesh':>5s} {'step ms':>8s} {'tok/s':>10s} {'MFU':>6s} "
           f"{'real ms':>8s}")
     for r in rows:

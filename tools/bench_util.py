@@ -23,6 +23,18 @@ import os
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
 
+def run_info() -> dict:
+    """What a benchmark's numbers depend on beside its own arguments: the device (as
+    results.json names it, e.g. 'gpu:NVIDIA H100 80GB HBM3'), the device count, jax's version
+    and XLA_FLAGS. Every benchmark's JSON records these."""
+    import jax
+
+    from ecot_jax.parallel import device_name
+
+    return {"device": device_name(), "devices": jax.device_count(), "jax": jax.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
 class Compiles:
     """Counts backend compilations (jax.monitoring) while the block runs."""
 
