@@ -36,6 +36,8 @@
 #   rolld / rollr  the same, direct (vla) only / reason (ecot) only, each with its own time limit
 #   rolldw  rolld again, its programs now in the compilation cache (a second evaluation's cost;
 #           prints whether its results equal rolld's)
+#   rolln   the 4,500 episodes of rolld with the no-op policy (no gen or training first): the
+#           scenes' compilation, stepping and rendering, the policy's decoding left out
 #   rolld20 rolld with all 20 scenes compiling at once (eval.compile_slots=20, as before session
 #           13), in a compilation cache of its own (cold, like rolld's first run): the same-card
 #           baseline for the compile slots; after rolld, it prints whether its results equal rolld's
@@ -200,6 +202,7 @@ stage_rolld() { roll_stage rolld; }
 stage_rolldw() { roll_stage rolldw; }
 stage_rolld20() { roll_stage rolld20; }
 stage_rollr() { roll_stage rollr; }
+stage_rolln() { roll_stage rolln; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
@@ -209,7 +212,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

@@ -7,6 +7,9 @@
 #                                            # one worker per scene (ROLL_WORKERS, default 20);
 #                                            # rolldw: rolld again with its programs cached;
 #                                            # rolld20: rolld with all 20 scenes compiling at once
+#   bash tools/gpu_sweep.sh OUTDIR rolln     # the same 4,500 episodes with the no-op policy: no data
+#                                            # or training needed; the scenes' compilation, stepping
+#                                            # and rendering without the policy's decoding
 # The sweep carries over between machines: runs that finished on an earlier machine (their
 # train_summary.json, eval_*/results.json and sweep_record.json, as the snapshots of
 # tools/gpu_daemon.sh bring them back) are put back from $SWEEP_SEED (default
@@ -71,6 +74,9 @@ print(sys.argv[3], 'same results as rolld' if a == b else 'RESULTS DIFFER from r
             "$D/rollout_$mode/results.json" "$D/rollout_$mode$sfx/results.json" "rerun $part:"
         fi
       done ;;
+    rolln)
+      python3 -m ecot_jax.rollout --policy noop --suite libero90 --seeds 50 --split standard \
+        --workers "${ROLL_WORKERS:-20}" --out "$D/rollout_noop" ;;
     *) echo "unknown part $part" ;;
   esac
   echo "=== gpu_sweep $part $(( $(date +%s) - t0 ))s"
