@@ -1155,15 +1155,6 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     extra = []
-    if args.policy == "checkpoint":
-        ckpt = args.checkpoint or latest_run()
-        if ckpt is None:
-            raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
-                            "or pass --checkpoint DIR")
-        args.checkpoint = ckpt
-        cfg_file = os.path.join(_split_checkpoint(ckpt)[0], "assets", "config.yaml")
-        if args.config is None and os.path.exists(cfg_file):
-            args.config = cfg_file
     for flag, key in ((args.suite, "sim.suite"), (args.seeds, "eval.seeds"), (args.seed_start, "eval.seed_start"),
                       (args.split, "eval.split"), (args.mode, "eval.mode"), (args.batch, "eval.batch"),
                       (args.video, "eval.video"), (args.workers, "eval.workers")):
@@ -1171,6 +1162,20 @@ def main(argv=None):
             extra.append(f"{key}={flag}")
     if args.tasks:
         extra.append("eval.tasks=[" + ", ".join(json.dumps(t) for t in args.tasks) + "]")
+    if args.policy == "checkpoint":
+        ckpt = args.checkpoint or latest_run()
+        if ckpt is None:
+            c = resolve_config(args, extra, echo=False)  # a bad argument first, then the missing run
+            if c.eval.mode != "auto":
+                from ecot_jax import recipes
+
+                recipes.parse_mode(c.eval.mode)
+            raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
+                            "or pass --checkpoint DIR")
+        args.checkpoint = ckpt
+        cfg_file = os.path.join(_split_checkpoint(ckpt)[0], "assets", "config.yaml")
+        if args.config is None and os.path.exists(cfg_file):
+            args.config = cfg_file
     cfg = resolve_config(args, extra)
     out = args.out
     if out is None:

@@ -322,3 +322,18 @@ def test_bad_eval_settings_are_named(override, match, tmp_path):
 
     with pytest.raises((UserError, ConfigError), match=match):
         evaluate(_cfg([override]), policy_kind="noop", out=str(tmp_path), progress=False)
+
+
+def test_cli_checks_arguments_before_looking_for_a_checkpoint(tmp_path, monkeypatch, capsys):
+    """With no training run yet, a bad argument is named first; good arguments then get the
+    missing-checkpoint message (no simulation, no compilation)."""
+    from ecot_jax.rollout import main
+
+    monkeypatch.chdir(tmp_path)  # no runs/ here
+    for argv, want in ((["--seeds", "0"], "eval.seeds=0"), (["--mode", "thinking:x"], "thinking:x"),
+                       (["--split", "standard,sidewys"], "'sidewys'"), (["--seeds", "3"], "no checkpoint found")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert want in err, (argv, err)
+        if want != "no checkpoint found":
+            assert "no checkpoint" not in err
