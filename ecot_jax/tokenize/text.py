@@ -23,7 +23,14 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, trainers
+try:
+    from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers, trainers
+except ImportError as e:  # tokenizers 1.0.0 reworked its bindings and has no `trainers`
+    import tokenizers as _tk
+
+    raise ImportError(f"ecot_jax needs the tokenizers package's BPE trainer, which tokenizers "
+                      f"{getattr(_tk, '__version__', '?')} lacks ({e}); install a 0.x release: "
+                      "pip install 'tokenizers>=0.20,<1.0'") from e
 
 from ecot_jax.fsutil import atomic_write_text
 
