@@ -1163,20 +1163,13 @@ def main(argv=None):
     if args.tasks:
         extra.append("eval.tasks=[" + ", ".join(json.dumps(t) for t in args.tasks) + "]")
     if args.policy == "checkpoint":
-        ckpt = args.checkpoint or latest_run()
-        if ckpt is None:
-            c = resolve_config(args, extra, echo=False)  # a bad argument first, then the missing run
-            if c.eval.mode != "auto":
-                from ecot_jax import recipes
-
-                recipes.parse_mode(c.eval.mode)
-            raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
-                            "or pass --checkpoint DIR")
-        args.checkpoint = ckpt
-        cfg_file = os.path.join(_split_checkpoint(ckpt)[0], "assets", "config.yaml")
-        if args.config is None and os.path.exists(cfg_file):
-            args.config = cfg_file
-    cfg = resolve_config(args, extra)
+        args.checkpoint = args.checkpoint or latest_run()
+        if args.checkpoint is not None:
+            cfg_file = os.path.join(_split_checkpoint(args.checkpoint)[0], "assets", "config.yaml")
+            if args.config is None and os.path.exists(cfg_file):
+                args.config = cfg_file
+    # with no checkpoint to evaluate, `evaluate` names a bad argument, then the missing run
+    cfg = resolve_config(args, extra, echo=args.policy != "checkpoint" or args.checkpoint is not None)
     out = args.out
     if out is None:
         cfg = cfg.replace(out=None)

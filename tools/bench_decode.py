@@ -27,8 +27,8 @@ import numpy as np  # noqa: E402
 
 from bench_util import run_info  # noqa: E402
 from ecot_jax.cli import UserError, main_wrapper  # noqa: E402
-from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
+from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402
 
 
