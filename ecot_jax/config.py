@@ -45,10 +45,11 @@ class SimConfig:
     image_size: int = 128  # square camera resolution, 64..256
     settle_steps: int = 10  # no-op steps before the episode starts
     max_steps: int = 400  # control steps after settling before failure
-    expert_noise: float = 0.05  # std of the expert's action noise (normalised units)
-    # which action a demonstration records: "executed" (noise included) or "clean" (the same
-    # step's noiseless expert action: DART-style labels; the trajectory is the same either way)
-    expert_labels: str = "executed"
+    expert_noise: float = 0.05  # std of the expert's action noise (normalised units; position and yaw)
+    # which action a demonstration records: "clean" (the step's noiseless expert action: DART-style
+    # labels, the correction from the perturbed state the noise led to) or "executed" (noise
+    # included, which the policy cannot predict); the trajectory is the same either way
+    expert_labels: str = "clean"
     action_pos_scale: float = 0.05  # m of end-effector target motion per unit action per step
     action_rot_scale: float = 0.5  # rad of target rotation per unit action per step
 
@@ -58,6 +59,9 @@ class DataConfig:
     """Demonstration dataset: where it lives, how it is generated and loaded."""
 
     path: Optional[str] = None  # dataset dir; None -> the cached built-in default
+    # held-out demonstrations (a dataset of other seeds, e.g. `generate --seed 1`): teacher-forced
+    # metrics on them are logged as heldout_* (see train.eval_every); None -> none
+    heldout_path: Optional[str] = None
     suite: str = "core"  # suite used when generating the default dataset
     demos_per_task: int = 4  # demos per task for the built-in default dataset
     gen_batch: int = 64  # environments per generation batch
@@ -88,7 +92,10 @@ class TokenizerConfig:
     vq_ema_decay: float = 0.8
     vq_commitment: float = 5.0
     vq_commit_to: str = "each_level"  # each_level (MiniVLA: every level's input) | final (the summed codes)
-    vq_dead_code_restart: bool = True
+    # restart codes that fell out of use (MiniVLA has none): on little data they push every code
+    # of level 0 into use, one code per few chunks, and the first action token becomes a hash
+    # of the chunk that a policy cannot predict (experiments/RESULTS.md)
+    vq_dead_code_restart: bool = False
     vq_dead_threshold: float = 1.0  # restart a code whose EMA count per batch falls below this
     vq_lr: float = 1e-3
     vq_batch: int = 1024
@@ -103,6 +110,7 @@ class ModelConfig:
 
     preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
     patch: int = 16
+    stem: str = "patch"  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
     vit_width: int = 64
     vit_depth: int = 2
     vit_heads: int = 2
@@ -114,7 +122,7 @@ class ModelConfig:
     mlp: int = 128
     rope_theta: float = 10000.0
     tied_embeddings: bool = True
-    dtype: str = "bfloat16"  # compute dtype; parameters stay float32
+    dtype: str = "auto"  # compute dtype (auto: float32 on a CPU, bfloat16 on accelerators); parameters stay float32
     param_dtype: str = "float32"
     remat: str = "none"  # none | full | save_dots | save_dots_attn | save_attn_out
     scan_layers: bool = True
@@ -163,6 +171,10 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 10
     ckpt_every: int = 100
+    # with data.heldout_path: teacher-forced metrics on train.eval_samples held-out samples every
+    # this many steps (0: at every checkpoint) and at the end of each stage
+    eval_every: int = 0
+    eval_samples: int = 256
     keep_checkpoints: int = 3
     async_checkpoint: bool = True
     tensorboard: bool = True
@@ -370,13 +382,13 @@ _AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_
                "data.chunk", "data.group_by_length", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
                "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
                "recipe.max_len", "train.steps", "train.batch_size", "train.grad_accum", "train.log_every",
-               "train.ckpt_every", "train.keep_checkpoints", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs",
+               "train.ckpt_every", "train.keep_checkpoints", "train.eval_samples", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs",
                "tokenizer.bins", "model.patch", "model.vit_width", "model.vit_depth", "model.vit_heads", "model.vit_mlp",
                "model.width", "model.depth", "model.heads", "model.kv_heads", "model.mlp")
 _AT_MOST = {"tokenizer.vq_codes": 4096, "tokenizer.bins": 4096}
 _AT_MOST_WHY = {"tokenizer.vq_codes": "each code is a token of the vocabulary; MiniVLA uses 256",
                 "tokenizer.bins": "each bin is a token of the vocabulary; OpenVLA uses 256"}
-_AT_LEAST_0 = ("sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
+_AT_LEAST_0 = ("train.eval_every", "sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
                "train.weight_decay", "train.grad_clip", "train.mesh.shard_threshold", "eval.seed_start",
                "eval.batch", "eval.temperature", "eval.video", "eval.compile_slots", "sweep.gpus_per_run", "tokenizer.vq_commitment",
                "tokenizer.vq_dead_threshold", "recipe.think_min")

@@ -3,6 +3,8 @@
     python -m ecot_jax.rollout                                   # latest checkpoint under runs/
     python -m ecot_jax.rollout --checkpoint runs/ecot --mode reason --split all --seeds 50
     python -m ecot_jax.rollout --policy expert --suite core      # the suite's ceiling
+    python -m ecot_jax.rollout --policy expert-chunk --checkpoint runs/vla   # the ceiling of that
+                                                                 # run's tokenizer and chunking
     python -m ecot_jax.rollout --policy noop                     # its floor
 
 Protocol (PAPER.md): the same initial states for every policy, seeded by (task, seed, split);
@@ -26,6 +28,14 @@ one environment; `control_hz_batch1` multiplies it by the actions executed per d
 batched waves, leaving out each wave's first call (it compiles the policy's programs; the
 time of those calls is `first_calls_s`); `control_hz_batched` multiplies it by the chunk.
 The scripted expert (closed loop, one action per decision) has no batch-1 image latency.
+
+Policies: `checkpoint` (a trained VLA), `noop` (the floor), `expert` (the scripted expert on
+the simulator's privileged state, closed loop) and `expert-chunk`: at each decision the expert
+plans its next `chunk` actions closed loop on a copy of the environment state (the state is a
+value), the plan goes through the action tokenizer's encode and decode (a run's VQ or bins with
+`--checkpoint`, a dataset's with `--data`, raw actions with neither), and the decoded chunk runs
+open loop in the real environment, as a policy's would. Its success is the ceiling of any
+policy under this protocol and tokenizer.
 """
 
 from __future__ import annotations
@@ -68,7 +78,7 @@ class NoopPolicy:
 
     name = "noop"
     chunk = 10
-    closed_loop_expert = False
+    uses_state = False
 
     def __call__(self, images, instructions, rng) -> PolicyOutput:
         b = images.shape[0]
@@ -81,45 +91,117 @@ def round_batch(n: int) -> int:
     return p * 3 // 4 if p >= 4 and p * 3 // 4 >= n else p
 
 
+class ExpertPolicy:
+    """The scripted expert on the simulator's privileged state, closed loop (one action per
+    decision, no noise): the suite's ceiling. A state policy: `start(runner, state)` gives the
+    wave's planner state, `act_state(runner, carry, state, rng) -> (carry, PolicyOutput)`."""
+
+    name = "expert"
+    chunk = 1
+    uses_state = True
+
+    def start(self, runner: "SceneRunner", state):
+        return runner.get_expert().init(state)
+
+    def act_state(self, runner: "SceneRunner", carry, state, rng):
+        carry, action, _ = runner.get_expert().act(carry, state, rng)
+        return carry, PolicyOutput(action[:, None, :], {})
+
+
+class ExpertChunkPolicy(ExpertPolicy):
+    """The ceiling of a policy that predicts the expert's action tokens perfectly: the expert
+    plans `codec.chunk` actions closed loop on a copy of the state, the plan is encoded and
+    decoded by the action tokenizer (`codec`), and the decoded chunk is executed open loop. The
+    expert's own state (its op and timer) follows its plan."""
+
+    name = "expert-chunk"
+
+    def __init__(self, codec, source: Optional[str] = None):
+        import jax
+
+        self.codec = codec
+        self.chunk = int(codec.chunk)
+        self.source = source  # the run or dataset the tokenizer came from (None: raw actions)
+        self._roundtrip = jax.jit(codec.roundtrip)
+
+    def act_state(self, runner: "SceneRunner", carry, state, rng):
+        carry, planned = runner.plan(carry, state, rng, self.chunk)
+        return carry, PolicyOutput(self._roundtrip(planned), {})
+
+
+def expert_chunk_policy(cfg: Config, checkpoint: Optional[str] = None,
+                        data_dir: Optional[str] = None) -> ExpertChunkPolicy:
+    """The expert-chunk policy with the action tokenizer of a training run (`checkpoint`), of a
+    dataset under `cfg.tokenizer` (`data_dir`: fitted there if missing, as training would),
+    or none (raw chunks of `cfg.data.chunk` actions)."""
+    from ecot_jax.tokenize.codec import ActionCodec
+
+    if checkpoint is not None:
+        run_dir, _ = _split_checkpoint(checkpoint)
+        codec = load_run_tokenizers(run_dir, checkpoint)[3]
+        return ExpertChunkPolicy(codec, source=run_dir)
+    if data_dir is None:
+        log.info("expert-chunk with neither --checkpoint nor --data: raw chunks of %d actions (no tokenizer)",
+                 cfg.data.chunk)
+        return ExpertChunkPolicy(ActionCodec.raw(cfg.data.chunk))
+    from ecot_jax.data.store import open_dataset
+    from ecot_jax.train import prepare_tokenizers
+
+    if not os.path.isfile(os.path.join(data_dir, "info.json")):
+        raise UserError(f"--data {data_dir}: no dataset there (no info.json)")
+    ds = open_dataset(data_dir)
+    toks = prepare_tokenizers(cfg, ds, data_dir, cfg.out or data_dir)
+    if cfg.tokenizer.action == "vq":
+        codec = ActionCodec.from_vq(toks.action, ds.stats)
+    else:
+        codec = ActionCodec.from_bins(toks.action)
+    return ExpertChunkPolicy(codec, source=os.path.abspath(data_dir))
+
+
+def load_run_tokenizers(run_dir: str, what: str):
+    """A training run's (config, stats, text tokenizer, ActionCodec) from its assets/."""
+    from ecot_jax.config import Config as _Config
+    from ecot_jax.tokenize.bins import BinTokenizer
+    from ecot_jax.tokenize.codec import ActionCodec
+    from ecot_jax.tokenize.text import TextTokenizer
+
+    assets = os.path.join(run_dir, "assets")
+    if not os.path.isdir(assets):
+        raise UserError(f"--checkpoint {what}: no assets/ directory (not a checkpoint written by ecot_jax.train)")
+    with open(os.path.join(assets, "config.yaml")) as f:
+        cfg = _Config.from_yaml(f.read())
+    with open(os.path.join(assets, "stats.json")) as f:
+        stats = json.load(f)
+    text = TextTokenizer.load(os.path.join(assets, "text"))
+    if cfg.tokenizer.action == "vq":
+        from ecot_jax.tokenize.vq import VQTokenizer
+
+        codec = ActionCodec.from_vq(VQTokenizer.load(os.path.join(assets, "vq")), stats)
+    else:
+        codec = ActionCodec.from_bins(BinTokenizer(stats, n_bins=cfg.tokenizer.bins))
+    return cfg, stats, text, codec
+
+
 class CheckpointPolicy:
     """A trained VLA restored from a self-describing checkpoint directory."""
 
     name = "checkpoint"
-    closed_loop_expert = False
+    uses_state = False
 
     def __init__(self, ckpt_dir: str, mode: Optional[str] = None, max_new_tokens: int = 400,
                  temperature: float = 0.0, step: Optional[int] = None):
         import jax
 
         from ecot_jax import recipes
-        from ecot_jax.config import Config as _Config
         from ecot_jax.model.decode import Decoder
-        from ecot_jax.tokenize.text import TextTokenizer
         from ecot_jax.train import Trainer, checkpoint_manager
         from ecot_jax.parallel import make_mesh
         from ecot_jax.config import MeshConfig
 
         run_dir, path_step = _split_checkpoint(ckpt_dir)
         step = path_step if step is None else step
-        assets = os.path.join(run_dir, "assets")
-        if not os.path.isdir(assets):
-            raise UserError(f"--checkpoint {ckpt_dir}: no assets/ directory (not a checkpoint written by ecot_jax.train)")
-        with open(os.path.join(assets, "config.yaml")) as f:
-            self.cfg = _Config.from_yaml(f.read())
-        with open(os.path.join(assets, "stats.json")) as f:
-            self.stats = json.load(f)
-        self.text = TextTokenizer.load(os.path.join(assets, "text"))
-        if self.cfg.tokenizer.action == "vq":
-            from ecot_jax.tokenize.vq import VQTokenizer
-
-            self.vq = VQTokenizer.load(os.path.join(assets, "vq"))
-            self.chunk = self.vq.chunk_shape[0]
-        else:
-            from ecot_jax.tokenize.bins import BinTokenizer
-
-            self.vq = None
-            self.bins = BinTokenizer(self.stats, n_bins=self.cfg.tokenizer.bins)
-            self.chunk = 1
+        self.cfg, self.stats, self.text, self.codec = load_run_tokenizers(run_dir, ckpt_dir)
+        self.chunk = self.codec.chunk
         self.recipe = self.cfg.recipe.name
         self.mode = mode or recipes.default_mode(self.recipe)
         recipes.parse_mode(self.mode)
@@ -129,41 +211,42 @@ class CheckpointPolicy:
         cfg = self.cfg.replace(train=dataclasses.replace(self.cfg.train, mesh=MeshConfig(data=-1, fsdp=1)))
         mesh = make_mesh(cfg.train.mesh)
         trainer = Trainer(cfg, self.text.vocab_size, max(cfg.train.steps, 1), mesh)
-        mngr = checkpoint_manager(run_dir, cfg)
-        if step is not None and step not in mngr.all_steps():
-            raise UserError(f"--checkpoint {ckpt_dir}: no step {step} in {run_dir}/checkpoints; steps there: "
-                            f"{', '.join(map(str, sorted(mngr.all_steps()))) or 'none'}")
-        step = step if step is not None else mngr.latest_step()
-        if step is None:
-            raise UserError(f"--checkpoint {ckpt_dir}: no checkpoint steps in {run_dir}/checkpoints")
-        import orbax.checkpoint as ocp
-
-        abstract = trainer.abstract_state()
-        restored = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
-        self.params = {"params": restored["params"]}  # flax variables
-        self.step = int(step)
+        self.trainer = trainer  # its model and mesh (teacher-forced metrics of the same parameters)
+        self._mngr = checkpoint_manager(run_dir, cfg)
+        self._abstract = trainer.abstract_state()
         self.run_dir = run_dir
+        self._ckpt_arg = ckpt_dir
         self.decoder = Decoder(cfg.model, trainer.vocab, cfg.sim.image_size, action_base=int(self.text.action_ids[0]),
                                num_codes=len(self.text.action_ids), marker_id=self.text.action_marker_id,
                                eos_id=self.text.eos_id,
                                # never generated: filler, padding, bos, and the vocabulary's padding rows
                                banned_ids=[self.text.think_id, self.text.pad_id, self.text.bos_id]
                                + list(range(self.text.vocab_size, trainer.vocab)))
-        self.params = self.decoder.prepare_params(self.params)
         self.image_size = cfg.sim.image_size
         self._prefix_cache: dict[str, np.ndarray] = {}
-        self._decode_actions = jax.jit(self._codes_to_actions)
+        self._decode_actions = jax.jit(self.codec.decode)
+        self.load_step(step)
 
-    def _codes_to_actions(self, codes):
-        import jax.numpy as jnp
+    def steps(self) -> list[int]:
+        """The run's checkpoint steps, oldest first."""
+        return sorted(int(s) for s in self._mngr.all_steps())
 
-        from ecot_jax.tokenize.bins import unnormalize
+    def load_step(self, step: Optional[int] = None) -> None:
+        """Restore the parameters of checkpoint `step` (None: the latest); the decoder's
+        compiled programs are kept (the learning-curve tool evaluates step after step)."""
+        import orbax.checkpoint as ocp
 
-        if self.vq is not None:
-            chunk = unnormalize(self.vq.decode(codes), self.stats)  # [B, 10, 7]
-        else:
-            chunk = self.bins.decode(codes)[:, None, :]  # bins decode to raw actions
-        return jnp.clip(chunk, -1.0, 1.0)
+        steps = self.steps()
+        if step is not None and step not in steps:
+            raise UserError(f"--checkpoint {self._ckpt_arg}: no step {step} in {self.run_dir}/checkpoints; steps "
+                            f"there: {', '.join(map(str, steps)) or 'none'}")
+        step = step if step is not None else (steps[-1] if steps else None)
+        if step is None:
+            raise UserError(f"--checkpoint {self._ckpt_arg}: no checkpoint steps in {self.run_dir}/checkpoints")
+        restored = self._mngr.restore(step, args=ocp.args.StandardRestore(self._abstract))
+        self.train_params = restored["params"]  # as the trainer holds them
+        self.params = self.decoder.prepare_params({"params": restored["params"]})  # flax variables, for decoding
+        self.step = int(step)
 
     def prefix(self, instruction: str) -> np.ndarray:
         from ecot_jax import recipes
@@ -281,6 +364,37 @@ class SceneRunner:
 
         self._run_chunk = jax.jit(run_chunk)
         self.render = jax.jit(lambda st: self.renderer.render_data(st.data)["rgb"])
+        self._plans: dict[int, Callable] = {}
+
+    def get_expert(self):
+        """The scene's scripted expert, noiseless (built on first use)."""
+        if self.expert is None:
+            from ecot_jax.sim.expert import make_expert
+
+            self.expert = make_expert(self.env, noise=0.0)
+        return self.expert
+
+    def plan(self, expert_state, state, rng, steps: int):
+        """The expert's next `steps` actions, planned closed loop on a copy of `state` (which
+        is a value and stays as it is): (expert state after the plan, actions f32[B, steps, 7])."""
+        import jax
+        import jax.numpy as jnp
+
+        if steps not in self._plans:
+            expert, env = self.get_expert(), self.env
+            act, step = jax.vmap(expert.act_single), jax.vmap(env.step_single)
+
+            def plan(es, st, key):
+                def body(carry, k):
+                    es_, st_ = carry
+                    es_, a, _ = act(es_, st_, jax.random.split(k, st_.step.shape[0]))
+                    return (es_, step(st_, a)), a
+
+                (es, _), actions = jax.lax.scan(body, (es, st), jax.random.split(key, steps))
+                return es, jnp.swapaxes(actions, 0, 1)
+
+            self._plans[steps] = jax.jit(plan)
+        return self._plans[steps](expert_state, state, rng)
 
     def run_chunk(self, state, actions, succeeded, n_valid: int):
         return self._run_chunk(state, actions, succeeded, np.int32(n_valid))
@@ -304,19 +418,25 @@ class SceneRunner:
         return end_settle(state)
 
 
+_RUNNERS: dict[tuple, dict[str, SceneRunner]] = {}  # (suite, sim config) -> scene -> runner, per process
+
+
 def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.ndarray, split: str,
-                 rng_seed: int = 0, video: int = 0, expert=None,
+                 rng_seed: int = 0, video: int = 0,
                  on_chunk: Optional[Callable[[int, int], None]] = None,
                  on_ready: Optional[Callable[[], None]] = None) -> dict:
     """Run one wave of episodes to success or `max_steps`; returns per-episode results.
-    `on_chunk(steps so far, episodes solved so far)` is called after every executed chunk,
-    `on_ready()` once the first decision's inputs are ready (the scene's programs compiled)."""
+    `policy` sees images (`policy(images, instructions, rng)`) or, with `uses_state`, the
+    simulator's state (the experts: `start` / `act_state`). `on_chunk(steps so far, episodes
+    solved so far)` is called after every executed chunk, `on_ready()` once the first
+    decision's inputs are ready (the scene's programs compiled)."""
     import jax
     import jax.numpy as jnp
 
     env, sim_cfg = runner.env, runner.sim_cfg
     instructions = [env.tasks[int(t)].instruction for t in task_idx]
-    chunk = 1 if expert is not None else int(getattr(policy, "chunk", 1))
+    chunk = int(getattr(policy, "chunk", 1))
+    uses_state = bool(getattr(policy, "uses_state", False))
     t_enter = time.perf_counter()
     ready_s = None  # reset, settle and the first render (with their compilation): until the first decision
     state = runner.reset(task_idx, seeds, split, chunk=chunk)
@@ -334,10 +454,11 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     frame_steps: list[int] = []
     rng = jax.random.PRNGKey(rng_seed)
     sample = None  # (the first image [1, H, W, 3], its instruction): what batch-1 timing decides on
-    es = expert.init(state) if expert is not None else None
+    carry = policy.start(runner, state) if uses_state else None
     while t < sim_cfg.max_steps:
-        if expert is not None:
-            if video and t % EXPERT_FRAME_EVERY == 0:  # the closed-loop expert acts every step
+        if uses_state:
+            # a frame at each decision; the closed-loop expert's every EXPERT_FRAME_EVERY steps
+            if video and t % max(chunk, EXPERT_FRAME_EVERY) == 0:
                 frames.append(np.asarray(runner.render(state)[:video]))
                 overlays.append([""] * min(video, b))
                 frame_steps.append(t)
@@ -348,11 +469,11 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
                 if on_ready is not None:
                     on_ready()
             t0 = time.perf_counter()
-            es, action, _ = expert.act(es, state, k)
-            jax.block_until_ready(action)
+            carry, out = policy.act_state(runner, carry, state, k)
+            jax.block_until_ready(out.actions)
             dt = time.perf_counter() - t0
-            acts = jnp.asarray(action)[:, None, :]
-            info = {}
+            acts = jnp.asarray(out.actions)
+            info = out.info
         else:
             images = runner.render(state)
             rng, k = jax.random.split(rng)
@@ -375,7 +496,7 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
             policy_time += dt
             timed += 1
         decisions += 1
-        if expert is None:
+        if not uses_state:
             tokens.append(np.asarray(info.get("tokens", np.zeros(b))))
             if video:
                 frames.append(np.asarray(images[:video]))
@@ -409,14 +530,15 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
 
 def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[str] = None,
              out: Optional[str] = None, progress: bool = True, batch1_timing: bool = True,
-             resume: bool | str = False) -> dict:
+             resume: bool | str = False, policy=None) -> dict:
     """Evaluate a policy on `cfg.sim.suite` per `cfg.eval`; writes results.json/md into `out`.
 
     Every finished wave is appended to `out`/progress.jsonl (`WaveJournal`); `resume=True`
     skips the waves that an interrupted evaluation of the same policy and settings finished,
     so its results equal an uninterrupted run's, and one that finished returns its results.json
     untouched; `resume="auto"` does so only if the journal's settings match (else it starts
-    over: the sweep's re-runs). `batch1_timing=False` skips the batch-1
+    over: the sweep's re-runs). `policy`: an already restored `CheckpointPolicy` to evaluate
+    (its current step), instead of restoring `checkpoint`. `batch1_timing=False` skips the batch-1
     latency measurement (and its decoder compilation): the parallel evaluation's workers other
     than the first."""
     from tqdm import tqdm
@@ -442,11 +564,13 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         from ecot_jax import recipes
 
         recipes.parse_mode(ev.mode)  # a bad --mode is an error with every policy
-    if policy_kind not in ("checkpoint", "expert", "noop"):
-        raise UserError(f"--policy {policy_kind!r}: valid policies are checkpoint, expert, noop")
+    if policy_kind not in POLICIES:
+        raise UserError(f"--policy {policy_kind!r}: valid policies are {', '.join(POLICIES)}")
     ckpt = None
+    if policy_kind == "expert-chunk":
+        ckpt = checkpoint
     if policy_kind == "checkpoint":
-        ckpt = checkpoint or latest_run()
+        ckpt = checkpoint or (policy.run_dir if policy is not None else latest_run())
         if ckpt is None:
             raise UserError("no checkpoint found under runs/: train first (python -m ecot_jax.train --recipe pretrain) "
                             "or pass --checkpoint DIR")
@@ -456,24 +580,32 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     except ConfigError as e:
         raise UserError(f"--tasks: {e}") from None
     wanted = set(ev.tasks) if ev.tasks else {t.name for t in suite.tasks}
-    if ev.workers > 1:
+    if ev.workers > 1 and policy is None:
         from ecot_jax.workers import task_groups
 
         groups = task_groups([t for t in suite.tasks if t.name in wanted], ev.workers)
         if len(groups) > 1:
+            if policy_kind == "expert-chunk":  # fit the dataset's tokenizer here once, not in each worker
+                expert_chunk_policy(cfg, ckpt, cfg.data.path)
             return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out, batch1_timing, resume)
-    policy = None
     ckpt_info: dict = {"checkpoint": None, "step": None, "recipe": None, "mode": None}
     if policy_kind == "checkpoint":
-        policy = CheckpointPolicy(ckpt, mode=None if ev.mode == "auto" else ev.mode, max_new_tokens=ev.max_new_tokens,
-                                  temperature=ev.temperature)
+        if policy is None:
+            policy = CheckpointPolicy(ckpt, mode=None if ev.mode == "auto" else ev.mode,
+                                      max_new_tokens=ev.max_new_tokens, temperature=ev.temperature)
         # Evaluate in the image size and physics the policy was trained with.
         cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=policy.image_size))
         ckpt_info = {"checkpoint": policy.run_dir, "step": policy.step, "recipe": policy.recipe, "mode": policy.mode}
     elif policy_kind == "noop":
         policy = NoopPolicy()
-    out = out or cfg.out or (os.path.join(ckpt_info["checkpoint"], "eval") if ckpt_info["checkpoint"] else
-                             os.path.join("runs", f"eval_{policy_kind}"))
+    elif policy_kind == "expert":
+        policy = ExpertPolicy()
+    else:
+        policy = expert_chunk_policy(cfg, ckpt, cfg.data.path)
+        ckpt_info = {"checkpoint": policy.source if ckpt else None, "step": None, "recipe": None, "mode": None,
+                     "action_tokenizer": policy.codec.describe(), "tokenizer_source": policy.source}
+        log.info("expert-chunk: %s%s", policy.codec.describe(), f" from {policy.source}" if policy.source else "")
+    out = out or cfg.out or default_out(policy_kind, ckpt_info["checkpoint"])
     os.makedirs(out, exist_ok=True)
     seeds = np.arange(ev.seed_start, ev.seed_start + ev.seeds)
     t_start = time.perf_counter()
@@ -490,7 +622,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     videos_left = ev.video
     video_records = []
     sample = None
-    runners: dict[str, SceneRunner] = {}  # one env + renderer (and its compilations) per scene, for every split
+    runners = _RUNNERS.setdefault((suite.name, cfg.sim), {})  # one env + renderer (and its compilations)
+    # per scene, for every split (and every later evaluation in this process: the curve tool's)
     scene_s: dict[str, float] = {}
     scene_ready_s: dict[str, float] = {}  # per scene: building it and its first wave's reset, until the first decision
     compile_wait_s: dict[str, float] = {}  # per scene: waiting for a compile slot (parallel workers)
@@ -517,20 +650,12 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
                 if scene not in runners:
                     runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
                 runner = runners[scene]
-                expert = None
-                if policy_kind == "expert":
-                    if runner.expert is None:
-                        from ecot_jax.sim.expert import make_expert
-
-                        runner.expert = make_expert(runner.env, noise=0.0)
-                    expert = runner.expert
                 t_scene = time.perf_counter()
                 bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
                            dynamic_ncols=True)
                 for w0, tix, sds in waves:
                     res = run_episodes(runner, policy, tix, sds, split, rng_seed=cfg.train.seed + w0,
                                        video=min(videos_left, len(tix)),
-                                       expert=expert,
                                        on_chunk=lambda t, n: bar.set_postfix(step=f"{t}/{cfg.sim.max_steps}", solved=n),
                                        on_ready=slots.release)
                     if w0 == 0:
@@ -569,16 +694,16 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         timing["compile_slots"] = slots.n
         timing["compile_wait_s"] = compile_wait_s
     # Decision rates leave out each wave's first call (it may compile); first_calls_s is theirs.
-    chunk = 1 if policy is None else policy.chunk
+    chunk = policy.chunk
     tokens = np.concatenate(all_tokens) if all_tokens else np.zeros(0)
     timing["actions_per_decision"] = chunk
     if sample is not None:
         _save_sample(out, sample)
     else:  # a resumed evaluation whose waves all ran before: their saved sample
         sample = _load_sample(out)
-    if batch1_timing and policy is not None:
+    if batch1_timing and not policy.uses_state:
         timing.update(policy_timing(policy, cfg, sample))
-    elif batch1_timing:  # the closed-loop expert reads the simulator's state, not an image
+    elif batch1_timing:  # the experts read the simulator's state, not an image
         timing.update(EXPERT_BATCH1)
     timing["decisions_per_s_batched"] = total_decisions / max(total_policy_time, 1e-9)
     timing["control_hz_batched"] = timing["decisions_per_s_batched"] * chunk
@@ -591,6 +716,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
     journal.finish(list(splits))
     log.info("results in %s", out)
     return results
+
+
+def default_out(policy_kind: str, run_dir: Optional[str]) -> str:
+    """Where an evaluation writes without --out: RUN/eval (a checkpoint), RUN/eval_expert_chunk
+    (the ceiling of that run's tokenizer), else runs/eval_POLICY."""
+    if run_dir:
+        return os.path.join(run_dir, "eval" if policy_kind == "checkpoint" else f"eval_{policy_kind.replace('-', '_')}")
+    return os.path.join("runs", f"eval_{policy_kind}")
 
 
 def _count(per_task: dict, task_names: list[str], success) -> None:
@@ -612,7 +745,8 @@ def _journal_key(cfg: Config, results: dict, wanted) -> dict:
             "step": results["step"], "mode": results["mode"], "seeds": int(ev.seeds), "seed_start": int(ev.seed_start),
             "tasks": sorted(wanted), "batch": int(ev.batch),
             "max_new_tokens": int(ev.max_new_tokens), "temperature": float(ev.temperature),
-            "rng_seed": int(cfg.train.seed), "sim": json.loads(json.dumps(dataclasses.asdict(cfg.sim)))}
+            "rng_seed": int(cfg.train.seed), "sim": json.loads(json.dumps(dataclasses.asdict(cfg.sim))),
+            **{k: results[k] for k in ("action_tokenizer", "tokenizer_source") if k in results}}
 
 
 class WaveJournal:
@@ -827,7 +961,7 @@ def _evaluate_parallel(cfg: Config, groups: list[list[str]], policy_kind: str, c
 
     from ecot_jax.workers import run_all
 
-    out = out or cfg.out or (os.path.join(_split_checkpoint(ckpt)[0], "eval") if ckpt else os.path.join("runs", f"eval_{policy_kind}"))
+    out = out or cfg.out or default_out(policy_kind, _split_checkpoint(ckpt)[0] if ckpt else None)
     parts_dir = os.path.join(out, ".parts")
     os.makedirs(parts_dir, exist_ok=True)
     t0 = time.perf_counter()
@@ -962,6 +1096,8 @@ def merge_results(parts: list[dict], wall: float) -> dict:
     return results
 
 
+POLICIES = ("checkpoint", "expert", "expert-chunk", "noop")
+STATE_POLICIES = ("expert", "expert-chunk")  # they read the simulator's state, not images
 EXPERT_BATCH1 = {"decision_latency_batch1_s": None, "decision_hz_batch1": None, "control_hz_batch1": None}
 SAMPLE_FILE = "timing_sample.npz"  # the first decision's image and instruction, for batch-1 timing
 
@@ -1015,7 +1151,7 @@ def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint", po
     with open(os.path.join(out, "results.json")) as f:
         results = json.load(f)
     t0 = time.perf_counter()
-    if policy_kind == "expert":
+    if policy_kind in STATE_POLICIES:
         results["timing"].update(EXPERT_BATCH1)
     else:
         if policy_kind == "noop":
@@ -1138,7 +1274,11 @@ def build_parser():
                    help="standard | perturb | distractors | all, or a comma-separated list (standard,perturb)")
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="task names (default: all)")
     p.add_argument("--mode", default=None, help="direct | reason | thinking:N (default: the recipe's own)")
-    p.add_argument("--policy", default="checkpoint", choices=("checkpoint", "expert", "noop"))
+    p.add_argument("--policy", default="checkpoint", choices=POLICIES,
+                   help="checkpoint (default), expert (closed loop), expert-chunk (the expert's plan through the "
+                        "action tokenizer of --checkpoint or --data, open loop: the ceiling), noop")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="expert-chunk: the dataset whose action tokenizer (tokenizer.*) to use")
     p.add_argument("--batch", type=int, default=None, help="environments per wave (default: a whole scene)")
     p.add_argument("--video", type=int, default=None, metavar="K", help="write K annotated episodes as GIFs")
     p.add_argument("--workers", type=int, default=None,
@@ -1162,8 +1302,15 @@ def main(argv=None):
             extra.append(f"{key}={flag}")
     if args.tasks:
         extra.append("eval.tasks=[" + ", ".join(json.dumps(t) for t in args.tasks) + "]")
-    if args.policy == "checkpoint":
-        args.checkpoint = args.checkpoint or latest_run()
+    if args.data is not None:
+        if args.policy != "expert-chunk":
+            raise UserError(f"--data is for --policy expert-chunk (its action tokenizer), not --policy {args.policy}")
+        if args.checkpoint is not None:
+            raise UserError("--policy expert-chunk takes the tokenizer of --checkpoint RUN or of --data DIR, not both")
+        extra.append(f"data.path={json.dumps(os.path.abspath(args.data))}")
+    if args.policy in ("checkpoint", "expert-chunk"):
+        if args.policy == "checkpoint":
+            args.checkpoint = args.checkpoint or latest_run()
         if args.checkpoint is not None:
             cfg_file = os.path.join(_split_checkpoint(args.checkpoint)[0], "assets", "config.yaml")
             if args.config is None and os.path.exists(cfg_file):

@@ -51,9 +51,15 @@ def cache_root() -> str:
     return os.path.expanduser(os.environ.get("ECOT_CACHE", "~/.cache/ecot_jax"))
 
 
+# Bumped when the generator's output for the same settings changes, so that a cache written by
+# an older version is not taken for the new one. 2: noise on position and yaw only, clean labels
+# by default, action stats with min_range.
+DEFAULT_DATA_VERSION = 2
+
+
 def default_dataset_dir(cfg: Config) -> str:
     d = cfg.data
-    name = f"{d.suite}_d{d.demos_per_task}_img{cfg.sim.image_size}_seed{d.seed}_{cfg.sim.split}"
+    name = f"{d.suite}_d{d.demos_per_task}_img{cfg.sim.image_size}_seed{d.seed}_{cfg.sim.split}_g{DEFAULT_DATA_VERSION}"
     # settings that change the demonstrations themselves name their own cache (defaults keep
     # the names that existing caches have)
     base = type(cfg.sim)()
@@ -220,7 +226,8 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     # -- actions ---------------------------------------------------------------------------
     if tc.action == "vq":
         from ecot_jax.tokenize.bins import normalize
-        from ecot_jax.tokenize.vq import VQTokenizer, gripper_dim_from_stats, format_gripper_accuracy
+        from ecot_jax.tokenize.vq import (VQTokenizer, format_gripper_accuracy, format_level0, gripper_dim_from_stats,
+                                          successor_mask)
 
         codes_file = action_codes_path(cfg, cache, action_dir)
         if not os.path.exists(codes_file):
@@ -231,7 +238,8 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
                 vq = VQTokenizer.load(action_dir)
             else:
                 log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
-                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first, gripper_dim=gripper_dim_from_stats(ds.stats))
+                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first, gripper_dim=gripper_dim_from_stats(ds.stats),
+                                              successor=successor_mask(ds.step_episode))
                 tmp = action_dir + f".tmp{os.getpid()}" if jax.process_count() == 1 else action_dir + ".tmp"
                 if first:
                     shutil.rmtree(tmp, ignore_errors=True)
@@ -241,11 +249,10 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
                     with open(os.path.join(tmp, "metrics.json"), "w") as f:
                         json.dump(metrics, f, indent=1)
                     os.replace(tmp, action_dir)
-                log.info("VQ held-out l1 %.4f, level-0 codebook usage %.2f, gripper sign accuracy %s",
-                         metrics.get("l1", float("nan")), (metrics.get("codebook_usage") or [float("nan")])[0],
-                         format_gripper_accuracy(metrics))
+                log.info("VQ held-out l1 %.4f, gripper sign accuracy %s; %s", metrics.get("l1", float("nan")),
+                         format_gripper_accuracy(metrics), format_level0(metrics))
                 _barrier("vq-saved")
-            codes = np.asarray(vq.encode(chunks), np.int32)
+            codes = dataset_action_codes(vq, "vq", ds, ds.stats, cfg.data.chunk)
             if first:
                 _atomic_save_npy(codes_file, codes)
         _barrier("vq-tokenizer")
@@ -255,7 +262,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
         from ecot_jax.tokenize.bins import BinTokenizer
 
         action = BinTokenizer(ds.stats, n_bins=tc.bins)
-        action_codes = np.asarray(action.encode(np.asarray(ds.actions)), np.int32)
+        action_codes = dataset_action_codes(action, "bins", ds, ds.stats, cfg.data.chunk)
     else:
         raise UserError(f"tokenizer.action={tc.action!r}: valid values are 'vq' and 'bins'")
     if len(action_codes) != len(ds):
@@ -263,6 +270,76 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
         raise UserError(f"action codes ({len(action_codes)}) do not match the dataset ({len(ds)} steps); "
                         f"delete {what} to compute them again")
     return Tokenizers(text=text, action=action, action_codes=action_codes, text_dir=text_dir, action_dir=action_dir)
+
+
+def dataset_action_codes(action_tokenizer, kind: str, ds, stats: dict, chunk: int) -> np.ndarray:
+    """Every step's action tokens int32[N, 7] under an action tokenizer (`kind` vq: the step's
+    chunk, normalised with `stats`, a run's statistics; bins: the step's action, whose
+    tokenizer holds its statistics)."""
+    if kind == "vq":
+        from ecot_jax.tokenize.bins import normalize
+
+        return np.asarray(action_tokenizer.encode(normalize(ds.action_chunks(chunk=chunk), stats)), np.int32)
+    return np.asarray(action_tokenizer.encode(np.asarray(ds.actions)), np.int32)
+
+
+HELDOUT_SEED = 12345  # the held-out samples and their layout draws: the same at every evaluation
+
+
+class HeldoutEval:
+    """Teacher-forced metrics of a run's parameters on held-out demonstrations: a fixed set of
+    `n_samples` steps of the dataset at `path` (with replacement), laid out by `layout_fn` (the
+    stage's recipe) with fixed draws, the actions tokenized with the run's tokenizer and
+    statistics (`toks`, `stats`), so that evaluations at different steps (or of different
+    checkpoints) compare the same samples. `__call__(params) -> {metric: value}`, token-weighted
+    over the batches: `action_acc_l0` is the first action token's accuracy."""
+
+    def __init__(self, path: str, cfg: Config, toks: "Tokenizers", stats: dict, layout_fn, trainer: "Trainer",
+                 n_samples: int, batch_size: int, drop_no_reasoning: bool = False):
+        import jax
+
+        from ecot_jax.data.loader import Loader
+        from ecot_jax.data.store import normalize, open_dataset
+
+        if not os.path.isfile(os.path.join(path, "info.json")):
+            raise UserError(f"data.heldout_path={path}: no dataset there (no info.json)")
+        ds = open_dataset(path)
+        size = ds.image_shape[0]
+        if ds.image_shape[:2] != (cfg.sim.image_size, cfg.sim.image_size):
+            raise UserError(f"data.heldout_path={path} has {size}x{ds.image_shape[1]} images; the run trains on "
+                            f"{cfg.sim.image_size}x{cfg.sim.image_size}: generate it with sim.image_size="
+                            f"{cfg.sim.image_size}")
+        codes = dataset_action_codes(toks.action, cfg.tokenizer.action, ds, stats, cfg.data.chunk)
+        chunks = normalize(ds.action_chunks(cfg.data.chunk), stats["action"])
+        loader = Loader(ds, layout_fn, batch_size=batch_size, seed=HELDOUT_SEED, buckets=cfg.recipe.buckets,
+                        max_len=cfg.recipe.max_len, action_codes=codes, normalized_chunks=chunks,
+                        process_index=jax.process_index(), process_count=jax.process_count(), prefetch=0,
+                        pad_id=toks.text.pad_id, chunk=cfg.data.chunk, drop_no_reasoning=drop_no_reasoning,
+                        bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
+        self.path = path
+        self.n_batches = max(1, math.ceil(n_samples / batch_size))
+        self.batches = [batch for _, batch in (next(loader) for _ in range(self.n_batches))]
+        self.trainer = trainer
+        self._fn = trainer.metrics_fn()
+
+    def __call__(self, params) -> dict:
+        import jax
+
+        from ecot_jax.parallel import host_local_to_global
+
+        sums: dict[str, float] = {}
+        weights: dict[str, float] = {}
+        for batch in self.batches:
+            m = {k: float(v) for k, v in jax.device_get(self._fn(params, host_local_to_global(batch, self.trainer.mesh))).items()}
+            for k, v in m.items():
+                if k.endswith("_tokens"):  # counts add up
+                    sums[k] = sums.get(k, 0.0) + v
+                    continue
+                # a batch's mean over its action (reasoning, loss) tokens weighs by their count
+                w = m["loss_tokens"] if k == "loss" else m.get(f"{k.split('_')[0]}_tokens", 1.0)
+                sums[k] = sums.get(k, 0.0) + v * w
+                weights[k] = weights.get(k, 0.0) + w
+        return {k: v / max(weights[k], 1e-9) if k in weights else v for k, v in sums.items()}
 
 
 def _lock_run(out: str):
@@ -473,6 +550,18 @@ class Trainer:
                                       shapes, shardings)
 
     # -- step --------------------------------------------------------------------------------
+    def _loss_fn(self, params, batch):
+        logits = self.model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0)
+        return loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
+
+    def metrics_fn(self):
+        """jit(params, batch) -> the teacher-forced metrics of the train step, without a gradient."""
+        import jax
+
+        if "metrics" not in self._step_fns:
+            self._step_fns["metrics"] = jax.jit(lambda params, batch: self._loss_fn(params, batch)[1])
+        return self._step_fns["metrics"]
+
     def step_fn(self, state_shardings):
         import jax
 
@@ -482,12 +571,8 @@ class Trainer:
         from ecot_jax.parallel import batch_sharding
 
         accum = self.cfg.train.grad_accum
-        model, tx = self.model, self.tx
-
-        def loss_fn(params, batch):
-            logits = model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0)
-            loss, metrics = loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
-            return loss, metrics
+        tx = self.tx
+        loss_fn = self._loss_fn
 
         def train_step(state, batch, rng):
             del rng  # the model has no stochastic layers; kept for the contract
@@ -574,7 +659,8 @@ class MetricsLog:
                         continue
                     if rec.get("step", 0) <= resume_step:
                         keep.append(line)
-                        self.last = rec
+                        if "loss" in rec:  # a training record (not a held-out one alone)
+                            self.last = rec
             atomic_write_text(self.path, "".join(keep))
             self.base_s = float(self.last.get("elapsed_s", 0.0))
         if cfg.train.tensorboard:
@@ -651,6 +737,9 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     data_dir = data_dir or cfg.data.path or ensure_default_dataset(cfg)
     if not os.path.isdir(data_dir):
         raise UserError(f"--data {data_dir}: no such dataset directory")
+    if cfg.data.heldout_path and not os.path.isfile(os.path.join(cfg.data.heldout_path, "info.json")):
+        raise UserError(f"data.heldout_path={cfg.data.heldout_path}: no dataset there (no info.json); generate "
+                        f"one, e.g. python -m ecot_jax.data.generate --seed 1 ... --out {cfg.data.heldout_path}")
     ds = open_dataset(data_dir)
     check_reasoning_coverage(ds, rname)
     cfg = cfg.replace(data=dataclasses.replace(cfg.data, path=os.path.abspath(data_dir)))
@@ -747,9 +836,14 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname, stage_name), pad_id=toks.text.pad_id,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                             bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
-            remaining = stage_steps - local_start
-            if stop_after is not None:
-                remaining = min(remaining, max(0, stop_after - (stage_start + local_start)))
+            heldout = None
+            if cfg.data.heldout_path and remaining_steps(stage_steps, local_start, stop_after, stage_start) > 0:
+                heldout = HeldoutEval(cfg.data.heldout_path, cfg, toks, ds.stats, layout_fn, trainer,
+                                      cfg.train.eval_samples, global_batch,
+                                      drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname,
+                                                                                  stage_name))
+            eval_every = cfg.train.eval_every or cfg.train.ckpt_every
+            remaining = remaining_steps(stage_steps, local_start, stop_after, stage_start)
             bar = tqdm(total=stage_steps, initial=local_start, desc=f"{rname}:{stage_name}", disable=not is_main,
                        dynamic_ncols=True, mininterval=2.0)
             it = iter(loader)
@@ -766,17 +860,31 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 n_last += 1
                 tok_last += global_batch * (n_img + batch["tokens"].shape[1])
                 done = gstep + 1
-                if done % cfg.train.log_every == 0 or lstep + 1 == stage_steps:
+                logs = done % cfg.train.log_every == 0 or lstep + 1 == stage_steps
+                rec = {"step": done, "stage": stage_name}
+                if logs:
                     m = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     dt = (time.perf_counter() - t_last) / max(n_last, 1)
-                    rec = {"step": done, "stage": stage_name, **m, "step_time": dt,
-                           "samples_per_s": global_batch / dt, "tokens_per_s": tok_last / n_last / dt,
-                           "padding_fraction": loader.padding_fraction}
+                    rec.update(**m, step_time=dt, samples_per_s=global_batch / dt, tokens_per_s=tok_last / n_last / dt,
+                               padding_fraction=loader.padding_fraction)
                     fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1], trainer.vocab,
                                                 cfg.sim.image_size)
                     if pf:
                         rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
+                if heldout is not None and (done % eval_every == 0 or lstep + 1 == stage_steps):
+                    # in the same record as the step's training metrics (when it logs them); its
+                    # time is left out of the step times
+                    t_eval = time.perf_counter()
+                    hm = heldout(state["params"])
+                    t_last += time.perf_counter() - t_eval
+                    rec.update({f"heldout_{k}": v for k, v in hm.items()})
+                    if is_main:
+                        log.info("step %d held-out (%s): action acc %.3f (first token %.3f), loss %.4f", done,
+                                 os.path.basename(heldout.path.rstrip("/")), hm["action_acc"], hm["action_acc_l0"],
+                                 hm["loss"])
+                if len(rec) > 2:
                     mlog.write(rec)
+                if logs:
                     last_metrics = rec
                     bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
                     if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
@@ -821,6 +929,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
 # the checkpoint as another run, so it is refused.
 _RESUME_FREE = ("out", "preset", "eval.", "sweep.", "sim.", "train.log_every", "train.ckpt_every",
                 "train.keep_checkpoints", "train.async_checkpoint", "train.tensorboard", "train.mesh.",
+                "train.eval_every", "train.eval_samples", "data.heldout_path",
                 "data.prefetch", "data.suite", "data.demos_per_task", "data.gen_batch", "data.seed",
                 "data.reasoning_generator", "model.attention", "model.remat", "model.decode_unroll",
                 "model.init_from", "recipe.buckets")
@@ -833,6 +942,12 @@ class ConfigMismatch(UserError):
     def __init__(self, msg: str, diffs: str):
         super().__init__(msg)
         self.diffs = diffs
+
+
+def remaining_steps(stage_steps: int, local_start: int, stop_after: Optional[int], stage_start: int) -> int:
+    """Steps a stage still runs in this call (`stop_after`: the global step to stop at)."""
+    n = stage_steps - local_start
+    return n if stop_after is None else min(n, max(0, stop_after - (stage_start + local_start)))
 
 
 def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, strict: bool = False) -> None:

@@ -151,7 +151,7 @@ def test_bad_arguments(setup):
 
 
 def test_bfloat16_decode_runs():
-    cfg = preset_model_config("tiny")  # bf16 compute, prepared (cast) parameters
+    cfg = preset_model_config("tiny", dtype="bfloat16")  # bf16 compute, prepared (cast) parameters
     params = init_params(jax.random.PRNGKey(3), cfg, VOCAB, IMAGE)
     dec = Decoder(cfg, VOCAB, IMAGE, ACTION_BASE, NUM_CODES, MARKER, EOS, banned_ids=BANNED)
     prepared = dec.prepare_params(params)

@@ -206,18 +206,20 @@ def test_workers_give_the_same_episodes(generated, tmp_path):
 
 
 def test_clean_labels_same_trajectory(generated, tmp_path):
-    """sim.expert_labels=clean records the noiseless expert action of each step (DART-style):
-    the episode (states, images) is the one `executed` gives, only the motion labels lose the
-    noise; bad values are refused by name."""
+    """sim.expert_labels=clean (the default) records the noiseless expert action of each step
+    (DART-style): the episode (states, images) is the one `executed` gives, only the motion
+    labels lose the noise, which is on position and yaw only (roll and pitch: none); bad
+    values are refused by name."""
     from ecot_jax.data.store import iter_episodes, open_dataset
 
     out_dir, _, _, _, tasks, cfg = generated
-    clean_cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, expert_labels="clean"))
-    out = str(tmp_path / "clean")
-    G.generate_dataset("core", 1, out, clean_cfg, tasks=tasks[:1], progress=False)
+    assert cfg.sim.expert_labels == "clean"
+    exec_cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, expert_labels="executed"))
+    out = str(tmp_path / "executed")
+    G.generate_dataset("core", 1, out, exec_cfg, tasks=tasks[:1], progress=False)
     ref = {(e["task"], e["demo_id"]): e for e in iter_episodes(open_dataset(out_dir))}
-    (ep,) = list(iter_episodes(open_dataset(out)))
-    r = ref[(ep["task"], ep["demo_id"])]
+    (r,) = list(iter_episodes(open_dataset(out)))
+    ep = ref[(r["task"], r["demo_id"])]
     # the same episode up to float rounding (a batch of 1 here, of 3 there: other fusions)
     assert ep["proprio"].shape == r["proprio"].shape
     np.testing.assert_allclose(ep["proprio"], r["proprio"], atol=3e-3)
@@ -225,8 +227,12 @@ def test_clean_labels_same_trajectory(generated, tmp_path):
     np.testing.assert_array_equal(ep["actions"][:, 6], r["actions"][:, 6])  # the gripper has no noise
     diff = ep["actions"][:, :6] - r["actions"][:, :6]
     noise = cfg.sim.expert_noise
-    assert 0.5 * noise < float(np.std(diff)) < 1.5 * noise  # the executed labels carry the noise
-    assert open_dataset(out).info["generation"]["params"]["expert_labels"] == "clean"
+    moved = diff[:, [0, 1, 2, 5]]  # the executed labels carry the noise where it is added
+    assert 0.5 * noise < float(np.std(moved)) < 1.5 * noise
+    assert float(np.abs(diff[:, 3:5]).max()) < 1e-3 * noise  # none on roll and pitch
+    assert float(np.abs(ep["actions"][:, 3:5]).max()) < 1e-3  # the expert never tilts
+    assert open_dataset(out_dir).info["generation"]["params"]["expert_labels"] == "clean"
+    assert open_dataset(out).info["generation"]["params"]["expert_labels"] == "executed"
     bad = cfg.replace(sim=dataclasses.replace(cfg.sim, expert_labels="noisy"))
     with pytest.raises(ValueError, match="noisy.*executed, clean"):
         G.generate_dataset("core", 1, str(tmp_path / "bad"), bad, tasks=tasks[:1], progress=False)

@@ -131,11 +131,42 @@ def test_unscanned_layers_equal_scanned(f32):
 
 
 def test_bfloat16_compute_is_close_to_float32(f32):
-    cfg = preset_model_config("tiny")  # dtype bfloat16, params float32
+    cfg = preset_model_config("tiny", dtype="bfloat16")  # bf16 compute, float32 params
     out = VLA(cfg, VOCAB, IMAGE).apply(f32["params"], f32["images"], f32["tokens"], f32["mask"])
     assert out.dtype == jnp.float32
     assert all(x.dtype == jnp.float32 for x in jax.tree_util.tree_leaves(nn.meta.unbox(f32["params"])))
     np.testing.assert_allclose(np.asarray(out), f32["logits"], atol=0.05)
+
+
+def test_auto_dtype_is_float32_on_a_cpu_and_bfloat16_elsewhere(monkeypatch):
+    """model.dtype=auto (the default): bfloat16 matmuls are emulated on a CPU, slower than float32."""
+    from ecot_jax.model.layers import to_dtype
+
+    assert preset_model_config("tiny").dtype == "auto"
+    assert to_dtype("auto") == jnp.float32  # the tests run on the CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert to_dtype("auto") == jnp.bfloat16
+
+
+def test_conv_stem(f32):
+    """model.stem=conv: log2(patch) stride-2 convolutions give the same token grid as the patch
+    embedding; its parameters carry logical names; a patch that is not a power of 2 is refused."""
+    from ecot_jax.config import ConfigError
+    from ecot_jax.model.vision import conv_stem_channels
+
+    cfg = preset_model_config("tiny", stem="conv", patch=8)
+    assert conv_stem_channels(cfg) == [16, 32, 64]
+    params = init_params(jax.random.PRNGKey(0), cfg, VOCAB, 32)
+    stem = params["params"]["vision"]["stem"]
+    assert set(stem) == {"conv0", "conv1", "conv2", "proj"}
+    imgs = jnp.zeros((2, 32, 32, 3), jnp.uint8)
+    out = VLA(cfg, VOCAB, 32).apply(params, imgs, jnp.zeros((2, 5), jnp.int32))
+    assert out.shape == (2, 5, VOCAB) and bool(jnp.all(jnp.isfinite(out)))
+    assert VLA(cfg, VOCAB, 32).bind(params).num_image_tokens == 16
+    boxes = jax.tree_util.tree_leaves(params, is_leaf=lambda x: isinstance(x, nn.Partitioned))
+    assert all(isinstance(b, nn.Partitioned) for b in boxes)
+    with pytest.raises(ConfigError, match="power of 2"):
+        init_params(jax.random.PRNGKey(0), preset_model_config("tiny", stem="conv", patch=12), VOCAB, 36)
 
 
 def test_every_parameter_has_logical_names(f32):

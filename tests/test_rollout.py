@@ -65,6 +65,21 @@ def test_expert_through_harness_matches_expert_alone(tmp_path):
     assert len(os.listdir(tmp_path / "videos")) == 1  # the expert's episodes can be watched too
 
 
+def test_expert_chunk_without_a_tokenizer_is_the_expert(tmp_path):
+    """The expert's plan of 10 actions on a copy of the state, run open loop, is the closed-loop
+    expert (the simulator is deterministic and the copy is the state): the same successes as
+    the expert, and the results say which action tokenizer the ceiling is for (none here)."""
+    from ecot_jax.rollout import evaluate
+
+    cfg = _cfg()
+    chunked = evaluate(cfg, policy_kind="expert-chunk", out=str(tmp_path / "c"), progress=False)
+    expert = evaluate(cfg, policy_kind="expert", out=str(tmp_path / "e"), progress=False)
+    assert chunked["splits"]["standard"]["tasks"] == expert["splits"]["standard"]["tasks"]
+    assert chunked["splits"]["standard"]["mean"] > 0
+    assert chunked["action_tokenizer"].startswith("raw actions") and chunked["policy"] == "expert-chunk"
+    assert chunked["timing"]["actions_per_decision"] == 10 and chunked["timing"]["control_hz_batch1"] is None
+
+
 def test_noop_scores_zero(tmp_path):
     from ecot_jax.rollout import evaluate
 
@@ -184,6 +199,49 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     with pytest.raises(UserError, match="other settings .*seeds: 2 there, 3 now"):
         evaluate(_cfg(["sim.max_steps=20", "eval.mode=direct", "eval.seeds=3"]), policy_kind="checkpoint",
                  checkpoint=run, out=str(tmp_path / "b"), progress=False, resume=True)
+
+
+def test_expert_chunk_through_a_runs_tokenizer(ecot_ckpt, tmp_path, capsys):
+    """`--policy expert-chunk --checkpoint RUN` passes the expert's plans through that run's VQ
+    (its results name it and land beside the run's own evaluation); --data is for
+    expert-chunk only, and not beside --checkpoint."""
+    from ecot_jax.rollout import main
+
+    run, data = ecot_ckpt
+    args = ["--tasks", SCENE_TASKS[0], "--seeds", "1", "--set", "sim.max_steps=20"]
+    assert main(["--policy", "expert-chunk", "--checkpoint", run] + args) == 0
+    with open(os.path.join(run, "eval_expert_chunk", "results.json")) as f:
+        res = json.load(f)
+    assert res["policy"] == "expert-chunk" and res["action_tokenizer"].startswith("vq (7 levels x 32 codes, chunk 10)")
+    assert res["checkpoint"] == run and res["splits"]["standard"]["episodes"] == 1
+    capsys.readouterr()
+    assert main(["--policy", "checkpoint", "--data", data] + args) == 2
+    assert "--data is for --policy expert-chunk" in capsys.readouterr().err
+    assert main(["--policy", "expert-chunk", "--data", data, "--checkpoint", run] + args) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_learning_curve_of_a_run(ecot_ckpt, tmp_path):
+    """tools/learning_curve.py: every kept checkpoint's held-out teacher-forced accuracy (the
+    first action token's among them) and success, in curve.json / .md / .png."""
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tools"))
+    from learning_curve import learning_curve
+
+    run, data = ecot_ckpt
+    out = str(tmp_path / "curve")
+    curve = learning_curve(run, heldout=data, seeds=1, tasks=[SCENE_TASKS[0]], mode="direct", samples=32, out=out,
+                           progress=False, overrides=["sim.max_steps=20"])
+    (rec,) = curve["records"]  # the run keeps one checkpoint, at step 150
+    assert rec["step"] == 150 and rec["teacher_forced_on"] == "heldout"
+    assert 0.0 <= rec["tf_action_acc_l0"] <= 1.0 and rec["tf_action_tokens"] == 32 * 7
+    assert rec["episodes"] == {"standard": 1} and 0.0 <= rec["success"]["standard"] <= 1.0
+    for f in ("curve.json", "curve.md", "curve.png"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    assert "| 150 | main |" in open(os.path.join(out, "curve.md")).read()
+    # the training run logged the same metrics as it went (train batches): they are in the curve
+    assert curve["logged"] and all("action_acc_l0" in r for r in curve["logged"])
 
 
 def test_resume_skips_recorded_waves(tmp_path):

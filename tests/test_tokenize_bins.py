@@ -25,7 +25,7 @@ def stats(raw_actions):
 
 def test_stats_format(stats, raw_actions):
     a = stats["action"]
-    assert set(a) == set(bins.STAT_KEYS)
+    assert set(a) == set(bins.STAT_KEYS) | {"min_range"}
     assert all(len(a[k]) == 7 for k in bins.STAT_KEYS)
     assert a["mask"] == [True] * 6 + [False]
     np.testing.assert_allclose(a["q01"], np.quantile(raw_actions, 0.01, axis=0), rtol=1e-5, atol=1e-6)
@@ -90,3 +90,26 @@ def test_bad_stats(raw_actions):
         bins.compute_action_stats(np.full((4, 7), np.nan))
     with pytest.raises(ValueError, match="n_bins"):
         bins.BinTokenizer(bins.compute_action_stats(raw_actions), n_bins=1)
+
+
+def test_a_dimension_the_data_never_moves_stays_near_zero():
+    """Roll and pitch of the expert are 0 up to rounding: with `min_range` in the stats (the
+    store writes it) they normalise near the middle of [-1, 1] and come back as ~0, instead of
+    stretching the rounding noise over the whole range; stats without it behave as before."""
+    from ecot_jax.data import store
+
+    rng = np.random.default_rng(1)
+    a = np.zeros((1000, 7), np.float32)
+    a[:, 0] = rng.uniform(-0.5, 0.5, 1000)
+    a[:, 3] = rng.normal(0, 1e-7, 1000)  # rounding noise only
+    a[:, 6] = rng.choice([-1.0, 1.0], 1000)
+    st = bins.compute_action_stats(a)
+    y = np.asarray(bins.normalize(a, st))
+    assert np.abs(y[:, 3]).max() < 1e-4  # not stretched to [-1, 1]
+    assert y[:, 0].min() < -0.95 and y[:, 0].max() > 0.95  # a moving dimension still spans it
+    back = np.asarray(bins.unnormalize(y, st))
+    assert np.abs(back[:, 3]).max() < 1e-6
+    np.testing.assert_allclose(store.normalize(a, st["action"]), y, atol=1e-5)  # numpy and jax agree
+    np.testing.assert_allclose(store.unnormalize(y, st["action"]), back, atol=1e-6)
+    old = {k: v for k, v in st["action"].items() if k != "min_range"}
+    assert np.abs(np.asarray(bins.normalize(a, {"action": old}))[:, 3]).max() > 0.9  # the old map

@@ -125,6 +125,27 @@ def test_save_load(fitted, chunks, tmp_path):
         VQTokenizer.load(str(tmp_path / "nothing"))
 
 
+def test_level0_structure_metrics(cfg):
+    """How the first code partitions the data: on chunks that change slowly along a line of
+    motions, a level 0 without restarts gives far fewer codes than chunks, consecutive chunks
+    mostly share their code, and a near miss (the nearest other code) decodes closer than a
+    random one."""
+    rng = np.random.default_rng(0)
+    direction = rng.uniform(-1, 1, (1, 10, 7)).astype(np.float32)
+    speed = np.linspace(-0.9, 0.9, 400, dtype=np.float32)[:, None, None]
+    chunks = speed * direction + rng.normal(0, 0.01, (400, 10, 7)).astype(np.float32)
+    successor = np.ones(399, bool)
+    successor[[99, 199, 299]] = False  # four "episodes", each a slow change of speed
+    c = dataclasses.replace(cfg, vq_dead_code_restart=False, vq_steps=200, vq_codes=64)
+    _, m = VQTokenizer.fit(chunks, c, progress=False, successor=successor)
+    l0 = m["level0"]
+    assert l0["codes_used"] <= 40 and l0["chunks_per_code"] >= 10  # of 64 codes, 400 chunks
+    assert l0["consecutive_share"] > 0.5
+    assert l0["l1"] <= l0["l1_nearest_other"] <= l0["l1_random_code"] + 1e-6
+    with pytest.raises(ValueError, match="successor must be bool"):
+        VQTokenizer.fit(chunks, dataclasses.replace(c, vq_steps=1), progress=False, successor=successor[:10])
+
+
 def test_no_restart_variant_runs(cfg, chunks):
     c = dataclasses.replace(cfg, vq_dead_code_restart=False, vq_steps=50)
     vq, m = VQTokenizer.fit(chunks[:500], c, progress=False)

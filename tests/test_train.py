@@ -28,7 +28,7 @@ def _cfg(out, extra=()):
 
 def _losses(out):
     with open(os.path.join(out, "metrics.jsonl")) as f:
-        return [(r["step"], r["loss"]) for r in map(json.loads, f)]
+        return [(r["step"], r["loss"]) for r in map(json.loads, f) if "loss" in r]
 
 
 @pytest.mark.parametrize("recipe", ["vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking"])
@@ -64,6 +64,32 @@ def test_model_learns_actions(recipe, data_dir, tmp_path):
     best = max(r["action_acc"] for r in recs[-3:])
     assert best >= 0.85, f"action accuracy only reached {best:.3f}"
     assert recs[-1]["loss"] < recs[0]["loss"]
+
+
+def test_heldout_metrics_are_logged(data_dir, tmp_path):
+    """data.heldout_path: teacher-forced metrics on held-out demonstrations every
+    train.eval_every steps and at the end, beside the training metrics of the same step (or
+    alone); the same fixed samples each time; a missing held-out dataset is refused first."""
+    from ecot_jax.cli import UserError
+    from ecot_jax.train import train
+
+    held = write_synthetic_dataset(str(tmp_path / "held"), episodes_per_task=1, seed=1)
+    cfg = _cfg(str(tmp_path / "run"), ["train.steps=5", "train.log_every=2", "train.eval_every=3",
+                                       "train.eval_samples=12", f"data.heldout_path={held}"])
+    summary = train(cfg, data_dir=data_dir)
+    with open(os.path.join(cfg.out, "metrics.jsonl")) as f:
+        recs = [json.loads(line) for line in f]
+    evals = {r["step"]: r for r in recs if "heldout_action_acc_l0" in r}
+    assert sorted(evals) == [3, 5]  # every 3 steps and at the end
+    assert "loss" not in evals[3] and "loss" in evals[5]  # step 5 also logs its training metrics
+    r = evals[5]
+    assert r["heldout_action_tokens"] == 16 * 7  # 12 samples, in whole batches of 8
+    assert 0.0 <= r["heldout_action_acc_l0"] <= 1.0 and np.isfinite(r["heldout_loss"])
+    assert summary["metrics"]["step"] == 5 and "loss" in summary["metrics"]
+    bad = _cfg(str(tmp_path / "bad"), ["train.steps=2", f"data.heldout_path={tmp_path / 'nope'}"])
+    with pytest.raises(UserError, match="data.heldout_path=.*nope: no dataset there"):
+        train(bad, data_dir=data_dir)
+    assert not os.path.exists(os.path.join(bad.out, "assets"))  # refused before anything was written
 
 
 def test_action_accuracy_per_level():

@@ -65,12 +65,12 @@ def main(argv=None) -> int:
         return 2
 
     if args.data:
-        chunks, stats, source = vqlib.load_training_chunks(args.data, base.data.chunk)
+        chunks, stats, source, successor = vqlib.load_training_chunks(args.data, base.data.chunk)
         gripper_dim = vqlib.gripper_dim_from_stats(stats)
         data_desc = f"{args.data} ({source} stats), {chunks.shape[0]} chunks"
     else:
         chunks = vqlib.synthetic_chunks(args.n, seed=args.seed, chunk_len=base.data.chunk)
-        gripper_dim = -1
+        gripper_dim, successor = -1, None
         data_desc = f"synthetic (seed {args.seed}), {chunks.shape[0]} chunks"
     print(f"device: {device_name()} x{jax.device_count()}; data: {data_desc}")
 
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     for name, cfg in configs:
         t = cfg.tokenizer
         t0 = time.perf_counter()
-        vq, m = vqlib.VQTokenizer.fit(chunks, t, progress=args.progress, gripper_dim=gripper_dim)
+        vq, m = vqlib.VQTokenizer.fit(chunks, t, progress=args.progress, gripper_dim=gripper_dim, successor=successor)
         wall = time.perf_counter() - t0
         # Encode/decode throughput: 4096 chunks, one jitted call each (after a warm-up call).
         batch = np.asarray(chunks[:4096])
@@ -104,6 +104,7 @@ def main(argv=None) -> int:
               f"({m['train']['steps_per_s']:.0f} steps/s)  enc/dec 4096: {enc_ms:.2f}/{dec_ms:.2f} ms",
               flush=True)
         print(f"{'':>12}  l1 per dim {np.round(m['l1_per_dim'], 4).tolist()}", flush=True)
+        print(f"{'':>12}  {vqlib.format_level0(m)}", flush=True)
     if args.json:
         atomic_write_json(args.json, {"device": device_name(), "data": data_desc, "results": results}, indent=1)
     return 0

@@ -41,6 +41,9 @@
 #   rolld20 rolld with all 20 scenes compiling at once (eval.compile_slots=20, as before session
 #           13), in a compilation cache of its own (cold, like rolld's first run): the same-card
 #           baseline for the compile slots; after rolld, it prints whether its results equal rolld's
+#   pgen / pceil / ptrain / peval / pcurve  issue 31's GPU part (tools/gpu_policy.sh): libero90
+#           with 50 demonstrations per task, the expert-chunk ceiling, a `small` vla with held-out
+#           teacher-forced accuracy, its success (P_STEPS training steps, default 20000)
 # Per-stage time limits (seconds) come from T_<STAGE> (defaults below). XLA's compilation cache
 # lives in $ECOT_CACHE (default ./.gpucache), so a later call on the same machine reuses it.
 set -u
@@ -203,6 +206,11 @@ stage_rolldw() { roll_stage rolldw; }
 stage_rolld20() { roll_stage rolld20; }
 stage_rollr() { roll_stage rollr; }
 stage_rolln() { roll_stage rolln; }
+stage_pgen() { run pgen "${T_PGEN:-600}" bash tools/gpu_policy.sh "$OUT/policy" gen; }
+stage_pceil() { run pceil "${T_PCEIL:-420}" bash tools/gpu_policy.sh "$OUT/policy" ceil; }
+stage_ptrain() { run ptrain "${T_PTRAIN:-720}" bash tools/gpu_policy.sh "$OUT/policy" train; }
+stage_peval() { run peval "${T_PEVAL:-420}" bash tools/gpu_policy.sh "$OUT/policy" eval; }
+stage_pcurve() { run pcurve "${T_PCURVE:-900}" bash tools/gpu_policy.sh "$OUT/policy" curve; }
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
@@ -212,7 +220,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen) "stage_$s" ;;
+    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen|pgen|pceil|ptrain|peval|pcurve) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

@@ -23,9 +23,10 @@ kept, as in the paper; `DIR/info.json["generation"]` counts the episodes and ste
 dropped per task.
 
 Each recorded step holds: the camera image (sim.image_size), proprioception (the env's 8
-numbers: end-effector pose and gripper opening), the 7-D action (the executed one, with the
-expert's noise, by default; `sim.expert_labels=clean` records that step's noiseless expert
-action instead, DART-style: the same trajectory, labels without the noise), the instruction, and one
+numbers: end-effector pose and gripper opening), the 7-D action (by default, `sim.expert_labels=clean`,
+that step's noiseless expert action, DART-style: the expert's correction from the state its
+noise led to; `executed` records the action with the noise instead: the same trajectory,
+labels a policy cannot predict), the instruction, and one
 `ReasoningRecord` made on the host by `ecot_jax.data.annotate` from privileged facts
 (gripper pixel, visible-object boxes, object positions, the expert's phase).
 

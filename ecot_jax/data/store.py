@@ -84,36 +84,55 @@ def _read_json(path: str) -> Any:
 # --------------------------------------------------------------------------------------
 
 
-def compute_stats(values: np.ndarray, mask: Sequence[bool]) -> dict:
-    """Per-dimension q01, q99, mean, std, min, max of `values[N, D]`, plus the given mask."""
+MIN_ACTION_RANGE = 0.02  # narrowest normalisation range per dimension, in raw action units (1 mm / 10 mrad)
+
+
+def normalization_range(stats: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) per dimension that normalisation maps to [-1, 1]: [q01, q99], widened about its
+    centre to at least `stats["min_range"]` when the stats give one, so that a dimension the
+    data never moves (the expert's roll and pitch) stays near 0 instead of stretching rounding
+    noise over [-1, 1]. Stats without the key (datasets written before it) normalise as before.
+    `stats` is one section (`ds.stats["action"]`) or the whole stats dict (its "action")."""
+    s = stats["action"] if "q01" not in stats and "action" in stats else stats
+    q01, q99 = np.asarray(s["q01"], np.float64), np.asarray(s["q99"], np.float64)
+    half = np.maximum((q99 - q01) / 2.0, float(s.get("min_range", 0.0)) / 2.0)
+    mid = (q01 + q99) / 2.0
+    return mid - half, mid + half
+
+
+def compute_stats(values: np.ndarray, mask: Sequence[bool], min_range: Optional[float] = None) -> dict:
+    """Per-dimension q01, q99, mean, std, min, max of `values[N, D]`, plus the given mask (and
+    `min_range`, the narrowest normalisation range: `tokenize.bins.normalization_range`)."""
     v = np.asarray(values, np.float64)
     if v.ndim != 2 or len(v) == 0:
         raise ValueError(f"compute_stats needs a non-empty [N, D] array, got shape {v.shape}")
     q01, q99 = np.quantile(v, [0.01, 0.99], axis=0)
-    return {"q01": q01.tolist(), "q99": q99.tolist(), "mean": v.mean(0).tolist(), "std": v.std(0).tolist(),
-            "min": v.min(0).tolist(), "max": v.max(0).tolist(), "mask": [bool(m) for m in mask]}
+    out = {"q01": q01.tolist(), "q99": q99.tolist(), "mean": v.mean(0).tolist(), "std": v.std(0).tolist(),
+           "min": v.min(0).tolist(), "max": v.max(0).tolist(), "mask": [bool(m) for m in mask]}
+    if min_range is not None:
+        out["min_range"] = float(min_range)
+    return out
 
 
 def normalize(x: np.ndarray, stats: dict) -> np.ndarray:
     """Map masked dims to [-1, 1] with the 1st/99th percentiles (clipped); others unchanged.
 
-    `stats` is one section of `ds.stats` (e.g. `ds.stats["action"]`); `x[..., D]`.
+    `stats` is one section of `ds.stats` (e.g. `ds.stats["action"]`); `x[..., D]`. The same
+    map as `tokenize.bins.normalize`, in numpy.
     """
     x = np.asarray(x, np.float32)
-    q01 = np.asarray(stats["q01"], np.float32)
-    q99 = np.asarray(stats["q99"], np.float32)
+    lo, hi = (np.asarray(v, np.float32) for v in normalization_range(stats))
     mask = np.asarray(stats["mask"], bool)
-    y = np.clip(2.0 * (x - q01) / (q99 - q01 + 1e-8) - 1.0, -1.0, 1.0)
+    y = np.clip(2.0 * (x - lo) / (hi - lo + 1e-8) - 1.0, -1.0, 1.0)
     return np.where(mask, y, x).astype(np.float32)
 
 
 def unnormalize(y: np.ndarray, stats: dict) -> np.ndarray:
     """Inverse of `normalize` (inside the percentile range)."""
     y = np.asarray(y, np.float32)
-    q01 = np.asarray(stats["q01"], np.float32)
-    q99 = np.asarray(stats["q99"], np.float32)
+    lo, hi = (np.asarray(v, np.float32) for v in normalization_range(stats))
     mask = np.asarray(stats["mask"], bool)
-    x = 0.5 * (y + 1.0) * (q99 - q01 + 1e-8) + q01
+    x = 0.5 * (y + 1.0) * (hi - lo + 1e-8) + lo
     return np.where(mask, x, y).astype(np.float32)
 
 
@@ -362,7 +381,7 @@ class DatasetWriter:
                           {"format": FORMAT, "version": VERSION, "num_steps": step_start,
                            "num_episodes": ep_start, "image_shape": [h, w, 3], "shards": shard_list}, indent=1, fsync=True)
         acts = np.concatenate(actions)
-        stats = {"action": compute_stats(acts, ACTION_MASK),
+        stats = {"action": compute_stats(acts, ACTION_MASK, min_range=MIN_ACTION_RANGE),
                  "proprio": compute_stats(np.concatenate(proprio), (True,) * PROPRIO_DIM),
                  "num_transitions": int(step_start), "num_trajectories": int(ep_start)}
         atomic_write_json(os.path.join(self.path, "stats.json"), stats, indent=1, fsync=True)

@@ -30,9 +30,12 @@ BATCH, LENGTH, EMBED, MLP, HEADS, KV_HEADS, HEAD_DIM, VOCAB = (
 
 
 def to_dtype(name: str) -> Dtype:
-    """The jnp dtype of a config dtype name."""
+    """The jnp dtype of a config dtype name; `auto` (model.dtype's default) is float32 on a CPU,
+    where bfloat16 matmuls are slower (emulated), and bfloat16 on accelerators."""
+    if name == "auto":
+        return jnp.float32 if jax.default_backend() == "cpu" else jnp.bfloat16
     if name not in DTYPES:
-        raise ConfigError(f"model dtype {name!r} is not supported; valid: {', '.join(DTYPES)}")
+        raise ConfigError(f"model dtype {name!r} is not supported; valid: auto, {', '.join(DTYPES)}")
     return DTYPES[name]
 
 
@@ -125,7 +128,12 @@ def validate_model_config(cfg: ModelConfig) -> None:
         raise ConfigError(f"model.heads={cfg.heads} is not divisible by model.kv_heads={cfg.kv_heads}")
     if cfg.vit_width % cfg.vit_heads:
         raise ConfigError(f"model.vit_width={cfg.vit_width} is not divisible by model.vit_heads={cfg.vit_heads}")
-    if cfg.attention == "cudnn" and cfg.dtype not in ("bfloat16", "float16"):
+    if cfg.stem not in ("patch", "conv"):
+        raise ConfigError(f"model.stem={cfg.stem!r}; valid: patch, conv")
+    if cfg.stem == "conv" and (cfg.patch < 2 or cfg.patch & (cfg.patch - 1)):
+        raise ConfigError(f"model.stem=conv halves the image once per layer: model.patch={cfg.patch} must be a "
+                          f"power of 2 (2, 4, 8, 16, ...)")
+    if cfg.attention == "cudnn" and to_dtype(cfg.dtype) not in (jnp.bfloat16, jnp.float16):
         raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {cfg.dtype}")
 
 

@@ -1,11 +1,17 @@
 """Vision encoder of the VLA: a pre-LN ViT over the uint8 camera image, and the 2-layer MLP
 projector that maps its patch features into the language model's width.
 
-Pixels are normalised to [-1, 1] inside; patches are flattened in (row, col, channel) order
-(the layout of a Conv2d patch embedding's kernel transposed to [ph, pw, c, out]).
+Pixels are normalised to [-1, 1] inside. The stem (`model.stem`) turns them into one token
+per `patch` x `patch` cell: `patch`, a linear patch embedding (patches flattened in (row, col,
+channel) order, the layout of a Conv2d patch embedding's kernel transposed to [ph, pw, c,
+out]); `conv`, a stack of 3x3 stride-2 convolutions with GELU, one per halving, then a 1x1
+projection (Xiao et al. 2021, "Early convolutions help transformers see better"), which sees
+within each cell where a small part (the gripper, a knob) is, at the same number of tokens.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +67,39 @@ class ViTBlock(nn.Module):
         return x, None
 
 
+STEMS = ("patch", "conv")
+
+
+def conv_stem_channels(cfg: ModelConfig) -> list[int]:
+    """Output channels of the conv stem's stride-2 layers (one per halving of `patch`): doubling
+    up to the ViT width, at least 16."""
+    k = int(round(math.log2(cfg.patch)))
+    return [max(16, cfg.vit_width // 2 ** (k - 1 - i)) for i in range(k)]
+
+
+class ConvStem(nn.Module):
+    """[B, H, W, 3] in [-1, 1] -> [B, (H/p)*(W/p), vit_width]: log2(p) 3x3 stride-2 convolutions
+    with GELU, then a 1x1 projection; tokens in (row, col) order, as the patch embedding's."""
+
+    cfg: ModelConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.cfg
+        dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
+        x = x.astype(dt)
+        for i, c in enumerate(conv_stem_channels(cfg)):
+            x = nn.Conv(c, (3, 3), strides=(2, 2), padding="SAME", dtype=dt, param_dtype=pdt,
+                        kernel_init=nn.with_logical_partitioning(nn.initializers.lecun_normal(),
+                                                                 (None, None, None, None)),
+                        bias_init=nn.with_logical_partitioning(nn.initializers.zeros, (None,)), name=f"conv{i}")(x)
+            x = nn.gelu(x, approximate=True)
+        b, h, w, c = x.shape
+        x = x.reshape(b, h * w, c)
+        return DenseGeneral((cfg.vit_width,), (None, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
+                            param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="proj")(x)
+
+
 class ViT(nn.Module):
     """uint8 images [B,H,W,3] -> patch features [B, N, vit_width]."""
 
@@ -76,9 +115,12 @@ class ViT(nn.Module):
             raise ValueError(f"images must be [B,{self.image_size},{self.image_size},3] uint8, got "
                              f"{images.shape} {images.dtype}")
         x = images.astype(jnp.float32) / 127.5 - 1.0
-        x = patchify(x, cfg.patch)
-        x = DenseGeneral((cfg.vit_width,), (None, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
-                         param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="patch_embed")(x)
+        if cfg.stem == "conv":
+            x = ConvStem(cfg, name="stem")(x)
+        else:
+            x = patchify(x, cfg.patch)
+            x = DenseGeneral((cfg.vit_width,), (None, EMBED), use_bias=True, bias_axes=(EMBED,), dtype=dt,
+                             param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="patch_embed")(x)
         pos = self.param("pos_embed", nn.with_logical_partitioning(nn.initializers.normal(0.02),
                                                                    ("patches", EMBED)),
                          (n, cfg.vit_width), pdt)

@@ -13,7 +13,10 @@ z, optional "held" flag that moves the grasped object's origin rather than the g
 gripper yaw, gripper command, and an end condition: reach / timer / joint threshold, with a
 timeout). Tables of all tasks of the scene are stacked, so `act` gathers each world's op by
 (task_idx, op index) and a batch can mix tasks. Actions are a proportional step toward the
-target (capped per op), plus Gaussian noise (std `noise`) on the 6 motion dims.
+target (capped per op), plus Gaussian noise (std `noise`) on the 4 dims the expert controls
+(position and yaw). It never tilts the gripper (its roll and pitch targets are 0), so noise
+there would only make tilts that the camera cannot see and the labels would have to correct
+(`NOISE_DIMS`).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from ecot_jax.sim.scenes import PAD_HALF, TABLE_TOP
 from ecot_jax.sim.tasks import Primitive, TaskSpec
 
 REACH, TIMER, JOINT_LE, JOINT_GE = 0, 1, 2, 3
+NOISE_DIMS = (1.0, 1.0, 1.0, 0.0, 0.0, 1.0)  # x, y, z, roll, pitch, yaw: which motion dims get noise
 YAW_ABS, YAW_JOINT, YAW_BODY = 0, 1, 2
 NAN = float("nan")
 
@@ -305,7 +309,7 @@ class Expert:
         a_pos = a_pos * jnp.minimum(1.0, row["vmax"] / jnp.maximum(nrm, 1e-9))
         a_rot = rot / cfg.action_rot_scale
         a_rot = a_rot * jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.linalg.norm(a_rot), 1e-9))
-        noise = self.noise * jax.random.normal(key, (6,))
+        noise = self.noise * jax.random.normal(key, (6,)) * jnp.asarray(NOISE_DIMS, jnp.float32)
         motion = jnp.concatenate([a_pos, a_rot]) + noise
         grip = jnp.where(finished, -1.0, row["grip"])
         motion = jnp.where(finished, noise * 0.0 + jnp.concatenate([a_pos, a_rot]) * 0.0, motion)

@@ -5,6 +5,11 @@ dataset's 1st/99th percentiles, `2 * (x - q01) / (q99 - q01) - 1`, and clipped t
 dimensions with a false mask (the gripper: already -1 open / +1 close) pass through, clipped
 to [-1, 1]. Binning splits [-1, 1] into `n_bins` (256) equal bins, one token per dimension.
 
+Stats may carry `min_range` (the store writes `MIN_ACTION_RANGE`): a dimension whose
+percentile range is narrower is mapped with a range of that width centred on it, so that a
+dimension the data never moves (the expert's roll and pitch) stays near 0 instead of
+stretching rounding noise over [-1, 1]. Stats without the key normalise as before.
+
     stats = compute_action_stats(actions)            # {"action": {"q01": [...], ..., "mask": [...]}}
     codes = encode(normalize(actions, stats))        # int32, same shape, in [0, n_bins)
     actions_back = unnormalize(decode(codes), stats)  # within half a bin of the clipped input
@@ -23,10 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ecot_jax.data.store import MIN_ACTION_RANGE, normalization_range
+
 STAT_KEYS = ("q01", "q99", "mean", "std", "min", "max", "mask")
 _EPS = 1e-8
-
-
 def _action_stats(stats: Mapping[str, Any]) -> Mapping[str, Any]:
     """Accept both the store's `{"action": {...}}` and the inner `{...}`."""
     if not isinstance(stats, Mapping):
@@ -40,8 +45,9 @@ def _action_stats(stats: Mapping[str, Any]) -> Mapping[str, Any]:
 
 def _stat_arrays(stats, dim: int):
     s = _action_stats(stats)
-    q01 = jnp.asarray(s["q01"], jnp.float32)
-    q99 = jnp.asarray(s["q99"], jnp.float32)
+    lo, hi = normalization_range(s)
+    q01 = jnp.asarray(lo, jnp.float32)
+    q99 = jnp.asarray(hi, jnp.float32)
     mask = jnp.asarray(s["mask"] if "mask" in s else np.ones(q01.shape, bool), bool)
     if not (q01.shape == q99.shape == mask.shape == (dim,)):
         raise ValueError(f"action stats have q01 {q01.shape}, q99 {q99.shape}, mask {mask.shape} but the "
@@ -86,7 +92,7 @@ def bin_width(n_bins: int = 256) -> float:
     return 2.0 / n_bins
 
 
-def compute_action_stats(actions, mask: Optional[Any] = None) -> dict:
+def compute_action_stats(actions, mask: Optional[Any] = None, min_range: float = MIN_ACTION_RANGE) -> dict:
     """The store's stats format from raw actions [..., D]; default mask: every dim but the last.
 
     The last dimension is the gripper in our convention (DESIGN.md) and is not normalised.
@@ -106,7 +112,7 @@ def compute_action_stats(actions, mask: Optional[Any] = None) -> dict:
     f = lambda v: [float(x) for x in v]
     return {"action": {"q01": f(np.quantile(a, 0.01, axis=0)), "q99": f(np.quantile(a, 0.99, axis=0)),
                        "mean": f(a.mean(0)), "std": f(a.std(0)), "min": f(a.min(0)), "max": f(a.max(0)),
-                       "mask": mask}}
+                       "mask": mask, "min_range": float(min_range)}}
 
 
 @dataclass(frozen=True)

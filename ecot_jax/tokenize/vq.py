@@ -327,9 +327,11 @@ class VQTokenizer:
     @classmethod
     def fit(cls, chunks, cfg: TokenizerConfig, progress: bool = True,
             stats: Optional[Mapping[str, Any]] = None,
-            gripper_dim: Optional[int] = -1) -> tuple["VQTokenizer", dict]:
+            gripper_dim: Optional[int] = -1, successor: Optional[np.ndarray] = None) -> tuple["VQTokenizer", dict]:
         """Train on normalised chunks [N, T, A]; returns (VQ, held-out metrics + training summary).
-        `gripper_dim`: the action dimension whose sign is the gripper command (None: no gripper)."""
+        `gripper_dim`: the action dimension whose sign is the gripper command (None: no gripper).
+        `successor` (bool[N-1]: chunk i+1 is the next step's chunk in the same episode) adds
+        `level0` metrics of how the first code partitions the data (`code_structure`)."""
         _check_cfg(cfg)
         chunks = np.asarray(chunks, np.float32)
         if chunks.ndim != 3:
@@ -367,6 +369,7 @@ class VQTokenizer:
         eval_chunks = chunks[held_idx] if len(held_idx) else chunks[train_idx]
         out = compute_metrics(vq, eval_chunks, gripper_dim=gripper_dim)
         out["split"] = "heldout" if len(held_idx) else "train"
+        out["level0"] = code_structure(vq, chunks, successor)
         m = jax.device_get(metrics) if metrics else {}
         out["train"] = {"steps": cfg.vq_steps, "seconds": train_s,
                         "steps_per_s": cfg.vq_steps / train_s if train_s > 0 else None,
@@ -478,6 +481,43 @@ def compute_metrics(vq: VQTokenizer, heldout_chunks, gripper_dim: Optional[int] 
             "gripper_sign_accuracy": None if g is None else float(np.mean((rec[..., g] > 0) == (x[..., g] > 0)))}
 
 
+def code_structure(vq: VQTokenizer, chunks, successor: Optional[np.ndarray] = None) -> dict:
+    """How the first (coarsest) code partitions normalised chunks [N, T, A]: what decides
+    whether a policy can predict it. A level 0 that gives nearly every chunk its own code
+    (usage forced up by dead-code restarts on little data) makes the first token a hash of
+    the chunk.
+
+    codes_used, chunks_per_code: distinct level-0 codes and chunks per code; consecutive_share
+    (with `successor`, bool[N-1]: chunk i+1 follows chunk i in its episode): how often the next
+    step's chunk has the same level-0 code; l1_nearest_other: the L1 error when each chunk's
+    level-0 code is replaced by the nearest other used code (the rest kept): whether a near
+    miss still decodes to a nearby motion, against l1 (no miss) and l1_random_code (a random
+    used code); l1_consecutive: the mean L1 between consecutive chunks, for scale."""
+    x = np.asarray(_check_chunks(chunks, vq.chunk_shape))
+    codes, rec = _reconstruct_all(vq, x)
+    used = np.unique(codes[:, 0])
+    cb = np.asarray(vq.params["codebooks"][0])[used]
+    d = ((cb[:, None] - cb[None]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    pos = np.searchsorted(used, codes[:, 0])
+    out = {"codes_used": int(len(used)), "chunks_per_code": float(len(x) / len(used)), "l1": float(np.mean(np.abs(rec - x)))}
+    if len(used) > 1:
+        near = codes.copy()
+        near[:, 0] = used[d.argmin(1)][pos]
+        rand = codes.copy()
+        rand[:, 0] = used[np.random.default_rng(0).integers(0, len(used), len(x))]
+        for name, c in (("l1_nearest_other", near), ("l1_random_code", rand)):
+            out[name] = float(np.mean(np.abs(np.asarray(decode_codes(vq.params, jnp.asarray(c), vq.chunk_shape)) - x)))
+    if successor is not None:
+        succ = np.asarray(successor, bool)
+        if succ.shape != (len(x) - 1,):
+            raise ValueError(f"successor must be bool[N-1={len(x) - 1}], got shape {succ.shape}")
+        if succ.any():
+            out["consecutive_share"] = float(np.mean(codes[1:, 0][succ] == codes[:-1, 0][succ]))
+            out["l1_consecutive"] = float(np.mean(np.abs(x[1:][succ] - x[:-1][succ])))
+    return out
+
+
 def synthetic_chunks(n: int, seed: int = 0, chunk_len: int = 10, action_dim: int = 7,
                      switch_prob: float = 0.5) -> np.ndarray:
     """Normalised test chunks [n, T, A]: smooth random curves plus a gripper that may switch sign.
@@ -511,6 +551,17 @@ def gripper_dim_from_stats(stats: Mapping[str, Any]) -> Optional[int]:
     return int(off[-1]) if off.size else None
 
 
+def format_level0(metrics: Mapping[str, Any]) -> str:
+    """One line on how the first code partitions the chunks (`code_structure`)."""
+    m = metrics.get("level0") or {}
+    if not m:
+        return "level 0: n/a"
+    share = f", consecutive chunks share it {100 * m['consecutive_share']:.0f}%" if "consecutive_share" in m else ""
+    near = (f", a near miss decodes at l1 {m['l1_nearest_other']:.3f} (random code {m['l1_random_code']:.3f})"
+            if "l1_nearest_other" in m else "")
+    return f"level 0: {m['codes_used']} codes used, {m['chunks_per_code']:.1f} chunks per code{share}{near}"
+
+
 def format_gripper_accuracy(metrics: Mapping[str, Any]) -> str:
     acc = metrics.get("gripper_sign_accuracy")
     return "n/a (no gripper dimension)" if acc is None else f"{acc:.4f}"
@@ -519,7 +570,8 @@ def format_gripper_accuracy(metrics: Mapping[str, Any]) -> str:
 def load_training_chunks(data: str, chunk: int):
     """Raw chunks and their stats from a dataset dir (data.store) or a `.npy` of raw chunks [N, T, A].
 
-    Returns (normalised chunks float32[N, T, A], stats, where the stats came from).
+    Returns (normalised chunks float32[N, T, A], stats, where the stats came from, successor
+    mask bool[N-1] or None for a .npy).
     """
     from ecot_jax.cli import UserError
     from ecot_jax.tokenize.bins import compute_action_stats, normalize
@@ -538,17 +590,23 @@ def load_training_chunks(data: str, chunk: int):
         if not np.all(np.isfinite(raw)):
             raise UserError(f"--data {data}: contains NaN or inf")
         stats = compute_action_stats(raw)
-        source = "computed from the .npy"
+        source, successor = "computed from the .npy", None
     elif os.path.isdir(data):
-        raw, stats = _dataset_chunks(data, chunk)
+        raw, stats, successor = _dataset_chunks(data, chunk)
         source = "dataset"
     else:
         raise UserError(f"--data {data}: not a dataset directory or a .npy file of raw chunks [N, T, A]")
-    return np.asarray(normalize(raw, stats), np.float32), stats, source
+    return np.asarray(normalize(raw, stats), np.float32), stats, source, successor
+
+
+def successor_mask(step_episode) -> np.ndarray:
+    """bool[N-1]: step i+1 is the next step of step i's episode (steps stored in order)."""
+    ep = np.asarray(step_episode)
+    return ep[1:] == ep[:-1]
 
 
 def _dataset_chunks(path: str, chunk: int):
-    """Raw action chunks [N, chunk, 7] and stats of a dataset dir, via ecot_jax.data.store."""
+    """Raw action chunks [N, chunk, 7], stats and successor mask of a dataset dir (data.store)."""
     from ecot_jax.cli import UserError
 
     try:
@@ -557,7 +615,7 @@ def _dataset_chunks(path: str, chunk: int):
         raise UserError(f"--data {path}: reading dataset directories needs ecot_jax.data.store ({e}); "
                         f"pass a .npy of raw chunks [N, T, A] instead") from None
     ds = open_dataset(path)
-    return np.asarray(ds.action_chunks(chunk=chunk), np.float32), ds.stats
+    return np.asarray(ds.action_chunks(chunk=chunk), np.float32), ds.stats, successor_mask(ds.step_episode)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -584,20 +642,20 @@ def main(argv: Optional[list[str]] = None) -> int:
         _check_cfg(cfg.tokenizer)
     except ValueError as e:
         raise UserError(str(e)) from None
-    chunks, stats, source = load_training_chunks(data, cfg.data.chunk)
+    chunks, stats, source, successor = load_training_chunks(data, cfg.data.chunk)
     if chunks.shape[0] < 2:
         raise UserError(f"--data {data}: only {chunks.shape[0]} chunks; need at least 2")
     g = gripper_dim_from_stats(stats)
     vq, metrics = VQTokenizer.fit(chunks, cfg.tokenizer, progress=not args.no_progress, stats=stats,
-                                  gripper_dim=g)
+                                  gripper_dim=g, successor=successor)
     metrics["data"] = {"path": os.path.abspath(data), "n_chunks": int(chunks.shape[0]),
                        "chunk_shape": list(chunks.shape[1:]), "stats_source": source}
     vq.save(args.out)
     atomic_write_json(os.path.join(args.out, "action_stats.json"), _plain(stats), indent=1, newline=True)
     atomic_write_json(os.path.join(args.out, "metrics.json"), metrics, indent=1, newline=True)
     print(f"held-out l1 {metrics['l1']:.4f} mse {metrics['mse']:.5f} "
-          f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {format_gripper_accuracy(metrics)} "
-          f"-> {args.out}")
+          f"usage[0] {metrics['codebook_usage'][0]:.2f} gripper sign acc {format_gripper_accuracy(metrics)}; "
+          f"{format_level0(metrics)} -> {args.out}")
     return 0
 
 
