@@ -111,6 +111,9 @@ class ModelConfig:
     preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
     patch: int = 16
     stem: str = "patch"  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
+    # random-crop augmentation: the crop's share of the image area in training (resized back;
+    # inference takes the centred crop of the same size); 1 = off, OpenVLA / MiniVLA use 0.9
+    crop_scale: float = 1.0
     vit_width: int = 64
     vit_depth: int = 2
     vit_heads: int = 2
@@ -394,7 +397,7 @@ _AT_LEAST_0 = ("train.eval_every", "sim.settle_steps", "sim.expert_noise", "data
                "tokenizer.vq_dead_threshold", "recipe.think_min")
 _POSITIVE = ("sim.physics_dt", "sim.action_pos_scale", "sim.action_rot_scale", "train.learning_rate",
              "tokenizer.vq_lr")
-_FRACTIONS = {"train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay": (0.0, 1.0, False),
+_FRACTIONS = {"model.crop_scale": (0.05, 1.0, True), "train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay": (0.0, 1.0, False),
               "tokenizer.vq_holdout": (0.0, 1.0, False)}
 _CHOICES = {"sim.split": SPLITS, "sim.expert_labels": ("executed", "clean"),
             "tokenizer.action": ("vq", "bins"), "tokenizer.vq_commit_to": ("each_level", "final"),

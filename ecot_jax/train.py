@@ -88,9 +88,18 @@ def _generation_cfg(cfg: Config) -> Config:
     return cfg.replace(sim=dataclasses.replace(cfg.sim, max_steps=base))
 
 
-def ensure_default_dataset(cfg: Config) -> str:
-    """Generate the built-in default dataset once; later runs reuse it."""
+DEFAULT_HELDOUT_DEMOS = 2  # held-out demonstrations per task beside the built-in default dataset
+
+
+def ensure_default_dataset(cfg: Config, heldout: bool = False) -> str:
+    """Generate the built-in default dataset once (its scenes over up to 4 processes); later runs
+    reuse it. `heldout`: its held-out companion instead, DEFAULT_HELDOUT_DEMOS demonstrations per
+    task with the next demo seed (never the training demonstrations' initial states), for the
+    teacher-forced metrics that the default run logs (`heldout_*`)."""
     path = default_dataset_dir(cfg)
+    seed, demos = cfg.data.seed, cfg.data.demos_per_task
+    if heldout:
+        path, seed, demos = path + "_heldout", seed + 1, DEFAULT_HELDOUT_DEMOS
     cfg = _generation_cfg(cfg)
     if os.path.exists(os.path.join(path, "info.json")):  # info.json is written last
         return path
@@ -99,10 +108,10 @@ def ensure_default_dataset(cfg: Config) -> str:
     if jax.process_index() == 0:
         from ecot_jax.data.generate import generate_dataset
 
-        log.info("no --data given: generating the default dataset (%s, %d demos per task) into %s",
-                 cfg.data.suite, cfg.data.demos_per_task, path)
-        generate_dataset(cfg.data.suite, cfg.data.demos_per_task, path, cfg, split=cfg.sim.split,
-                         seed=cfg.data.seed, progress=True)
+        log.info("no --data given: generating the default %sdataset (%s, %d demos per task) into %s",
+                 "held-out " if heldout else "", cfg.data.suite, demos, path)
+        generate_dataset(cfg.data.suite, demos, path, cfg, split=cfg.sim.split, seed=seed, progress=True,
+                         workers=max(1, min(4, os.cpu_count() or 1)))
     _barrier("default-dataset")
     return path
 
@@ -550,8 +559,10 @@ class Trainer:
                                       shapes, shardings)
 
     # -- step --------------------------------------------------------------------------------
-    def _loss_fn(self, params, batch):
-        logits = self.model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0)
+    def _loss_fn(self, params, batch, rng=None):
+        """(loss, metrics) of a batch; `rng` draws the training augmentation (none: as at inference)."""
+        logits = self.model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0,
+                                  crop_rng=rng)
         return loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
 
     def metrics_fn(self):
@@ -575,16 +586,17 @@ class Trainer:
         loss_fn = self._loss_fn
 
         def train_step(state, batch, rng):
-            del rng  # the model has no stochastic layers; kept for the contract
-            params = state["params"]
+            params = state["params"]  # rng: the augmentation's draws (model.crop_scale)
             if accum == 1:
-                (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch)
+                (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng)
             else:
                 micro = jax.tree_util.tree_map(lambda x: x.reshape(accum, x.shape[0] // accum, *x.shape[1:]), batch)
+                micro["rng"] = jax.random.split(rng, accum)
 
                 def body(carry, mb):
                     g_acc, m_acc = carry
-                    (l, m), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
+                    mb = dict(mb)
+                    (l, m), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, mb.pop("rng"))
                     return (jax.tree_util.tree_map(jax.numpy.add, g_acc, g),
                             jax.tree_util.tree_map(jax.numpy.add, m_acc, m)), None
 
@@ -734,7 +746,11 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     run_lock = _lock_run(out) if is_main else None  # held until train returns  # noqa: F841
     check_same_config_everywhere(cfg)
 
-    data_dir = data_dir or cfg.data.path or ensure_default_dataset(cfg)
+    if not (data_dir or cfg.data.path):  # the built-in default, with its held-out demonstrations
+        data_dir = ensure_default_dataset(cfg)
+        if not cfg.data.heldout_path:
+            cfg = cfg.replace(data=dataclasses.replace(cfg.data, heldout_path=ensure_default_dataset(cfg, heldout=True)))
+    data_dir = data_dir or cfg.data.path
     if not os.path.isdir(data_dir):
         raise UserError(f"--data {data_dir}: no such dataset directory")
     if cfg.data.heldout_path and not os.path.isfile(os.path.join(cfg.data.heldout_path, "info.json")):

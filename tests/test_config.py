@@ -124,10 +124,12 @@ def test_eval_splits_parse():
 
 def test_demonstration_settings_name_their_own_cache():
     from ecot_jax.config import load_config
-    from ecot_jax.train import default_dataset_dir
+    from ecot_jax.train import DEFAULT_DATA_VERSION, default_dataset_dir
 
-    base = default_dataset_dir(load_config())
-    assert os.path.basename(base) == "core_d4_img64_seed0_standard"  # existing caches keep their names
+    cfg = load_config()
+    base = default_dataset_dir(cfg)
+    # the generator's version is in the name: a cache an older generator wrote is not taken for it
+    assert os.path.basename(base) == f"core_d{cfg.data.demos_per_task}_img64_seed0_standard_g{DEFAULT_DATA_VERSION}"
     names = {base}
     for ov in ("sim.physics_dt=0.01", "sim.max_steps=600", "sim.action_pos_scale=0.1", "sim.expert_noise=0.1"):
         names.add(default_dataset_dir(load_config(overrides=[ov])))

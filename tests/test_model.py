@@ -169,6 +169,32 @@ def test_conv_stem(f32):
         init_params(jax.random.PRNGKey(0), preset_model_config("tiny", stem="conv", patch=12), VOCAB, 36)
 
 
+def test_random_crop_augmentation():
+    """model.crop_scale < 1: training sees random crops of that share of the area, resized back;
+    without a key (inference, held-out metrics) the centred crop; 1 leaves the image alone."""
+    from ecot_jax.model.vision import crop_resize
+
+    rng = np.random.default_rng(0)
+    imgs = jnp.asarray(rng.uniform(-1, 1, (4, 16, 16, 3)), jnp.float32)
+    np.testing.assert_allclose(np.asarray(crop_resize(imgs, 1.0)), np.asarray(imgs), atol=1e-6)
+    a = np.asarray(crop_resize(imgs, 0.5, jax.random.PRNGKey(0)))
+    b = np.asarray(crop_resize(imgs, 0.5, jax.random.PRNGKey(1)))
+    c = np.asarray(crop_resize(imgs, 0.5))
+    assert a.shape == imgs.shape and not np.allclose(a, b)
+    np.testing.assert_allclose(c, np.asarray(crop_resize(imgs, 0.5)))  # centred: deterministic
+    # the centred crop of a 16 x 16 image at scale 0.5 is its middle 11 x 11
+    mid = jax.image.resize(imgs[:, 2:13, 2:13], imgs.shape, "bilinear")
+    np.testing.assert_allclose(c, np.asarray(mid), atol=1e-6)
+    cfg = preset_model_config("tiny", crop_scale=0.81)
+    model = VLA(cfg, VOCAB, IMAGE)
+    params = init_params(jax.random.PRNGKey(0), cfg, VOCAB, IMAGE)
+    img = jnp.asarray(rng.integers(0, 255, (2, IMAGE, IMAGE, 3)), jnp.uint8)
+    tok = jnp.zeros((2, 3), jnp.int32)
+    t0, t1 = (model.apply(params, img, tok, crop_rng=jax.random.PRNGKey(k)) for k in (0, 1))
+    assert not np.allclose(np.asarray(t0), np.asarray(t1))
+    np.testing.assert_allclose(np.asarray(model.apply(params, img, tok)), np.asarray(model.apply(params, img, tok)))
+
+
 def test_every_parameter_has_logical_names(f32):
     boxes = jax.tree_util.tree_leaves(f32["params"], is_leaf=lambda x: isinstance(x, nn.Partitioned))
     assert boxes and all(isinstance(b, nn.Partitioned) and len(b.names) == b.value.ndim for b in boxes)

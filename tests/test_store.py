@@ -151,7 +151,8 @@ def test_stats_and_normalisation(tmp_path):
     ds = open_dataset(str(tmp_path / "ds"))
     acts = np.concatenate([e["actions"] for e in eps]).astype(np.float64)
     st = ds.stats["action"]
-    assert set(st) == {"q01", "q99", "mean", "std", "min", "max", "mask"}
+    assert set(st) == {"q01", "q99", "mean", "std", "min", "max", "mask", "min_range"}
+    assert "min_range" not in ds.stats["proprio"]  # only actions are normalised by it
     np.testing.assert_allclose(st["q01"], np.quantile(acts, 0.01, axis=0), rtol=1e-6)
     np.testing.assert_allclose(st["q99"], np.quantile(acts, 0.99, axis=0), rtol=1e-6)
     np.testing.assert_allclose(st["mean"], acts.mean(0), rtol=1e-6)

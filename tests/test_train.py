@@ -66,6 +66,22 @@ def test_model_learns_actions(recipe, data_dir, tmp_path):
     assert recs[-1]["loss"] < recs[0]["loss"]
 
 
+def test_random_crops_with_gradient_accumulation(data_dir, tmp_path):
+    """model.crop_scale < 1 draws its crops from the step's key, per micro-batch under
+    train.grad_accum; the run trains (finite losses) and resumes on the same trajectory."""
+    from ecot_jax.train import train
+
+    extra = ["train.steps=4", "train.ckpt_every=2", "model.crop_scale=0.8", "train.grad_accum=2"]
+    full = _cfg(str(tmp_path / "full"), extra)
+    train(full, data_dir=data_dir)
+    part = _cfg(str(tmp_path / "part"), extra)
+    train(part, data_dir=data_dir, stop_after=3)
+    train(part, data_dir=data_dir, resume=True)
+    a, b = dict(_losses(full.out)), dict(_losses(part.out))
+    assert sorted(a) == [1, 2, 3, 4] and all(np.isfinite(v) for v in a.values())
+    assert all(abs(a[k] - b[k]) < 1e-6 for k in a)
+
+
 def test_heldout_metrics_are_logged(data_dir, tmp_path):
     """data.heldout_path: teacher-forced metrics on held-out demonstrations every
     train.eval_every steps and at the end, beside the training metrics of the same step (or

@@ -100,6 +100,23 @@ class ConvStem(nn.Module):
                             param_dtype=pdt, kernel_init=nn.initializers.lecun_normal(), name="proj")(x)
 
 
+def crop_resize(images: jax.Array, scale: float, rng=None) -> jax.Array:
+    """Float images [B, H, W, C] -> the same shape: a crop of `scale` of the image's area (sides
+    sqrt(scale) of its sides), at a random place per image given `rng` (training), else
+    centred (inference), resized back bilinearly (OpenVLA's augmentation: 0.9)."""
+    b, h, w, c = images.shape
+    ch, cw = max(1, round(h * math.sqrt(scale))), max(1, round(w * math.sqrt(scale)))
+    if rng is None:
+        oy = jnp.full((b,), (h - ch) // 2)
+        ox = jnp.full((b,), (w - cw) // 2)
+    else:
+        ky, kx = jax.random.split(rng)
+        oy = jax.random.randint(ky, (b,), 0, h - ch + 1)
+        ox = jax.random.randint(kx, (b,), 0, w - cw + 1)
+    crops = jax.vmap(lambda im, y, x: jax.lax.dynamic_slice(im, (y, x, 0), (ch, cw, c)))(images, oy, ox)
+    return jax.image.resize(crops, (b, h, w, c), "bilinear")
+
+
 class ViT(nn.Module):
     """uint8 images [B,H,W,3] -> patch features [B, N, vit_width]."""
 
@@ -107,7 +124,9 @@ class ViT(nn.Module):
     image_size: int
 
     @nn.compact
-    def __call__(self, images: jax.Array, train: bool = False) -> jax.Array:
+    def __call__(self, images: jax.Array, train: bool = False, crop_rng=None) -> jax.Array:
+        """`crop_rng`: with `model.crop_scale` < 1, the random crops' key (training); without
+        it the crop is centred (inference), so both see the same scale."""
         cfg = self.cfg
         dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
         n = num_patches(cfg, self.image_size)
@@ -115,6 +134,8 @@ class ViT(nn.Module):
             raise ValueError(f"images must be [B,{self.image_size},{self.image_size},3] uint8, got "
                              f"{images.shape} {images.dtype}")
         x = images.astype(jnp.float32) / 127.5 - 1.0
+        if cfg.crop_scale < 1.0:
+            x = crop_resize(x, cfg.crop_scale, crop_rng)
         if cfg.stem == "conv":
             x = ConvStem(cfg, name="stem")(x)
         else:

@@ -42,18 +42,19 @@ class VLA(nn.Module):
     def num_image_tokens(self) -> int:
         return num_patches(self.cfg, self.image_size)
 
-    def encode_images(self, images: jax.Array, train: bool = False) -> jax.Array:
+    def encode_images(self, images: jax.Array, train: bool = False, crop_rng=None) -> jax.Array:
         """uint8 images -> image tokens in the LM width [B, P, width]."""
-        return self.projector(self.vision(images, train=train))
+        return self.projector(self.vision(images, train=train, crop_rng=crop_rng))
 
     def __call__(self, images: jax.Array, tokens: jax.Array,
-                 text_mask: Optional[jax.Array] = None) -> jax.Array:
+                 text_mask: Optional[jax.Array] = None, crop_rng=None) -> jax.Array:
         """Float32 logits at every text position [B, L, V]. `text_mask[B,L]` marks valid text
-        tokens (padding only at the right end); None means all valid."""
+        tokens (padding only at the right end); None means all valid. `crop_rng`: the training
+        step's key for random crops (`model.crop_scale` < 1; None: centred, as at inference)."""
         _check_inputs(images, tokens, text_mask)
         lengths = None if text_mask is None else jnp.sum(text_mask.astype(jnp.int32), axis=1)
-        return self.lm(tokens, prefix_embeds=self.encode_images(images, train=True), lengths=lengths,
-                       mode="train")
+        return self.lm(tokens, prefix_embeds=self.encode_images(images, train=True, crop_rng=crop_rng),
+                       lengths=lengths, mode="train")
 
     def prefill(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array):
         """Logits of each row's last valid text token [B, V] and keys/values [layers, B, P+L, K, D]."""
