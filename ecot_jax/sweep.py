@@ -482,13 +482,15 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows + [dec, speed, toks]:
         lines.append("| " + " | ".join(row) + " |")
-    lines += ["", "| run | recipe | train steps | final action acc | level-0 action acc | train wall s | total wall s |",
-              "|---|---|---|---|---|---|---|"]
+    lines += ["", "| run | recipe | train steps | first action token acc (train batch) | held-out | "
+              "all action tokens (train batch) | train wall s | total wall s |",
+              "|---|---|---|---|---|---|---|---|"]
     for rec in records:
-        m = rec["train"].get("metrics", {}) if isinstance(rec["train"], dict) else {}
-        m = m or {}
-        lines.append(f"| {rec['name']} | {rec['recipe']} | {rec['train'].get('final_step', '?')} | "
-                     f"{_num(m.get('action_acc'), '.3f')} | {_num(m.get('action_acc_l0'), '.3f')} | "
+        tr = rec["train"] if isinstance(rec["train"], dict) else {}
+        m, held = tr.get("metrics") or {}, tr.get("heldout") or {}
+        lines.append(f"| {rec['name']} | {rec['recipe']} | {tr.get('final_step', '?')} | "
+                     f"{_num(m.get('action_acc_l0'), '.3f')} | {_num(held.get('action_acc_l0'), '.3f')} | "
+                     f"{_num(m.get('action_acc'), '.3f')} | "
                      f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")

@@ -821,6 +821,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0
     last_metrics: dict = {}
+    last_heldout: dict = {}
     try:
         for stage_idx, (stage_name, stage_steps) in enumerate(stages):
             stage_end = stage_start + stage_steps
@@ -891,23 +892,25 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                     # in the same record as the step's training metrics (when it logs them); its
                     # time is left out of the step times
                     t_eval = time.perf_counter()
-                    hm = heldout(state["params"])
+                    hm = last_heldout = heldout(state["params"])
                     t_last += time.perf_counter() - t_eval
                     rec.update({f"heldout_{k}": v for k, v in hm.items()})
                     if is_main:
-                        log.info("step %d held-out (%s): action acc %.3f (first token %.3f), loss %.4f", done,
-                                 os.path.basename(heldout.path.rstrip("/")), hm["action_acc"], hm["action_acc_l0"],
-                                 hm["loss"])
+                        log.info("step %d held-out (%s): first action token acc %.3f (all action tokens %.3f), "
+                                 "loss %.4f", done, os.path.basename(heldout.path.rstrip("/")), hm["action_acc_l0"],
+                                 hm["action_acc"], hm["loss"])
                 if len(rec) > 2:
                     mlog.write(rec)
                 if logs:
                     last_metrics = rec
-                    bar.set_postfix(loss=f"{m['loss']:.3f}", act_acc=f"{m['action_acc']:.2f}", refresh=False)
+                    # the headline action metric is the first action token's accuracy: the finer VQ
+                    # levels are easy to predict and their average hides a policy that learned nothing
+                    bar.set_postfix(loss=f"{m['loss']:.3f}", first_act=f"{m['action_acc_l0']:.2f}", refresh=False)
                     if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
-                        log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) action acc %.3f (first token %.3f) "
-                                 "reasoning acc %.3f | %.1f samples/s", done, stage_name, m["loss"], m["reasoning_loss"],
-                                 m["action_loss"], m["action_acc"], m["action_acc_l0"], m["reasoning_acc"],
-                                 rec["samples_per_s"])
+                        log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) first action token acc %.3f "
+                                 "(all action tokens %.3f) reasoning acc %.3f | %.1f samples/s", done, stage_name,
+                                 m["loss"], m["reasoning_loss"], m["action_loss"], m["action_acc_l0"], m["action_acc"],
+                                 m["reasoning_acc"], rec["samples_per_s"])
                     t_last, n_last, tok_last = time.perf_counter(), 0, 0
                 if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
                     mngr.save(done, args=ocp.args.StandardSave(state))
@@ -930,6 +933,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     summary["final_step"] = int(state["step"]) if state is not None else start_step
     # a resumed run that had already finished logs nothing new: report its last logged metrics
     summary["metrics"] = last_metrics or mlog.last
+    if last_heldout:
+        summary["heldout"] = last_heldout  # the last held-out teacher-forced metrics
     summary["checkpoint_dir"] = os.path.join(out, "checkpoints")
     summary["wall_time_s"] = time.time() - t_start  # this call's (a resumed run: since the resume)
     summary["run_wall_time_s"] = mlog.elapsed()  # the run's, over all its calls
@@ -1056,8 +1061,11 @@ def main(argv=None):
     import jax
 
     if jax.process_index() == 0:  # the other processes print only warnings
-        print(f"done: {summary['final_step']} steps, loss {m.get('loss', float('nan')):.4f}, "
-              f"action acc {m.get('action_acc', float('nan')):.3f}; checkpoints in {summary['checkpoint_dir']}")
+        held = summary.get("heldout") or {}
+        print(f"done: {summary['final_step']} steps, loss {m.get('loss', float('nan')):.4f}, first action token acc "
+              f"{m.get('action_acc_l0', float('nan')):.3f}"
+              + (f" ({held['action_acc_l0']:.3f} held-out)" if "action_acc_l0" in held else "")
+              + f"; checkpoints in {summary['checkpoint_dir']}")
     return 0
 
 

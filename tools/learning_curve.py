@@ -16,6 +16,12 @@ Writes OUT (default RUN/curve): `curve.json` (one record per step, plus the run'
 training metrics), `curve.md` and `curve.png` (first-token accuracy, train and held-out, and
 success against steps). Keep enough checkpoints when training (`--set
 train.keep_checkpoints=20 --set train.ckpt_every=250`) to have a curve.
+
+    python tools/learning_curve.py --compare runs/a runs/b runs/c --out cmp.png
+
+compares runs without evaluating anything: the held-out first-token accuracy each logged
+while training (`data.heldout_path`), one line per run, with the success of each run's latest
+evaluation (RUN/eval/results.json) in the legend; `cmp.md` beside it tabulates both.
 """
 
 from __future__ import annotations
@@ -190,6 +196,50 @@ def plot_curve(curve: dict, path: str) -> None:
     os.replace(tmp, path)
 
 
+def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}") -> list[dict]:
+    """Overlay the logged held-out curves of several runs (see the module docstring)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ecot_jax.cli import UserError
+    from ecot_jax.fsutil import atomic_write_text
+
+    rows = []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i, run in enumerate(runs):
+        pts = [(r["step"], r[metric]) for r in logged_metrics(run) if metric in r]
+        if not pts:
+            raise UserError(f"{run}: its metrics.jsonl has no {metric} (train it with data.heldout_path set)")
+        res_path = os.path.join(run, "eval", "results.json")
+        succ = None
+        if os.path.exists(res_path):
+            with open(res_path) as f:
+                succ = {s: r["mean"] for s, r in json.load(f)["splits"].items()}
+        name = os.path.basename(run.rstrip("/"))
+        label = name + (f" ({', '.join(f'{100 * v:.0f}%' for v in succ.values())})" if succ else "")
+        ax.plot(*zip(*pts), "-", color=f"C{i % 10}", label=label)
+        rows.append({"run": run, "name": name, "final_step": pts[-1][0], "final": pts[-1][1],
+                     "best": max(v for _, v in pts), "success": succ})
+    ax.set_xlabel("step")
+    ax.set_ylabel(metric.replace("_", " "))
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7, title="run (success)", title_fontsize=7)
+    fig.tight_layout()
+    tmp = out + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    lines = [f"| run | {metric} at the end (step) | best | success |", "|---|---|---|---|"]
+    for r in rows:
+        succ = ", ".join(f"{s} {100 * v:.0f}%" for s, v in r["success"].items()) if r["success"] else "-"
+        lines.append(f"| {r['name']} | {r['final']:.3f} ({r['final_step']}) | {r['best']:.3f} | {succ} |")
+    atomic_write_text(os.path.splitext(out)[0] + ".md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return rows
+
+
 def main(argv=None) -> int:
     from ecot_jax.cli import main_wrapper
 
@@ -197,7 +247,9 @@ def main(argv=None) -> int:
     def run(argv):
         p = argparse.ArgumentParser(prog="python tools/learning_curve.py", description=__doc__.split("\n")[0],
                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-        p.add_argument("run", help="a training output directory (with checkpoints/ and assets/)")
+        p.add_argument("run", nargs="?", help="a training output directory (with checkpoints/ and assets/)")
+        p.add_argument("--compare", nargs="+", default=None, metavar="RUN",
+                       help="overlay these runs' logged held-out curves into --out (a .png) instead")
         p.add_argument("--heldout", default=None, metavar="DIR",
                        help="held-out demonstrations (default: the run's data.heldout_path, else its training data)")
         p.add_argument("--seeds", type=int, default=10, help="evaluation seeds per task (0: no success evaluation)")
@@ -213,6 +265,11 @@ def main(argv=None) -> int:
         a = p.parse_args(argv)
         from ecot_jax.cli import UserError
 
+        if a.compare:
+            compare_runs(a.compare, a.out or "compare.png")
+            return 0
+        if not a.run:
+            raise UserError("give a training run directory, or --compare RUN...")
         if a.seeds < 0 or a.samples < 1:
             raise UserError(f"--seeds {a.seeds} must be >= 0 and --samples {a.samples} >= 1")
         if not os.path.isdir(os.path.join(a.run, "checkpoints")):
