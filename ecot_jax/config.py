@@ -63,7 +63,7 @@ class DataConfig:
     # metrics on them are logged as heldout_* (see train.eval_every); None -> none
     heldout_path: Optional[str] = None
     suite: str = "core"  # suite used when generating the default dataset
-    demos_per_task: int = 4  # demos per task for the built-in default dataset
+    demos_per_task: int = 20  # demos per task for the built-in default dataset
     gen_batch: int = 64  # environments per generation batch
     seed: int = 0
     chunk: int = 10  # action chunk length (steps)
@@ -257,7 +257,10 @@ class Config:
 
 # Model sizes by name; `model.preset` selects one (and the whole-config presets below).
 MODEL_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(patch=16, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp=128, width=64, depth=2,
+    # tiny sees its 64 x 64 images in 8 x 8 patches: 16-pixel patches at 64 x 64 left the gripper's
+    # position inside a patch to a linear map of 768 pixels, and one task was replayed 4 times in
+    # 10 instead of 9 (experiments/RESULTS.md)
+    "tiny": dict(patch=8, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp=128, width=64, depth=2,
                  heads=4, kv_heads=2, mlp=128, rope_theta=10000.0, tied_embeddings=True),
     "small": dict(patch=16, vit_width=384, vit_depth=6, vit_heads=6, vit_mlp=1536, width=384, depth=8,
                   heads=6, kv_heads=2, mlp=1536, rope_theta=10000.0, tied_embeddings=True),

@@ -97,7 +97,7 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     ("eval.split=standard,perturbed", "'perturbed' is not a split; valid: standard, perturb, distractors, all"),
     ("sim.physics_dt=0.03", "into whole substeps"),
     ("sim.control_hz=0", "sim.control_hz=0 must be >= 1"),
-    ("sim.image_size=100", "multiple of model.patch=16"),
+    ("sim.image_size=100", "multiple of model.patch=8"),
     ("eval.temperature=-0.5", "eval.temperature=-0.5 must be >= 0"),
     ("train.weight_decay=nan", "train.weight_decay=nan must be a finite number"),
     ("train.grad_clip=inf", "train.grad_clip=inf must be a finite number"),
