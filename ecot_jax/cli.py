@@ -2,9 +2,10 @@
 
 Each tool builds its parser with `make_parser`, which adds `--config FILE`, `--preset NAME`,
 repeated `--set a.b.c=value` and `--out DIR`; `resolve_config` turns them into a `Config`
-and prints it. `main_wrapper` turns `UserError`/`ConfigError`, an unreadable dataset and the
-operating system's refusals on a path into a one-line message and exit code 2 (no traceback;
-ECOT_DEBUG=1 shows it); any other exception is a bug and keeps its traceback.
+and prints it. `main_wrapper` turns the errors of `ecot_jax.errors` (`UserError` and its
+kinds) and the operating system's refusals on a path into a one-line message and exit code 2
+(no traceback; ECOT_DEBUG=1 shows it); any other exception is a bug and keeps its traceback.
+This module only catches errors: library modules raise them from `ecot_jax.errors`.
 """
 
 from __future__ import annotations
@@ -16,13 +17,10 @@ import os
 import sys
 from typing import Callable, Optional
 
-from ecot_jax.config import PRESETS, Config, ConfigError, load_config
+from ecot_jax.config import PRESETS, Config, load_config
+from ecot_jax.errors import UserError
 
 log = logging.getLogger("ecot_jax")
-
-
-class UserError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
 
 
 def setup_logging(level: int = logging.INFO) -> None:
@@ -106,14 +104,9 @@ def die(msg: str, code: int = 2) -> None:
 
 
 def user_message(e: BaseException) -> Optional[str]:
-    """The one-line message for an error caused by the user's files, else None (a bug).
-
-    Covers unreadable datasets (`DatasetError`) and the operating system's refusals on a path
-    (no such file, not a directory, is a directory, exists, permission denied)."""
-    from ecot_jax.data.store import DatasetError
-
-    if isinstance(e, DatasetError):
-        return str(e)
+    """The one-line message for an error caused by the user's files, else None (a bug): the
+    operating system's refusals on a path (no such file, not a directory, is a directory,
+    exists, permission denied). `errors.UserError` and its kinds are caught before this."""
     if isinstance(e, (FileNotFoundError, NotADirectoryError, IsADirectoryError, FileExistsError, PermissionError)):
         return f"{e.filename}: {e.strerror.lower()}" if e.filename is not None and e.strerror else str(e)
     return None
@@ -131,7 +124,7 @@ def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[O
         enable_compilation_cache()
         try:
             rc = fn(argv)
-        except (UserError, ConfigError) as e:
+        except UserError as e:  # errors.ConfigError, DatasetError and LayoutError are UserErrors
             print(f"error: {e}", file=sys.stderr)
             return 2
         except Exception as e:  # a bad dataset or path given by the user: one line, no traceback

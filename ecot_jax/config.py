@@ -13,6 +13,8 @@ raises `ConfigError` naming the key, the expected type and the nearest valid key
 from __future__ import annotations
 
 import difflib
+import hashlib
+import json
 import math
 import types
 import typing
@@ -21,9 +23,7 @@ from typing import Any, Optional
 
 import yaml
 
-
-class ConfigError(ValueError):
-    """A user error in a config file or override (exit code 2 at the command line)."""
+from ecot_jax.errors import ConfigError
 
 
 SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
@@ -306,6 +306,12 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "data": dict(demos_per_task=50, suite="libero90"),
     },
 }
+
+
+def short_hash(obj: Any) -> str:
+    """10 hex digits of a JSON-able value's SHA-1 (keys sorted): a cache name that changes with
+    the settings it was made with."""
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
 
 
 def preset_config(name: str) -> Config:

@@ -17,6 +17,7 @@ The one place that knows how arrays are laid out over devices:
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import os
@@ -26,7 +27,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from ecot_jax.config import ConfigError, MeshConfig
+from ecot_jax.config import Config, MeshConfig
+from ecot_jax.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
 
@@ -295,3 +297,37 @@ def device_name() -> str:
     benchmarks' JSON record it, since their timings depend on it."""
     d = jax.devices()[0]
     return f"{d.platform}:{d.device_kind}"
+
+
+# -- multi-process helpers (no-ops in a single process) ---------------------------------------
+
+
+def barrier(name: str) -> None:
+    """Every process waits here until all have arrived."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def bucket_sync(local_len: int) -> int:
+    """Multi-process: every process pads its slice of the batch to the longest length of any."""
+    import jax.numpy as jnp
+    from jax.experimental import multihost_utils
+
+    return int(np.max(np.asarray(multihost_utils.process_allgather(jnp.asarray(local_len, jnp.int32)))))
+
+
+def check_same_config_everywhere(cfg: Config) -> None:
+    """Processes that disagree on the config stop with a clear error instead of hanging."""
+    if jax.process_count() == 1:
+        return
+    import jax.numpy as jnp
+    from jax.experimental import multihost_utils
+
+    digest = np.frombuffer(hashlib.sha256(cfg.to_yaml().encode()).digest()[:8], np.uint32).astype(np.int64)
+    allv = np.asarray(multihost_utils.process_allgather(jnp.asarray(digest)))
+    if not (allv == allv[0]).all():
+        bad = [i for i in range(len(allv)) if not (allv[i] == allv[0]).all()]
+        raise UserError(f"process(es) {bad} have a different config from process 0 "
+                        f"(check --config/--set on every process)")

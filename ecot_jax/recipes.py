@@ -48,7 +48,8 @@ from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
-from ecot_jax.config import ConfigError, RecipeConfig
+from ecot_jax.config import RecipeConfig
+from ecot_jax.errors import ConfigError, LayoutError
 from ecot_jax.data import schema
 
 log = logging.getLogger("ecot_jax.recipes")
@@ -61,10 +62,6 @@ PRETRAIN_STAGES: tuple[str, ...] = ("reasoning", "action")
 MODES: tuple[str, ...] = ("direct", "reason", "thinking:N")
 PROMPT_TEMPLATE = "What action should the robot take to {instruction}?"
 NUM_ACTION_TOKENS = 7
-
-
-class LayoutError(ValueError):
-    """A sample cannot be laid out under the recipe's settings (recipe.max_len too short)."""
 
 
 class Layout(NamedTuple):
@@ -502,9 +499,9 @@ def format_layout(layout: Layout, tokenizer, colour: bool = False) -> str:
 
 def _load_tokenizer(args, ds, cfg):
     from ecot_jax.tokenize.text import TextTokenizer
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
 
-    from ecot_jax.train import tokenizer_cache_paths
+    from ecot_jax.tokenize.cache import tokenizer_cache_paths
 
     trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
     path = args.tokenizer or trained
@@ -525,10 +522,10 @@ def _load_tokenizer(args, ds, cfg):
 def _action_codes_fn(args, ds, tokenizer, cfg):
     """step index -> 7 codes: the codes training uses (the VQ's, cached in DATA/tokenizers by the
     trainer; or the bin tokenizer's), else, before any VQ was fitted, 7 bins of the step's action."""
-    from ecot_jax.cli import UserError
-    from ecot_jax.train import tokenizer_cache_paths
+    from ecot_jax.errors import UserError
+    from ecot_jax.tokenize.cache import tokenizer_cache_paths
 
-    from ecot_jax.train import action_codes_path
+    from ecot_jax.tokenize.cache import action_codes_path
 
     cache = os.path.join(args.data, "tokenizers")
     _, vq_dir = tokenizer_cache_paths(cfg, cache)
@@ -549,7 +546,8 @@ def _action_codes_fn(args, ds, tokenizer, cfg):
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ecot_jax.cli import UserError, make_parser, resolve_config
+    from ecot_jax.errors import UserError
+    from ecot_jax.cli import make_parser, resolve_config
 
     parser = make_parser("python -m ecot_jax.recipes",
                          "Show the token layouts a recipe builds from a dataset: each run of tokens with its "

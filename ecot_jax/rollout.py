@@ -52,7 +52,9 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.config import Config, ConfigError, parse_splits
 from ecot_jax.fsutil import atomic_write_text
 
@@ -145,7 +147,7 @@ def expert_chunk_policy(cfg: Config, checkpoint: Optional[str] = None,
                  cfg.data.chunk)
         return ExpertChunkPolicy(ActionCodec.raw(cfg.data.chunk))
     from ecot_jax.data.store import open_dataset
-    from ecot_jax.train import prepare_tokenizers
+    from ecot_jax.tokenize.cache import prepare_tokenizers
 
     if not os.path.isfile(os.path.join(data_dir, "info.json")):
         raise UserError(f"--data {data_dir}: no dataset there (no info.json)")

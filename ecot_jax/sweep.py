@@ -52,7 +52,8 @@ import time
 from typing import Any, Optional
 
 from ecot_jax import workers
-from ecot_jax.cli import UserError, main_wrapper
+from ecot_jax.errors import UserError
+from ecot_jax.cli import main_wrapper
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
 from ecot_jax.config import SPLITS, Config, ConfigError, load_config, parse_splits, read_yaml_file
 
@@ -312,7 +313,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     t0 = time.time()
     did_work = False
     if os.path.isdir(os.path.join(run_dir, "assets")):  # trained (or begun) earlier: with these settings?
-        from ecot_jax.train import ConfigMismatch, check_resume_config
+        from ecot_jax.runs import ConfigMismatch, check_resume_config
 
         try:
             data = plan.get("data")

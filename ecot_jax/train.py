@@ -19,277 +19,48 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
+import functools
 import json
 import logging
 import math
 import os
-import shutil
 import time
-from typing import Any, Optional
+from typing import Optional
 
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from tqdm import tqdm
 
-from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config, flatten
+from ecot_jax import recipes
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
+from ecot_jax.config import Config
+from ecot_jax.data.default import ensure_default_dataset
+from ecot_jax.data.loader import Loader
+from ecot_jax.data.store import normalize, open_dataset
+from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_text
+from ecot_jax.model.vla import VLA, model_flops_per_token, padded_vocab
+from ecot_jax.model.weights import apply_hf_config, load_hf_lm, merge_lm_params, read_hf_config
+from ecot_jax.parallel import (batch_divisor, batch_sharding, bucket_sync, check_same_config_everywhere, describe_mesh,
+                               host_local_to_global, make_mesh, maybe_initialize_distributed, param_shardings,
+                               replicated)
+from ecot_jax.recipes import KIND, NUM_ACTION_TOKENS, RECIPES
+from ecot_jax.runs import MetricsLog, check_resume_config, checkpoint_manager, lock_run, write_assets
+from ecot_jax.tokenize.cache import Tokenizers, dataset_action_codes, prepare_tokenizers
 
 log = logging.getLogger("ecot_jax.train")
-
-RECIPES = ("vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking")
 
 # Dense bf16 peak FLOP/s per chip, for the MFU estimate.
 PEAK_FLOPS = {"H100": 989e12, "H200": 989e12, "A100": 312e12, "TPU v4": 275e12, "TPU v5": 459e12}
 
 
 # ----------------------------------------------------------------------------------------
-# Data and tokenizers
+# Held-out teacher-forced metrics
 # ----------------------------------------------------------------------------------------
-
-
-def cache_root() -> str:
-    return os.path.expanduser(os.environ.get("ECOT_CACHE", "~/.cache/ecot_jax"))
-
-
-# Bumped when the generator's output for the same settings changes, so that a cache written by
-# an older version is not taken for the new one. 2: noise on position and yaw only, clean labels
-# by default, action stats with min_range.
-DEFAULT_DATA_VERSION = 2
-
-
-def default_dataset_dir(cfg: Config) -> str:
-    d = cfg.data
-    name = f"{d.suite}_d{d.demos_per_task}_img{cfg.sim.image_size}_seed{d.seed}_{cfg.sim.split}_g{DEFAULT_DATA_VERSION}"
-    # settings that change the demonstrations themselves name their own cache (defaults keep
-    # the names that existing caches have)
-    base = type(cfg.sim)()
-    if cfg.sim.expert_noise != base.expert_noise:
-        name += f"_noise{cfg.sim.expert_noise:g}"
-    if cfg.sim.expert_labels != base.expert_labels:
-        name += f"_{cfg.sim.expert_labels}"
-    # the other settings that shape a demonstration (rates, settling, action scales, and an
-    # episode limit above the default: see _generation_cfg)
-    sim = _generation_cfg(cfg).sim
-    changed = {k: getattr(sim, k) for k in ("control_hz", "physics_dt", "settle_steps", "max_steps",
-                                            "action_pos_scale", "action_rot_scale")
-               if getattr(sim, k) != getattr(base, k)}
-    if changed:
-        name += f"_sim{_hash(changed)}"
-    return os.path.join(cache_root(), "datasets", name)
-
-
-def _generation_cfg(cfg: Config) -> Config:
-    """The config the default dataset is generated with: the episode limit is at least the
-    default's, so that short evaluation episodes (`sim.max_steps=40` in experiments/smoke.yaml)
-    do not cut the demonstrations short; a longer limit gives longer demonstrations."""
-    base = type(cfg.sim)().max_steps
-    if cfg.sim.max_steps >= base:
-        return cfg
-    return cfg.replace(sim=dataclasses.replace(cfg.sim, max_steps=base))
-
-
-DEFAULT_HELDOUT_DEMOS = 2  # held-out demonstrations per task beside the built-in default dataset
-
-
-def ensure_default_dataset(cfg: Config, heldout: bool = False) -> str:
-    """Generate the built-in default dataset once (its scenes over up to 4 processes); later runs
-    reuse it. `heldout`: its held-out companion instead, DEFAULT_HELDOUT_DEMOS demonstrations per
-    task with the next demo seed (never the training demonstrations' initial states), for the
-    teacher-forced metrics that the default run logs (`heldout_*`)."""
-    path = default_dataset_dir(cfg)
-    seed, demos = cfg.data.seed, cfg.data.demos_per_task
-    if heldout:
-        path, seed, demos = path + "_heldout", seed + 1, DEFAULT_HELDOUT_DEMOS
-    cfg = _generation_cfg(cfg)
-    if os.path.exists(os.path.join(path, "info.json")):  # info.json is written last
-        return path
-    import jax
-
-    if jax.process_index() == 0:
-        from ecot_jax.data.generate import generate_dataset
-
-        log.info("no --data given: generating the default %sdataset (%s, %d demos per task) into %s",
-                 "held-out " if heldout else "", cfg.data.suite, demos, path)
-        generate_dataset(cfg.data.suite, demos, path, cfg, split=cfg.sim.split, seed=seed, progress=True,
-                         workers=max(1, min(4, os.cpu_count() or 1)))
-    _barrier("default-dataset")
-    return path
-
-
-def _barrier(name: str) -> None:
-    import jax
-
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
-
-
-def _writable_dir(preferred: str, fallback: str) -> str:
-    try:
-        os.makedirs(preferred, exist_ok=True)
-        probe = os.path.join(preferred, f".probe{os.getpid()}")
-        open(probe, "w").close()
-        os.remove(probe)
-        return preferred
-    except OSError:
-        os.makedirs(fallback, exist_ok=True)
-        return fallback
-
-
-def _hash(obj: Any) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:10]
-
-
-def tokenizer_cache_paths(cfg: Config, cache: str) -> tuple[str, str]:
-    """(text tokenizer dir, VQ dir or '') that `cfg` trains with, cached under `cache`
-    (DATA/tokenizers): keyed by the tokenizer settings, so runs with the same settings share them."""
-    tc = cfg.tokenizer
-    text_dir = tc.text_path or os.path.join(cache, f"text-v{tc.text_vocab}-c{tc.vq_codes if tc.action == 'vq' else tc.bins}")
-    if tc.action != "vq":
-        return text_dir, ""
-    vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
-    return text_dir, tc.vq_path or os.path.join(cache, f"vq-{_hash([vq_keys, cfg.data.chunk])}")
-
-
-def action_codes_path(cfg: Config, cache: str, action_dir: str) -> str:
-    """Where the dataset's per-step VQ codes are cached: inside the VQ dir when the VQ was
-    fitted on this dataset (it lives in the dataset's cache), else, for a user's
-    `tokenizer.vq_path`, in the dataset's cache keyed by that tokenizer (its config and its
-    files' sizes and times), so that one VQ shared by several datasets keeps each dataset's codes
-    apart and never writes into the user's directory."""
-    if not cfg.tokenizer.vq_path:
-        return os.path.join(action_dir, "action_codes.npy")
-    src = os.path.abspath(cfg.tokenizer.vq_path)
-    stamp = []
-    for root, _dirs, files in os.walk(src):
-        for f in sorted(files):
-            st = os.stat(os.path.join(root, f))
-            stamp.append([os.path.relpath(os.path.join(root, f), src), st.st_size, st.st_mtime_ns])
-    return os.path.join(cache, f"codes-{_hash([src, sorted(stamp), cfg.data.chunk])}.npy")
-
-
-@dataclasses.dataclass
-class Tokenizers:
-    text: Any  # TextTokenizer
-    action: Any  # VQTokenizer or BinTokenizer
-    action_codes: np.ndarray  # int32[N, 7]: each step's action tokens
-    text_dir: str
-    action_dir: str
-
-
-def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenizers:
-    """Load or fit the text BPE and the action tokenizer; precompute every step's 7 action codes.
-
-    Fitted tokenizers are cached in DATA_DIR/tokenizers (or OUT/tokenizers when the dataset
-    directory is read-only), keyed by their settings, so runs on one dataset share them.
-    Independent runs that start together on one dataset (a sweep's parallel runs) take a file
-    lock on the cache: the first fits, the others wait and load what it wrote.
-    """
-    import fcntl
-
-    import jax
-
-    cache = _writable_dir(os.path.join(data_dir, "tokenizers"), os.path.join(out_dir, "tokenizers"))
-    if jax.process_count() > 1:  # one job: its processes coordinate with barriers instead
-        return _prepare_tokenizers(cfg, ds, cache)
-    with open(os.path.join(cache, ".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            return _prepare_tokenizers(cfg, ds, cache)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-
-
-def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
-    import jax
-
-    from ecot_jax.tokenize.text import TextTokenizer
-
-    tc = cfg.tokenizer
-    first = jax.process_index() == 0
-
-    # -- text ------------------------------------------------------------------------------
-    text_dir, action_dir = tokenizer_cache_paths(cfg, cache)
-    if tc.text_path:
-        from ecot_jax.tokenize.text import text_tokenizer_from_config
-
-        try:  # a user's tokenizer.json gets exactly the action codes this config needs
-            text = text_tokenizer_from_config(tc)
-        except (FileNotFoundError, ValueError) as e:
-            raise UserError(f"tokenizer.text_path={tc.text_path}: {e}") from None
-    else:
-        if not os.path.exists(os.path.join(text_dir, "tokenizer.json")) and first:
-            log.info("fitting the text BPE (vocab %d) on the dataset's instructions and reasoning", tc.text_vocab)
-            num_codes = tc.vq_codes if tc.action == "vq" else tc.bins
-            tok = TextTokenizer.train(ds.texts(), vocab_size=tc.text_vocab, num_action_codes=num_codes)
-            tmp = text_dir + f".tmp{os.getpid()}"
-            tok.save(tmp)
-            if os.path.exists(text_dir):
-                shutil.rmtree(tmp)
-            else:
-                os.replace(tmp, text_dir)
-        _barrier("text-tokenizer")
-        text = TextTokenizer.load(text_dir)
-
-    # -- actions ---------------------------------------------------------------------------
-    if tc.action == "vq":
-        from ecot_jax.tokenize.bins import normalize
-        from ecot_jax.tokenize.vq import (VQTokenizer, format_gripper_accuracy, format_level0, gripper_dim_from_stats,
-                                          successor_mask)
-
-        codes_file = action_codes_path(cfg, cache, action_dir)
-        if not os.path.exists(codes_file):
-            # Every process takes part: orbax saves are collective in multi-process runs, and the
-            # fit is deterministic, so all processes hold the same VQ.
-            chunks = normalize(ds.action_chunks(chunk=cfg.data.chunk), ds.stats)
-            if os.path.exists(os.path.join(action_dir, "vq_config.json")) or tc.vq_path:
-                vq = VQTokenizer.load(action_dir)
-            else:
-                log.info("fitting the residual VQ action tokenizer on %d chunks (%d steps)", len(chunks), tc.vq_steps)
-                vq, metrics = VQTokenizer.fit(chunks, tc, progress=first, gripper_dim=gripper_dim_from_stats(ds.stats),
-                                              successor=successor_mask(ds.step_episode))
-                tmp = action_dir + f".tmp{os.getpid()}" if jax.process_count() == 1 else action_dir + ".tmp"
-                if first:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                _barrier("vq-tmp")
-                vq.save(tmp)
-                if first:
-                    with open(os.path.join(tmp, "metrics.json"), "w") as f:
-                        json.dump(metrics, f, indent=1)
-                    os.replace(tmp, action_dir)
-                log.info("VQ held-out l1 %.4f, gripper sign accuracy %s; %s", metrics.get("l1", float("nan")),
-                         format_gripper_accuracy(metrics), format_level0(metrics))
-                _barrier("vq-saved")
-            codes = dataset_action_codes(vq, "vq", ds, ds.stats, cfg.data.chunk)
-            if first:
-                _atomic_save_npy(codes_file, codes)
-        _barrier("vq-tokenizer")
-        action = VQTokenizer.load(action_dir)
-        action_codes = np.load(codes_file)
-    elif tc.action == "bins":
-        from ecot_jax.tokenize.bins import BinTokenizer
-
-        action = BinTokenizer(ds.stats, n_bins=tc.bins)
-        action_codes = dataset_action_codes(action, "bins", ds, ds.stats, cfg.data.chunk)
-    else:
-        raise UserError(f"tokenizer.action={tc.action!r}: valid values are 'vq' and 'bins'")
-    if len(action_codes) != len(ds):
-        what = codes_file if tc.action == "vq" else action_dir
-        raise UserError(f"action codes ({len(action_codes)}) do not match the dataset ({len(ds)} steps); "
-                        f"delete {what} to compute them again")
-    return Tokenizers(text=text, action=action, action_codes=action_codes, text_dir=text_dir, action_dir=action_dir)
-
-
-def dataset_action_codes(action_tokenizer, kind: str, ds, stats: dict, chunk: int) -> np.ndarray:
-    """Every step's action tokens int32[N, 7] under an action tokenizer (`kind` vq: the step's
-    chunk, normalised with `stats`, a run's statistics; bins: the step's action, whose
-    tokenizer holds its statistics)."""
-    if kind == "vq":
-        from ecot_jax.tokenize.bins import normalize
-
-        return np.asarray(action_tokenizer.encode(normalize(ds.action_chunks(chunk=chunk), stats)), np.int32)
-    return np.asarray(action_tokenizer.encode(np.asarray(ds.actions)), np.int32)
 
 
 HELDOUT_SEED = 12345  # the held-out samples and their layout draws: the same at every evaluation
@@ -303,13 +74,8 @@ class HeldoutEval:
     checkpoints) compare the same samples. `__call__(params) -> {metric: value}`, token-weighted
     over the batches: `action_acc_l0` is the first action token's accuracy."""
 
-    def __init__(self, path: str, cfg: Config, toks: "Tokenizers", stats: dict, layout_fn, trainer: "Trainer",
+    def __init__(self, path: str, cfg: Config, toks: Tokenizers, stats: dict, layout_fn, model: VLA, mesh,
                  n_samples: int, batch_size: int, drop_no_reasoning: bool = False):
-        import jax
-
-        from ecot_jax.data.loader import Loader
-        from ecot_jax.data.store import normalize, open_dataset
-
         if not os.path.isfile(os.path.join(path, "info.json")):
             raise UserError(f"data.heldout_path={path}: no dataset there (no info.json)")
         ds = open_dataset(path)
@@ -324,22 +90,18 @@ class HeldoutEval:
                         max_len=cfg.recipe.max_len, action_codes=codes, normalized_chunks=chunks,
                         process_index=jax.process_index(), process_count=jax.process_count(), prefetch=0,
                         pad_id=toks.text.pad_id, chunk=cfg.data.chunk, drop_no_reasoning=drop_no_reasoning,
-                        bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
+                        bucket_sync=bucket_sync if jax.process_count() > 1 else None)
         self.path = path
         self.n_batches = max(1, math.ceil(n_samples / batch_size))
         self.batches = [batch for _, batch in (next(loader) for _ in range(self.n_batches))]
-        self.trainer = trainer
-        self._fn = trainer.metrics_fn()
+        self.mesh = mesh
+        self._fn = metrics_fn(model)
 
     def __call__(self, params) -> dict:
-        import jax
-
-        from ecot_jax.parallel import host_local_to_global
-
         sums: dict[str, float] = {}
         weights: dict[str, float] = {}
         for batch in self.batches:
-            m = {k: float(v) for k, v in jax.device_get(self._fn(params, host_local_to_global(batch, self.trainer.mesh))).items()}
+            m = {k: float(v) for k, v in jax.device_get(self._fn(params, host_local_to_global(batch, self.mesh))).items()}
             for k, v in m.items():
                 if k.endswith("_tokens"):  # counts add up
                     sums[k] = sums.get(k, 0.0) + v
@@ -351,27 +113,9 @@ class HeldoutEval:
         return {k: v / max(weights[k], 1e-9) if k in weights else v for k, v in sums.items()}
 
 
-def _lock_run(out: str):
-    """An exclusive lock on OUT for this process's lifetime in train(): a second trainer on the
-    same run (a second terminal, a sweep re-run beside a leftover child) is refused instead of
-    writing the same checkpoints and metrics."""
-    import fcntl
-
-    f = open(os.path.join(out, ".train.lock"), "w")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        raise UserError(f"{out} is being trained by another process (it holds {out}/.train.lock); wait for it "
-                        f"or stop it before --resume") from None
-    return f
-
-
 def check_reasoning_coverage(ds, recipe: str) -> None:
     """Refuse a reasoning recipe on a dataset without any reasoning (it would silently train a
     standard VLA: an annotation file that joined no episode, say); warn when most steps lack it."""
-    from ecot_jax import recipes
-
     if recipe not in recipes.REASONING_RECIPES:
         return
     n = int(np.asarray(ds.has_reasoning).sum())
@@ -385,45 +129,12 @@ def check_reasoning_coverage(ds, recipe: str) -> None:
                     ds.path, recipe)
 
 
-def _atomic_save_npy(path: str, arr: np.ndarray) -> None:
-    tmp = path + f".tmp{os.getpid()}.npy"
-    np.save(tmp, arr)
-    os.replace(tmp, path)
-
-
-def write_assets(out: str, cfg: Config, toks: Tokenizers, ds) -> None:
-    """Make OUT self-describing: config, text tokenizer, action tokenizer, dataset statistics."""
-    assets = os.path.join(out, "assets")
-    tmp = assets + f".tmp{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    toks.text.save(os.path.join(tmp, "text"))
-    if cfg.tokenizer.action == "vq":  # a plain copy: no orbax save (collective) on one process
-        shutil.copytree(toks.action_dir, os.path.join(tmp, "vq"), ignore=shutil.ignore_patterns("action_codes.npy*"))
-    with open(os.path.join(tmp, "stats.json"), "w") as f:
-        json.dump(ds.stats, f, indent=1)
-    with open(os.path.join(tmp, "config.yaml"), "w") as f:
-        f.write(cfg.to_yaml())
-    old = assets + f".old{os.getpid()}"  # two renames: a kill between them leaves assets.old*
-    if os.path.exists(assets):
-        os.replace(assets, old)
-    os.replace(tmp, assets)
-    shutil.rmtree(old, ignore_errors=True)
-    atomic_write_text(os.path.join(out, "config.yaml"), cfg.to_yaml())
-
-
 # ----------------------------------------------------------------------------------------
 # Train state and step
 # ----------------------------------------------------------------------------------------
 
 
-def padded_vocab(n: int, multiple: int = 128) -> int:
-    return int(math.ceil(n / multiple) * multiple)
-
-
 def make_optimizer(cfg: Config, steps: int):
-    import optax
-
     t = cfg.train
     # warmup of at least one step, and a decay of at least one step after it (a 1-step stage too)
     warmup = max(1, min(t.warmup_steps, max(steps - 1, 0)))
@@ -435,7 +146,6 @@ def make_optimizer(cfg: Config, steps: int):
                                       optax.constant_schedule(t.learning_rate)], [warmup])
     else:
         raise UserError(f"train.schedule={t.schedule!r}: valid values are 'cosine' and 'constant'")
-    import jax
 
     def decay_mask(params):  # no weight decay on norms and biases
         return jax.tree_util.tree_map(lambda p: p.ndim >= 2, params)
@@ -446,10 +156,7 @@ def make_optimizer(cfg: Config, steps: int):
 
 def loss_and_metrics(logits, tokens, loss_mask, kind):
     """Next-token cross-entropy over loss tokens, plus per-kind losses and teacher-forced accuracies."""
-    import jax
-    import jax.numpy as jnp
 
-    from ecot_jax.recipes import KIND
 
     logits = logits[:, :-1].astype(jnp.float32)
     targets = tokens[:, 1:]
@@ -471,7 +178,6 @@ def loss_and_metrics(logits, tokens, loss_mask, kind):
     # Action accuracy per token position after the marker: with the VQ tokenizer the residual
     # level (0 = coarsest; the finer levels mostly encode the demonstrations' noise), with bins
     # the action dimension.
-    from ecot_jax.recipes import NUM_ACTION_TOKENS
 
     is_act = kind == KIND["action"]
     level = jnp.cumsum(is_act.astype(jnp.int32), axis=1) - 1
@@ -485,13 +191,8 @@ class Trainer:
     """Owns the model, mesh, optimizer and the jitted step of one training stage."""
 
     def __init__(self, cfg: Config, vocab_size: int, steps: int, mesh, stage_start: int = 0):
-        import jax
-        import jax.numpy as jnp
 
-        import flax.linen as nn
 
-        from ecot_jax.model.vla import VLA
-        from ecot_jax.parallel import param_shardings
 
         self.cfg = cfg
         self.mesh = mesh
@@ -514,8 +215,6 @@ class Trainer:
     def init_params(self, seed: int, keep_rows: Optional[int] = None):
         """Fresh parameters; with `model.init_from`, the LM's come from that Hugging Face
         checkpoint (embedding rows [0, keep_rows) copied, the rest new; see model.weights)."""
-        import jax
-        import flax.linen as nn
 
         def init(key):
             return nn.meta.unbox(self.model.init(key, *self._init_args))["params"]
@@ -524,7 +223,6 @@ class Trainer:
         src = self.cfg.model.init_from
         if not src:
             return params
-        from ecot_jax.model.weights import load_hf_lm, merge_lm_params, read_hf_config
 
         v_hf = int(read_hf_config(src).get("vocab_size") or self.vocab)
         keep = min(keep_rows or self.vocab, self.vocab, v_hf)
@@ -540,16 +238,13 @@ class Trainer:
         return jax.tree_util.tree_map(place, merged, self.param_shardings)
 
     def init_state(self, params):
-        import jax
-        import jax.numpy as jnp
 
         opt_state = jax.jit(self.tx.init)(params)
-        step = jax.device_put(jnp.zeros((), jnp.int32), _replicated(self.mesh))
+        step = jax.device_put(jnp.zeros((), jnp.int32), replicated(self.mesh))
         return {"params": params, "opt_state": opt_state, "step": step}
 
     def abstract_state(self):
         """Shapes and shardings of the whole train state, without materialising it."""
-        import jax
 
         init = jax.jit(lambda p: self.init_state(p), in_shardings=(self.param_shardings,))
         compiled = init.lower(self.abstract_params).compile()
@@ -559,86 +254,62 @@ class Trainer:
                                       shapes, shardings)
 
     # -- step --------------------------------------------------------------------------------
-    def _loss_fn(self, params, batch, rng=None):
-        """(loss, metrics) of a batch; `rng` draws the training augmentation (none: as at inference)."""
-        logits = self.model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0,
-                                  crop_rng=rng)
-        return loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
-
-    def metrics_fn(self):
-        """jit(params, batch) -> the teacher-forced metrics of the train step, without a gradient."""
-        import jax
-
-        if "metrics" not in self._step_fns:
-            self._step_fns["metrics"] = jax.jit(lambda params, batch: self._loss_fn(params, batch)[1])
-        return self._step_fns["metrics"]
-
     def step_fn(self, state_shardings):
-        import jax
-
-        key = "step"
-        if key in self._step_fns:
-            return self._step_fns[key]
-        from ecot_jax.parallel import batch_sharding
-
-        accum = self.cfg.train.grad_accum
-        tx = self.tx
-        loss_fn = self._loss_fn
-
-        def train_step(state, batch, rng):
-            params = state["params"]  # rng: the augmentation's draws (model.crop_scale)
-            if accum == 1:
-                (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng)
-            else:
-                micro = jax.tree_util.tree_map(lambda x: x.reshape(accum, x.shape[0] // accum, *x.shape[1:]), batch)
-                micro["rng"] = jax.random.split(rng, accum)
-
-                def body(carry, mb):
-                    g_acc, m_acc = carry
-                    mb = dict(mb)
-                    (l, m), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, mb.pop("rng"))
-                    return (jax.tree_util.tree_map(jax.numpy.add, g_acc, g),
-                            jax.tree_util.tree_map(jax.numpy.add, m_acc, m)), None
-
-                zeros_g = jax.tree_util.tree_map(jax.numpy.zeros_like, params)
-                first = jax.tree_util.tree_map(lambda x: x[0], micro)
-                m0 = jax.eval_shape(lambda: loss_fn(params, first)[1])
-                zeros_m = jax.tree_util.tree_map(lambda s: jax.numpy.zeros(s.shape, s.dtype), m0)
-                (grads, metrics), _ = jax.lax.scan(body, (zeros_g, zeros_m), micro)
-                grads = jax.tree_util.tree_map(lambda g: g / accum, grads)
-                metrics = jax.tree_util.tree_map(lambda m: m / accum, metrics)
-            import optax
-
-            updates, opt_state = tx.update(grads, state["opt_state"], params)
-            params = optax.apply_updates(params, updates)
-            metrics["grad_norm"] = optax.tree.norm(grads)
-            metrics["lr"] = self.schedule(state["step"] - self.stage_start)  # the optimiser's own count
-            return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, metrics
-
-        bs = {k: batch_sharding(self.mesh, nd) for k, nd in (("images", 4), ("tokens", 2), ("loss_mask", 2), ("kind", 2))}
-        fn = jax.jit(train_step, in_shardings=(state_shardings, bs, _replicated(self.mesh)),
-                     out_shardings=(state_shardings, _replicated(self.mesh)), donate_argnums=(0,))
-        self._step_fns[key] = fn
-        return fn
+        """The jitted train step (module-level `train_step` bound to this stage's model and
+        optimiser), with explicit in/out shardings and the state donated; compiled once."""
+        if "step" not in self._step_fns:
+            step = functools.partial(train_step, self.model, self.tx, self.schedule, self.cfg.train.grad_accum,
+                                     self.stage_start)
+            bs = {k: batch_sharding(self.mesh, nd) for k, nd in BATCH_NDIM.items()}
+            self._step_fns["step"] = jax.jit(step, in_shardings=(state_shardings, bs, replicated(self.mesh)),
+                                             out_shardings=(state_shardings, replicated(self.mesh)),
+                                             donate_argnums=(0,))
+        return self._step_fns["step"]
 
 
-def _replicated(mesh):
-    from ecot_jax.parallel import replicated
-
-    return replicated(mesh)
+BATCH_NDIM = {"images": 4, "tokens": 2, "loss_mask": 2, "kind": 2}
 
 
-# ----------------------------------------------------------------------------------------
-# Checkpoints
-# ----------------------------------------------------------------------------------------
+def batch_loss(model: VLA, params, batch: dict, rng=None):
+    """(loss, metrics) of a batch; `rng` draws the training augmentation (None: as at inference)."""
+    logits = model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0, crop_rng=rng)
+    return loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
 
 
-def checkpoint_manager(out: str, cfg: Config):
-    import orbax.checkpoint as ocp
+def metrics_fn(model: VLA):
+    """jit(params, batch) -> the train step's teacher-forced metrics, without a gradient."""
+    return jax.jit(lambda params, batch: batch_loss(model, params, batch)[1])
 
-    opts = ocp.CheckpointManagerOptions(max_to_keep=cfg.train.keep_checkpoints,
-                                        enable_async_checkpointing=cfg.train.async_checkpoint, create=True)
-    return ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")), options=opts)
+
+def train_step(model: VLA, tx, schedule, accum: int, stage_start: int, state: dict, batch: dict, rng):
+    """One optimiser step: pure in (state, batch, rng) -> (state, metrics). `rng` draws the
+    augmentation (model.crop_scale), per micro-batch under gradient accumulation (`accum`)."""
+    params = state["params"]
+    loss_fn = functools.partial(batch_loss, model)
+    if accum == 1:
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch, rng)
+    else:
+        micro = jax.tree_util.tree_map(lambda x: x.reshape(accum, x.shape[0] // accum, *x.shape[1:]), batch)
+        micro["rng"] = jax.random.split(rng, accum)
+
+        def body(carry, mb):
+            g_acc, m_acc = carry
+            mb = dict(mb)
+            (_, m), g = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, mb.pop("rng"))
+            return (jax.tree_util.tree_map(jnp.add, g_acc, g), jax.tree_util.tree_map(jnp.add, m_acc, m)), None
+
+        zeros_g = jax.tree_util.tree_map(jnp.zeros_like, params)
+        first = jax.tree_util.tree_map(lambda x: x[0], micro)
+        m0 = jax.eval_shape(lambda: loss_fn(params, first)[1])
+        zeros_m = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), m0)
+        (grads, metrics), _ = jax.lax.scan(body, (zeros_g, zeros_m), micro)
+        grads = jax.tree_util.tree_map(lambda g: g / accum, grads)
+        metrics = jax.tree_util.tree_map(lambda m: m / accum, metrics)
+    updates, opt_state = tx.update(grads, state["opt_state"], params)
+    params = optax.apply_updates(params, updates)
+    metrics["grad_norm"] = optax.tree.norm(grads)
+    metrics["lr"] = schedule(state["step"] - stage_start)  # the optimiser's own count
+    return {"params": params, "opt_state": opt_state, "step": state["step"] + 1}, metrics
 
 
 # ----------------------------------------------------------------------------------------
@@ -646,69 +317,7 @@ def checkpoint_manager(out: str, cfg: Config):
 # ----------------------------------------------------------------------------------------
 
 
-class MetricsLog:
-    """metrics.jsonl (truncated to the resume step) and TensorBoard, on process 0 only.
-
-    Each record carries `elapsed_s`: the run's wall time over all its calls (a resume continues
-    from the elapsed time logged at its checkpoint step; the steps it runs again count again)."""
-
-    def __init__(self, out: str, cfg: Config, resume_step: int, enabled: bool, t_start: Optional[float] = None):
-        self.enabled = enabled
-        self.path = os.path.join(out, "metrics.jsonl")
-        self.tb = None
-        self.last: dict = {}  # the last record kept from an earlier run (a resume)
-        self.t_start = time.time() if t_start is None else t_start
-        self.base_s = 0.0  # the earlier calls' elapsed time, up to the resume step
-        if not enabled:
-            return
-        if os.path.exists(self.path):
-            keep = []
-            with open(self.path) as f:
-                for line in f:
-                    try:
-                        rec = json.loads(line)
-                    except json.JSONDecodeError:
-                        continue
-                    if rec.get("step", 0) <= resume_step:
-                        keep.append(line)
-                        if "loss" in rec:  # a training record (not a held-out one alone)
-                            self.last = rec
-            atomic_write_text(self.path, "".join(keep))
-            self.base_s = float(self.last.get("elapsed_s", 0.0))
-        if cfg.train.tensorboard:
-            try:
-                from tensorboardX import SummaryWriter
-
-                # a resume hides the events an earlier run logged after this checkpoint (those
-                # steps are logged again), as metrics.jsonl is cut back to it
-                self.tb = SummaryWriter(os.path.join(out, "tb"), purge_step=resume_step + 1 if resume_step else None)
-            except ImportError:
-                log.warning("tensorboardX not installed: no TensorBoard events")
-
-    def elapsed(self) -> float:
-        """The run's wall time so far, over all its calls."""
-        return self.base_s + time.time() - self.t_start
-
-    def write(self, rec: dict) -> None:
-        if not self.enabled:
-            return
-        rec = {**rec, "elapsed_s": self.elapsed()}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(rec) + "\n")
-        if self.tb is not None:
-            for k, v in rec.items():
-                if isinstance(v, (int, float)) and k != "step":
-                    self.tb.add_scalar(f"{rec.get('stage', 'train')}/{k}", v, rec["step"])
-            self.tb.flush()
-
-    def close(self):
-        if self.tb is not None:
-            self.tb.close()
-
-
 def peak_flops() -> Optional[float]:
-    import jax
-
     kind = jax.devices()[0].device_kind
     for k, v in PEAK_FLOPS.items():
         if k.lower() in kind.lower():
@@ -723,15 +332,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     `stop_after` ends the run after that many global steps (used by tests to simulate an
     interruption; checkpoints are written as usual).
     """
-    import jax
-    import orbax.checkpoint as ocp
-    from tqdm import tqdm
-
-    from ecot_jax import recipes
-    from ecot_jax.data.loader import Loader
-    from ecot_jax.data.store import open_dataset
-    from ecot_jax.model.vla import model_flops_per_token
-    from ecot_jax.parallel import batch_divisor, describe_mesh, host_local_to_global, make_mesh
 
     t_start = time.time()
     rname = cfg.recipe.name
@@ -743,7 +343,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     cfg = cfg.replace(out=out)
     is_main = jax.process_index() == 0
     os.makedirs(out, exist_ok=True)
-    run_lock = _lock_run(out) if is_main else None  # held until train returns  # noqa: F841
+    run_lock = lock_run(out) if is_main else None  # held until train returns  # noqa: F841
     check_same_config_everywhere(cfg)
 
     if not (data_dir or cfg.data.path):  # the built-in default, with its held-out demonstrations
@@ -766,7 +366,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         log.info("dataset images are %dx%d: setting sim.image_size=%d", img_h, img_w, img_h)
         cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=img_h))
     if cfg.model.init_from:
-        from ecot_jax.model.weights import apply_hf_config
 
         cfg = cfg.replace(model=apply_hf_config(cfg.model, cfg.model.init_from))
         log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
@@ -852,10 +451,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             prefetch=cfg.data.prefetch, start_step=local_start,
                             drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname, stage_name), pad_id=toks.text.pad_id,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
-                            bucket_sync=_bucket_sync if jax.process_count() > 1 else None)
+                            bucket_sync=bucket_sync if jax.process_count() > 1 else None)
             heldout = None
             if cfg.data.heldout_path and remaining_steps(stage_steps, local_start, stop_after, stage_start) > 0:
-                heldout = HeldoutEval(cfg.data.heldout_path, cfg, toks, ds.stats, layout_fn, trainer,
+                heldout = HeldoutEval(cfg.data.heldout_path, cfg, toks, ds.stats, layout_fn, trainer.model, mesh,
                                       cfg.train.eval_samples, global_batch,
                                       drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname,
                                                                                   stage_name))
@@ -866,10 +465,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
             it = iter(loader)
             t_last, n_last, tok_last = time.perf_counter(), 0, 0
             for _ in range(remaining):
-                try:
-                    lstep, batch = next(it)
-                except recipes.LayoutError as e:
-                    raise UserError(str(e)) from None
+                lstep, batch = next(it)  # a sample too long for recipe.max_len: errors.LayoutError
                 gstep = stage_start + lstep
                 gbatch = host_local_to_global(batch, mesh)
                 rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)
@@ -943,97 +539,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     return summary
 
 
-# Keys that may differ between a run's checkpoints and a --resume of it: output, logging,
-# checkpointing, device layout, padding and evaluation settings (the default dataset's settings
-# are covered by data.path). The optimisation and batching keys may change with a warning (e.g.
-# more steps); anything else (the model, the recipe, the tokenizers, the data) would continue
-# the checkpoint as another run, so it is refused.
-_RESUME_FREE = ("out", "preset", "eval.", "sweep.", "sim.", "train.log_every", "train.ckpt_every",
-                "train.keep_checkpoints", "train.async_checkpoint", "train.tensorboard", "train.mesh.",
-                "train.eval_every", "train.eval_samples", "data.heldout_path",
-                "data.prefetch", "data.suite", "data.demos_per_task", "data.gen_batch", "data.seed",
-                "data.reasoning_generator", "model.attention", "model.remat", "model.decode_unroll",
-                "model.init_from", "recipe.buckets")
-_RESUME_WARN = ("train.", "data.group_by_length", "data.drop_no_reasoning")
-
-
-class ConfigMismatch(UserError):
-    """A run directory's checkpoints were trained with a different config; `diffs` says how."""
-
-    def __init__(self, msg: str, diffs: str):
-        super().__init__(msg)
-        self.diffs = diffs
-
-
 def remaining_steps(stage_steps: int, local_start: int, stop_after: Optional[int], stage_start: int) -> int:
     """Steps a stage still runs in this call (`stop_after`: the global step to stop at)."""
     n = stage_steps - local_start
     return n if stop_after is None else min(n, max(0, stop_after - (stage_start + local_start)))
-
-
-def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, strict: bool = False) -> None:
-    """Refuse a --resume whose config would continue OUT's checkpoints as a different run
-    (`ConfigMismatch` naming each differing key); warn about changed optimisation settings
-    (`strict`: refuse those too). `ignore_data_path`: `cfg` names no dataset (the built-in
-    default is resolved later)."""
-    path = os.path.join(out, "assets", "config.yaml")
-    if not os.path.exists(path):
-        return  # a run from before the assets were written: nothing to compare with
-    import yaml
-
-    try:
-        with open(path) as f:
-            saved = flatten(Config.from_yaml(f.read()).to_dict())
-    except (ValueError, OSError, yaml.YAMLError) as e:  # written by an older version with other keys
-        log.warning("cannot compare with the run's saved config %s (%s); not checked", path, e)
-        return
-    now = flatten(cfg.to_dict())
-    if ignore_data_path:
-        now["data.path"] = saved.get("data.path")
-    if cfg.model.init_from:  # the saved config holds the sizes the checkpoint gave
-        from ecot_jax.model.weights import lm_config_from_hf
-
-        now.update({f"model.{k}": v for k, v in lm_config_from_hf(cfg.model.init_from).items()})
-    changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-
-    def matches(k, keys):
-        return any(k == f or (f.endswith(".") and k.startswith(f)) for f in keys)
-
-    changed = [k for k in changed if not matches(k, _RESUME_FREE)]
-    bad = [k for k in changed if strict or not matches(k, _RESUME_WARN)]
-    if bad:
-        diffs = "; ".join(f"{k}: {saved.get(k)!r} in the run, {now.get(k)!r} now" for k in bad)
-        raise ConfigMismatch(f"--resume: {out} was trained with another config ({diffs}); resume with the run's "
-                             f"own settings ({path}) or train into another --out", diffs)
-    warn = [k for k in changed if matches(k, _RESUME_WARN)]
-    if warn:
-        log.warning("--resume with changed training settings (the loss curve will differ from an "
-                    "uninterrupted run): %s", "; ".join(f"{k} {saved.get(k)!r} -> {now.get(k)!r}" for k in warn))
-
-
-def _bucket_sync(local_len: int) -> int:
-    """Multi-process: every process pads its slice of the batch to the longest length of any."""
-    import jax.numpy as jnp
-    from jax.experimental import multihost_utils
-
-    return int(np.max(np.asarray(multihost_utils.process_allgather(jnp.asarray(local_len, jnp.int32)))))
-
-
-def check_same_config_everywhere(cfg: Config) -> None:
-    """Processes that disagree on the config stop with a clear error instead of hanging."""
-    import jax
-
-    if jax.process_count() == 1:
-        return
-    import jax.numpy as jnp
-    from jax.experimental import multihost_utils
-
-    digest = np.frombuffer(hashlib.sha256(cfg.to_yaml().encode()).digest()[:8], np.uint32).astype(np.int64)
-    allv = np.asarray(multihost_utils.process_allgather(jnp.asarray(digest)))
-    if not (allv == allv[0]).all():
-        bad = [i for i in range(len(allv)) if not (allv[i] == allv[0]).all()]
-        raise UserError(f"process(es) {bad} have a different config from process 0 "
-                        f"(check --config/--set on every process)")
 
 
 def build_parser():
@@ -1051,14 +560,12 @@ def build_parser():
 @main_wrapper
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    from ecot_jax.parallel import maybe_initialize_distributed
 
     maybe_initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     extra = [f"recipe.name={args.recipe}"] if args.recipe else []
     cfg = resolve_config(args, extra, echo=True)
     summary = train(cfg, data_dir=args.data, resume=args.resume, stop_after=args.stop_after)
     m = summary.get("metrics", {})
-    import jax
 
     if jax.process_index() == 0:  # the other processes print only warnings
         held = summary.get("heldout") or {}

@@ -124,7 +124,7 @@ def test_eval_splits_parse():
 
 def test_demonstration_settings_name_their_own_cache():
     from ecot_jax.config import load_config
-    from ecot_jax.train import DEFAULT_DATA_VERSION, default_dataset_dir
+    from ecot_jax.data.default import DEFAULT_DATA_VERSION, default_dataset_dir
 
     cfg = load_config()
     base = default_dataset_dir(cfg)
@@ -137,7 +137,7 @@ def test_demonstration_settings_name_their_own_cache():
     assert default_dataset_dir(load_config(overrides=["train.steps=7"])) == base  # training keys do not
     # short evaluation episodes keep the default demonstrations (generated with the default limit)
     assert default_dataset_dir(load_config(overrides=["sim.max_steps=40"])) == base
-    from ecot_jax.train import _generation_cfg
+    from ecot_jax.data.default import _generation_cfg
 
     assert _generation_cfg(load_config(overrides=["sim.max_steps=40"])).sim.max_steps == 400
     assert _generation_cfg(load_config(overrides=["sim.max_steps=600"])).sim.max_steps == 600

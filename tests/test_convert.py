@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from ecot_jax.cli import UserError
+from ecot_jax.errors import UserError
 from ecot_jax.data import convert, schema
 from ecot_jax.data.store import DatasetWriter, open_dataset
 

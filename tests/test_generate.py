@@ -197,7 +197,7 @@ def test_workers_give_the_same_episodes(generated, tmp_path):
     # not merged into a dataset that claims the new ones
     import shutil
 
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
 
     stale = tmp_path / "stale"
     shutil.copytree(out_dir, stale / ".parts" / "k00_of_02")

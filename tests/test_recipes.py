@@ -325,7 +325,7 @@ def test_cli_inspect(tmp_path, tok, capsys):
     w.close()
     # the tokenizers where training caches them for the CLI's (tiny preset) settings
     from ecot_jax.config import load_config
-    from ecot_jax.train import tokenizer_cache_paths
+    from ecot_jax.tokenize.cache import tokenizer_cache_paths
 
     text_dir, vq_dir = tokenizer_cache_paths(load_config("tiny"), os.path.join(d, "tokenizers"))
     tok.save(text_dir)

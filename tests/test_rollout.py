@@ -141,7 +141,7 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
 
 
 def test_checkpoint_path_may_name_a_step(ecot_ckpt):
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.rollout import CheckpointPolicy
 
     run, _ = ecot_ckpt
@@ -188,7 +188,7 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     with open(tmp_path / "b" / "results.json") as f:
         assert json.load(f)["timing"]["batch1_timing_s"] == again["timing"]["batch1_timing_s"]
     # --resume after a finished evaluation: nothing runs again, its results stay as they are
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
 
     before = (tmp_path / "b" / "results.json").read_text()
     c = evaluate(cfg, policy_kind="checkpoint", checkpoint=run, out=str(tmp_path / "b"), progress=False,
@@ -248,7 +248,7 @@ def test_resume_skips_recorded_waves(tmp_path):
     """An interrupted evaluation resumes from its journal: the recorded waves keep their results
     (here a made-up success that a no-op policy cannot score) and are not run again; a torn last
     line (an interruption mid-write) is dropped and its wave runs."""
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.rollout import JOURNAL_FILE, WaveJournal, _journal_key, evaluate
 
     cfg = _cfg(["sim.max_steps=10", "eval.batch=2"])  # two waves: one per task, seeds 0 and 1
@@ -374,7 +374,7 @@ def test_workers_sharing_a_device_do_not_preallocate():
     ("eval.tasks=[kitchen_stove/fly]", r"--tasks: unknown task\(s\) \['kitchen_stove/fly'\] in the suite core"),
 ])
 def test_bad_eval_settings_are_named(override, match, tmp_path):
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.config import ConfigError
     from ecot_jax.rollout import evaluate
 

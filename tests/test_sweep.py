@@ -34,7 +34,7 @@ def test_plan_from_smoke_yaml():
 
 
 def test_plan_errors(tmp_path):
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.sweep import load_plan
 
     bad = {"runs": [{"name": "a", "recipe": "vla", "modez": ["direct"]}]}
@@ -73,7 +73,7 @@ def test_plan_errors(tmp_path):
     ("runs: [{name: a, recipe: vlaa}]\n", "run a: unknown recipe 'vlaa'"),
 ])
 def test_malformed_experiment_files_are_named(tmp_path, text, needle):
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.sweep import load_plan
 
     p = tmp_path / "bad.yaml"
@@ -85,7 +85,7 @@ def test_malformed_experiment_files_are_named(tmp_path, text, needle):
 def test_single_names_where_lists_are_expected(tmp_path):
     """`modes: direct`, `splits: standard`, `tasks: one/task` mean one-item lists; a grid over
     modes names its runs by mode."""
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.sweep import load_plan, main
 
     p = tmp_path / "one.yaml"

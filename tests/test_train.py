@@ -86,7 +86,7 @@ def test_heldout_metrics_are_logged(data_dir, tmp_path):
     """data.heldout_path: teacher-forced metrics on held-out demonstrations every
     train.eval_every steps and at the end, beside the training metrics of the same step (or
     alone); the same fixed samples each time; a missing held-out dataset is refused first."""
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.train import train
 
     held = write_synthetic_dataset(str(tmp_path / "held"), episodes_per_task=1, seed=1)
@@ -164,8 +164,9 @@ def test_resume_gives_the_same_losses(data_dir, tmp_path):
 def test_refused_or_mismatched_resume_leaves_the_run_intact(data_dir, tmp_path, caplog):
     """A run that is refused (no --resume, or --resume with another model/recipe/data) changes
     nothing in OUT; changed optimisation settings resume with a warning."""
-    from ecot_jax.cli import UserError
-    from ecot_jax.train import ConfigMismatch, check_resume_config, train
+    from ecot_jax.errors import UserError
+    from ecot_jax.runs import ConfigMismatch, check_resume_config
+    from ecot_jax.train import train
 
     cfg = _cfg(str(tmp_path / "run"), ["train.steps=2", "recipe.name=vla"])
     train(cfg, data_dir=data_dir)
@@ -274,7 +275,7 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
     from ecot_jax.config import load_config
     from ecot_jax.data.store import open_dataset
     from ecot_jax.tokenize.bins import normalize
-    from ecot_jax.train import prepare_tokenizers
+    from ecot_jax.tokenize.cache import prepare_tokenizers
 
     a = open_dataset(write_synthetic_dataset(str(tmp_path / "a"), episodes_per_task=1, steps=20, seed=0))
     b = open_dataset(write_synthetic_dataset(str(tmp_path / "b"), episodes_per_task=1, steps=20, seed=1))
@@ -310,8 +311,9 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
 
 
 def test_a_second_trainer_on_one_run_is_refused(data_dir, tmp_path):
-    from ecot_jax.cli import UserError
-    from ecot_jax.train import _lock_run, train
+    from ecot_jax.errors import UserError
+    from ecot_jax.runs import lock_run as _lock_run
+    from ecot_jax.train import train
 
     out = tmp_path / "run"
     out.mkdir()
@@ -348,7 +350,7 @@ def test_resume_purges_tensorboard_events_after_the_checkpoint(tmp_path):
     """A resumed run's TensorBoard files tell TensorBoard to hide what the earlier run logged
     after the checkpoint (metrics.jsonl is cut back the same way)."""
     from ecot_jax.config import load_config
-    from ecot_jax.train import MetricsLog
+    from ecot_jax.runs import MetricsLog
 
     cfg = load_config(overrides=["train.tensorboard=true"])
     log1 = MetricsLog(str(tmp_path), cfg, resume_step=0, enabled=True)

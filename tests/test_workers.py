@@ -166,7 +166,7 @@ import logging, sys
 logging.basicConfig(level=logging.INFO)
 from ecot_jax.config import load_config
 from ecot_jax.data.store import open_dataset
-from ecot_jax.train import prepare_tokenizers
+from ecot_jax.tokenize.cache import prepare_tokenizers
 cfg = load_config(overrides=["tokenizer.vq_steps=30", "tokenizer.text_vocab=300"])
 t = prepare_tokenizers(cfg, open_dataset({data!r}), {data!r}, sys.argv[1])
 print("DIR", t.action_dir, t.action_codes.shape)

@@ -26,7 +26,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bench_util import run_info  # noqa: E402
-from ecot_jax.cli import UserError, main_wrapper  # noqa: E402
+from ecot_jax.errors import UserError  # noqa: E402
+from ecot_jax.cli import main_wrapper  # noqa: E402
 from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
 from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402

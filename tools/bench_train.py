@@ -89,7 +89,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         from ecot_jax import recipes
         from ecot_jax.data.loader import Loader
         from ecot_jax.data.store import open_dataset
-        from ecot_jax.train import prepare_tokenizers
+        from ecot_jax.tokenize.cache import prepare_tokenizers
 
         ds = open_dataset(data)
         toks = prepare_tokenizers(cfg, ds, data, "/tmp/bench_train_out")

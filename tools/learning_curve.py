@@ -72,10 +72,11 @@ def learning_curve(run: str, heldout: str | None = None, seeds: int = 10, seed_s
     import dataclasses
 
     from ecot_jax import recipes
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.fsutil import atomic_write_text
     from ecot_jax.rollout import CheckpointPolicy, evaluate
-    from ecot_jax.train import HeldoutEval, Tokenizers
+    from ecot_jax.tokenize.cache import Tokenizers
+    from ecot_jax.train import HeldoutEval
 
     policy = CheckpointPolicy(run, mode=mode)
     cfg = policy.cfg
@@ -203,7 +204,7 @@ def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.fsutil import atomic_write_text
 
     rows = []
@@ -263,7 +264,7 @@ def main(argv=None) -> int:
         p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                        help="change the evaluation's config, e.g. sim.max_steps=200 (repeatable)")
         a = p.parse_args(argv)
-        from ecot_jax.cli import UserError
+        from ecot_jax.errors import UserError
 
         if a.compare:
             compare_runs(a.compare, a.out or "compare.png")

@@ -31,7 +31,7 @@ DEFAULT_TASK = "kitchen_stove/turn_on_the_stove"
 def overfit_check(task: str = DEFAULT_TASK, suite: str = "core", demos: int = 10, heldout: int = 3,
                   steps: int = 2000, seeds: int = 10, out: str = "runs/overfit_check", sets: tuple[str, ...] = (),
                   min_success: float = 0.9) -> dict:
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.config import load_config
     from ecot_jax.data.generate import generate_dataset
     from ecot_jax.fsutil import atomic_write_text

@@ -29,7 +29,9 @@ from typing import Any, Iterator, Optional
 
 import numpy as np
 
-from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.data import schema
 from ecot_jax.data.store import PROPRIO_DIM, DatasetWriter, iter_episodes, open_dataset
 

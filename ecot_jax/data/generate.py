@@ -51,7 +51,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.config import SPLITS, Config, ConfigError
 from ecot_jax.data import annotate
 

@@ -45,6 +45,7 @@ from typing import Any, Iterable, Optional, Sequence
 import numpy as np
 
 from ecot_jax.data import schema
+from ecot_jax.errors import DatasetError
 from ecot_jax.fsutil import atomic_write_json
 
 log = logging.getLogger(__name__)
@@ -68,10 +69,6 @@ def _save_npy(path: str, arr: np.ndarray) -> None:
         np.save(f, arr, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
-
-
-class DatasetError(ValueError):
-    """A dataset directory that cannot be read: incomplete, damaged or of another format."""
 
 
 def _read_json(path: str) -> Any:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import sys
 from typing import Optional
 
-from ecot_jax.cli import UserError, main_wrapper
+from ecot_jax.errors import UserError
+
+from ecot_jax.cli import main_wrapper
 
 
 @main_wrapper

@@ -12,6 +12,7 @@ positions 0..P-1 and text tokens P..P+L-1.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Optional
 
 import jax
@@ -95,6 +96,12 @@ def token_loss(logits: jax.Array, tokens: jax.Array, loss_mask: jax.Array):
     correct = (jnp.argmax(logits, axis=-1) == targets).astype(jnp.float32)
     acc = jnp.sum(correct * w) / denom
     return loss, {"loss": loss, "accuracy": acc, "tokens": n}
+
+
+def padded_vocab(n: int, multiple: int = 128) -> int:
+    """The model's vocabulary for a tokenizer of `n` ids: rounded up to a multiple of 128 (the
+    extra rows are never generated)."""
+    return int(math.ceil(n / multiple) * multiple)
 
 
 def init_params(rng: jax.Array, cfg: ModelConfig, vocab_size: int, image_size: int):

@@ -30,7 +30,8 @@ import jax
 import numpy as np
 
 from ecot_jax import config
-from ecot_jax.cli import UserError, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.fsutil import atomic_write_json
 from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
 from ecot_jax.workers import balance, run_all

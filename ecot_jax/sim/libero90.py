@@ -680,7 +680,8 @@ def write_scene_images(out_dir: str, size: int = 256, scenes: Sequence[str] = ()
 
 
 def main(argv=None) -> int:
-    from ecot_jax.cli import UserError, make_parser
+    from ecot_jax.errors import UserError
+    from ecot_jax.cli import make_parser
 
     p = make_parser("python -m ecot_jax.sim.libero90", "List the libero90 suite or render one image per scene.")
     p.add_argument("--images", default=None, metavar="DIR", help="write {DIR}/{scene}.png for every scene")

@@ -21,7 +21,9 @@ from typing import Optional
 
 import numpy as np
 
-from ecot_jax.cli import UserError, log, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+
+from ecot_jax.cli import log, main_wrapper, make_parser, resolve_config
 
 CAMERA = "agentview"
 

@@ -573,7 +573,7 @@ def load_training_chunks(data: str, chunk: int):
     Returns (normalised chunks float32[N, T, A], stats, where the stats came from, successor
     mask bool[N-1] or None for a .npy).
     """
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
     from ecot_jax.tokenize.bins import compute_action_stats, normalize
 
     if data.endswith(".npy"):
@@ -607,7 +607,7 @@ def successor_mask(step_episode) -> np.ndarray:
 
 def _dataset_chunks(path: str, chunk: int):
     """Raw action chunks [N, chunk, 7], stats and successor mask of a dataset dir (data.store)."""
-    from ecot_jax.cli import UserError
+    from ecot_jax.errors import UserError
 
     try:
         from ecot_jax.data.store import open_dataset
@@ -619,7 +619,8 @@ def _dataset_chunks(path: str, chunk: int):
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ecot_jax.cli import UserError, make_parser, resolve_config
+    from ecot_jax.errors import UserError
+    from ecot_jax.cli import make_parser, resolve_config
 
     p = make_parser("python -m ecot_jax.tokenize.vq", "Train the residual VQ-VAE action tokenizer and write "
                     "it, metrics.json and action_stats.json to --out.")
