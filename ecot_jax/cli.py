@@ -17,8 +17,9 @@ import os
 import sys
 from typing import Callable, Optional
 
-from ecot_jax.config import PRESETS, Config, load_config
+from ecot_jax.config import PRESETS, Config, load_config, preset_config
 from ecot_jax.errors import UserError
+from ecot_jax.workers import die_with_parent_if_asked
 
 log = logging.getLogger("ecot_jax")
 
@@ -57,7 +58,6 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescrip
 
 def config_keys_help() -> str:
     """Every config key with its default (the `tiny` preset), for --help."""
-    from ecot_jax.config import preset_config
 
     def walk(d, prefix=""):
         for k, v in d.items():
@@ -117,8 +117,6 @@ def main_wrapper(fn: Callable[[Optional[list[str]]], int | None]) -> Callable[[O
 
     @functools.wraps(fn)
     def wrapped(argv: Optional[list[str]] = None) -> int:
-        from ecot_jax.workers import die_with_parent_if_asked
-
         die_with_parent_if_asked()
         setup_logging()
         enable_compilation_cache()

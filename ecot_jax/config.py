@@ -25,8 +25,33 @@ import yaml
 
 from ecot_jax.errors import ConfigError
 
-
 SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
+
+
+# --------------------------------------------------------------------------------------
+# Field metadata: bounds, choices and the resume policy of each key
+# --------------------------------------------------------------------------------------
+
+RESUME_POLICIES = ("refuse", "warn", "free")
+
+
+def opt(default: Any, *, ge=None, gt=None, le=None, within: Optional[tuple] = None, choices: Optional[tuple] = None,
+        why: Optional[str] = None, resume: Optional[str] = None):
+    """A config field with its checks as metadata (`check_values` walks them): `ge`/`gt`/`le`
+    bounds, `within=(lo, hi, closed)` (hi included when closed), `choices`, `why` (said with an
+    upper bound), and `resume`: whether a `--resume` may change it (`free`), may change it with a
+    warning (`warn`: optimisation settings), or refuses it (`refuse`, the default: it would
+    continue the checkpoints as another run). Unset: the enclosing section's policy."""
+    md = {k: v for k, v in dict(ge=ge, gt=gt, le=le, within=within, choices=choices, why=why, resume=resume).items()
+          if v is not None}
+    if resume is not None and resume not in RESUME_POLICIES:
+        raise ValueError(f"resume={resume!r}: valid: {', '.join(RESUME_POLICIES)}")
+    return field(default=default, metadata=md)
+
+
+def section(cls, resume: Optional[str] = None):
+    """A config section field (its keys inherit `resume` unless they set their own)."""
+    return field(default_factory=cls, metadata={"resume": resume} if resume else {})
 
 
 # --------------------------------------------------------------------------------------
@@ -39,19 +64,19 @@ class SimConfig:
     """Simulation: suite, split, control and physics rates, camera."""
 
     suite: str = "core"  # task suite name (sim.tasks.SUITES): core, libero10, libero90
-    split: str = "standard"  # standard | perturb | distractors
-    control_hz: int = 20  # policy/expert control rate
-    physics_dt: float = 0.005  # physics timestep in seconds (substeps = 1/(hz*dt))
-    image_size: int = 128  # square camera resolution, 64..256
-    settle_steps: int = 10  # no-op steps before the episode starts
-    max_steps: int = 400  # control steps after settling before failure
-    expert_noise: float = 0.05  # std of the expert's action noise (normalised units; position and yaw)
+    split: str = opt("standard", choices=SPLITS)  # standard | perturb | distractors
+    control_hz: int = opt(20, ge=1)  # policy/expert control rate
+    physics_dt: float = opt(0.005, gt=0)  # physics timestep in seconds (substeps = 1/(hz*dt))
+    image_size: int = opt(128, ge=16, le=512, why="the camera's square resolution")  # when data is generated; evaluation renders the model's
+    settle_steps: int = opt(10, ge=0)  # no-op steps before the episode starts
+    max_steps: int = opt(400, ge=1)  # control steps after settling before failure
+    expert_noise: float = opt(0.05, ge=0)  # std of the expert's action noise (normalised units; position and yaw)
     # which action a demonstration records: "clean" (the step's noiseless expert action: DART-style
     # labels, the correction from the perturbed state the noise led to) or "executed" (noise
     # included, which the policy cannot predict); the trajectory is the same either way
-    expert_labels: str = "clean"
-    action_pos_scale: float = 0.05  # m of end-effector target motion per unit action per step
-    action_rot_scale: float = 0.5  # rad of target rotation per unit action per step
+    expert_labels: str = opt("clean", choices=('executed', 'clean'))
+    action_pos_scale: float = opt(0.05, gt=0)  # m of end-effector target motion per unit action per step
+    action_rot_scale: float = opt(0.5, gt=0)  # rad of target rotation per unit action per step
 
 
 @dataclass(frozen=True)
@@ -61,46 +86,46 @@ class DataConfig:
     path: Optional[str] = None  # dataset dir; None -> the cached built-in default
     # held-out demonstrations (a dataset of other seeds, e.g. `generate --seed 1`): teacher-forced
     # metrics on them are logged as heldout_* (see train.eval_every); None -> none
-    heldout_path: Optional[str] = None
-    suite: str = "core"  # suite used when generating the default dataset
-    demos_per_task: int = 20  # demos per task for the built-in default dataset
-    gen_batch: int = 64  # environments per generation batch
-    seed: int = 0
-    chunk: int = 10  # action chunk length (steps)
-    prefetch: int = 2  # batches prepared ahead on a background thread
-    drop_no_reasoning: bool = False  # drop steps without a reasoning annotation (not in pretrain's action stage)
+    heldout_path: Optional[str] = opt(None, resume="free")
+    suite: str = opt("core", resume="free")  # suite used when generating the default dataset
+    demos_per_task: int = opt(20, ge=1, resume="free")  # demos per task for the built-in default dataset
+    gen_batch: int = opt(64, ge=1, resume="free")  # environments per generation batch
+    seed: int = opt(0, resume="free")
+    chunk: int = opt(10, ge=1)  # action chunk length (steps)
+    prefetch: int = opt(2, ge=0, resume="free")  # batches prepared ahead on a background thread
+    drop_no_reasoning: bool = opt(False, resume="warn")  # drop steps without a reasoning annotation (not in pretrain's action stage)
     # pool this many steps' batches, sort the pool by layout length and batch neighbours
     # together (1: off). Less padding for mixed-length recipes; see ecot_jax/data/loader.py
-    group_by_length: int = 1
+    group_by_length: int = opt(1, ge=1, resume="warn")
     # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
-    reasoning_generator: Optional[str] = None
+    reasoning_generator: Optional[str] = opt(None, resume="free")
 
 
 @dataclass(frozen=True)
 class TokenizerConfig:
     """Text BPE and action tokenizers."""
 
-    text_vocab: int = 2048  # BPE vocabulary (before special/action tokens)
+    text_vocab: int = opt(2048, ge=1)  # BPE vocabulary (before special/action tokens)
     text_path: Optional[str] = None  # a user's tokenizer.json to load instead of training
-    action: str = "vq"  # vq (7 tokens per 10-step chunk) | bins (7 tokens per step)
-    bins: int = 256
+    action: str = opt("vq", choices=('vq', 'bins'))  # vq (7 tokens per 10-step chunk) | bins (7 tokens per step)
+    bins: int = opt(256, ge=1, le=4096, why='each bin is a token of the vocabulary; OpenVLA uses 256')
     vq_path: Optional[str] = None  # trained VQ dir; None -> fit on the dataset
-    vq_latent: int = 512
-    vq_hidden: int = 128
-    vq_levels: int = 7
-    vq_codes: int = 256
-    vq_ema_decay: float = 0.8
-    vq_commitment: float = 5.0
-    vq_commit_to: str = "each_level"  # each_level (MiniVLA: every level's input) | final (the summed codes)
+    vq_latent: int = opt(512, ge=1)
+    vq_hidden: int = opt(128, ge=1)
+    vq_levels: int = opt(7, ge=1)
+    vq_codes: int = opt(256, ge=1, le=4096, why='each code is a token of the vocabulary; MiniVLA uses 256')
+    vq_ema_decay: float = opt(0.8, within=(0.0, 1.0, False))
+    vq_commitment: float = opt(5.0, ge=0)
+    vq_commit_to: str = opt("each_level", choices=('each_level', 'final'))  # each_level (MiniVLA: every level's input) | final (the summed codes)
     # restart codes that fell out of use (MiniVLA has none): on little data they push every code
     # of level 0 into use, one code per few chunks, and the first action token becomes a hash
     # of the chunk that a policy cannot predict (experiments/RESULTS.md)
     vq_dead_code_restart: bool = False
-    vq_dead_threshold: float = 1.0  # restart a code whose EMA count per batch falls below this
-    vq_lr: float = 1e-3
-    vq_batch: int = 1024
-    vq_steps: int = 2000
-    vq_holdout: float = 0.1
+    vq_dead_threshold: float = opt(1.0, ge=0)  # restart a code whose EMA count per batch falls below this
+    vq_lr: float = opt(1e-3, gt=0)
+    vq_batch: int = opt(1024, ge=1)
+    vq_steps: int = opt(2000, ge=1)
+    vq_holdout: float = opt(0.1, within=(0.0, 1.0, False))
     vq_seed: int = 0
 
 
@@ -109,30 +134,30 @@ class ModelConfig:
     """VLA = ViT + projector + Qwen2-style decoder LM."""
 
     preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
-    patch: int = 16
+    patch: int = opt(16, ge=1)
     stem: str = "patch"  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
     # random-crop augmentation: the crop's share of the image area in training (resized back;
     # inference takes the centred crop of the same size); 1 = off, OpenVLA / MiniVLA use 0.9
-    crop_scale: float = 1.0
-    vit_width: int = 64
-    vit_depth: int = 2
-    vit_heads: int = 2
-    vit_mlp: int = 128
-    width: int = 64
-    depth: int = 2
-    heads: int = 4
-    kv_heads: int = 2
-    mlp: int = 128
+    crop_scale: float = opt(1.0, within=(0.05, 1.0, True))
+    vit_width: int = opt(64, ge=1)
+    vit_depth: int = opt(2, ge=1)
+    vit_heads: int = opt(2, ge=1)
+    vit_mlp: int = opt(128, ge=1)
+    width: int = opt(64, ge=1)
+    depth: int = opt(2, ge=1)
+    heads: int = opt(4, ge=1)
+    kv_heads: int = opt(2, ge=1)
+    mlp: int = opt(128, ge=1)
     rope_theta: float = 10000.0
     tied_embeddings: bool = True
     dtype: str = "auto"  # compute dtype (auto: float32 on a CPU, bfloat16 on accelerators); parameters stay float32
     param_dtype: str = "float32"
-    remat: str = "none"  # none | full | save_dots | save_dots_attn | save_attn_out
+    remat: str = opt("none", resume="free")  # none | full | save_dots | save_dots_attn | save_attn_out
     scan_layers: bool = True
-    attention: str = "auto"  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
-    init_from: Optional[str] = None  # local HF Qwen2 checkpoint dir to load the LM from
+    attention: str = opt("auto", resume="free")  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
+    init_from: Optional[str] = opt(None, resume="free")  # local HF Qwen2 checkpoint dir to load the LM from
     norm_eps: float = 1e-6  # RMSNorm epsilon (Qwen2's rms_norm_eps)
-    decode_unroll: bool = True  # unroll the layer scan inside the KV-cache decode step (speed)
+    decode_unroll: bool = opt(True, resume="free")  # unroll the layer scan inside the KV-cache decode step (speed)
 
 
 @dataclass(frozen=True)
@@ -142,10 +167,10 @@ class RecipeConfig:
     name: str = "vla"  # vla | ecot | pretrain | cotrain | dropout | scaffold | thinking
     reasoning_steps: Optional[int] = None  # pretrain stage-1 steps; None -> train.steps // 2
     cotrain_prob: float = 0.5  # probability that a cotrain sample is reasoning-only
-    think_min: int = 50
+    think_min: int = opt(50, ge=0)
     think_max: int = 350
-    max_len: int = 512  # longest token sequence (after the image); longer is truncated
-    buckets: tuple[int, ...] = (32, 64, 128, 256, 512)  # padded sequence lengths
+    max_len: int = opt(512, ge=1)  # longest token sequence (after the image); longer is truncated
+    buckets: tuple[int, ...] = opt((32, 64, 128, 256, 512), resume="free")  # padded sequence lengths
 
 
 @dataclass(frozen=True)
@@ -155,79 +180,79 @@ class MeshConfig:
     data: int = -1
     fsdp: int = 1
     tensor: int = 1
-    shard_threshold: int = 2**14  # parameters with fewer elements are replicated
+    shard_threshold: int = opt(2**14, ge=0)  # parameters with fewer elements are replicated
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation, logging and checkpointing."""
 
-    steps: int = 300
-    batch_size: int = 16
-    learning_rate: float = 1e-3
-    schedule: str = "cosine"  # cosine | constant
-    warmup_steps: int = 30
-    end_lr_fraction: float = 0.1
-    weight_decay: float = 0.01
-    grad_clip: float = 1.0
-    grad_accum: int = 1
+    steps: int = opt(300, ge=1)
+    batch_size: int = opt(16, ge=1)
+    learning_rate: float = opt(1e-3, gt=0)
+    schedule: str = opt("cosine", choices=('cosine', 'constant'))  # cosine | constant
+    warmup_steps: int = opt(30, ge=0)
+    end_lr_fraction: float = opt(0.1, within=(0.0, 1.0, True))
+    weight_decay: float = opt(0.01, ge=0)
+    grad_clip: float = opt(1.0, ge=0)
+    grad_accum: int = opt(1, ge=1)
     seed: int = 0
-    log_every: int = 10
-    ckpt_every: int = 100
+    log_every: int = opt(10, ge=1, resume="free")
+    ckpt_every: int = opt(100, ge=1, resume="free")
     # with data.heldout_path: teacher-forced metrics on train.eval_samples held-out samples every
     # this many steps (0: at every checkpoint) and at the end of each stage
-    eval_every: int = 0
-    eval_samples: int = 256
-    keep_checkpoints: int = 3
-    async_checkpoint: bool = True
-    tensorboard: bool = True
-    mesh: MeshConfig = field(default_factory=MeshConfig)
+    eval_every: int = opt(0, ge=0, resume="free")
+    eval_samples: int = opt(256, ge=1, resume="free")
+    keep_checkpoints: int = opt(3, ge=1, resume="free")
+    async_checkpoint: bool = opt(True, resume="free")
+    tensorboard: bool = opt(True, resume="free")
+    mesh: MeshConfig = section(MeshConfig, resume="free")  # device layout
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Rollout evaluation (PAPER.md protocol)."""
 
-    seeds: int = 50
-    seed_start: int = 0
+    seeds: int = opt(50, ge=1)
+    seed_start: int = opt(0, ge=0)
     split: str = "standard"  # standard | perturb | distractors | all | a comma-separated list of splits
     mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
-    batch: int = 0  # environments per wave; 0 -> all at once
-    workers: int = 1  # processes the scenes are spread over (they compile side by side)
+    batch: int = opt(0, ge=0)  # environments per wave; 0 -> all at once
+    workers: int = opt(1, ge=1)  # processes the scenes are spread over (they compile side by side)
     prewarm: bool = True  # workers > 1: the parent compiles the policy's programs once, for all (compilation cache)
     # workers > 1: scenes that build and compile their programs at once; the others wait, so that
     # the first scenes step on the device while the rest compile on the host. 0 = auto: a quarter
     # of the CPU cores (at least 2) on an accelerator, no limit on the CPU (stepping there needs
     # the same cores as compiling)
-    compile_slots: int = 0
+    compile_slots: int = opt(0, ge=0)
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
-    max_new_tokens: int = 400
-    temperature: float = 0.0
-    video: int = 0
+    max_new_tokens: int = opt(400, ge=1)
+    temperature: float = opt(0.0, ge=0)
+    video: int = opt(0, ge=0)
 
 
 @dataclass(frozen=True)
 class SweepConfig:
     """Sweep placement."""
 
-    gpus_per_run: int = 0  # 0 -> every run sees all visible devices (parallel runs share them)
-    parallel_runs: int = 1
+    gpus_per_run: int = opt(0, ge=0)  # 0 -> every run sees all visible devices (parallel runs share them)
+    parallel_runs: int = opt(1, ge=1)
 
 
 @dataclass(frozen=True)
 class Config:
     """The whole configuration of one run."""
 
-    preset: str = "tiny"
-    out: Optional[str] = None  # output dir; None -> runs/<recipe> for train, <checkpoint>/eval for rollout
-    sim: SimConfig = field(default_factory=SimConfig)
-    data: DataConfig = field(default_factory=DataConfig)
-    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
-    model: ModelConfig = field(default_factory=ModelConfig)
-    recipe: RecipeConfig = field(default_factory=RecipeConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-    sweep: SweepConfig = field(default_factory=SweepConfig)
+    preset: str = opt("tiny", resume="free")
+    out: Optional[str] = opt(None, resume="free")  # output dir; None -> runs/<recipe> for train, <checkpoint>/eval for rollout
+    sim: SimConfig = section(SimConfig, resume="free")  # the camera and physics of data and evaluation
+    data: DataConfig = section(DataConfig)
+    tokenizer: TokenizerConfig = section(TokenizerConfig)
+    model: ModelConfig = section(ModelConfig)
+    recipe: RecipeConfig = section(RecipeConfig)
+    train: TrainConfig = section(TrainConfig, resume="warn")  # optimisation: may change on a resume (warned)
+    eval: EvalConfig = section(EvalConfig, resume="free")
+    sweep: SweepConfig = section(SweepConfig, resume="free")
 
     # -- serialisation ---------------------------------------------------------------
     def to_dict(self) -> dict:
@@ -249,6 +274,39 @@ class Config:
 
     def replace(self, **kw) -> "Config":
         return replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What a training run's model is, resolved once when the run starts and saved with it
+    (RUN/assets/run_spec.yaml), so that no resolved value is written back into the user's
+    config: the image size (the dataset's images; `sim.image_size` is the camera's resolution
+    when data is generated), the vocabulary (the text tokenizer's ids, and the model's rows:
+    padded to a multiple of 128), and the model's sizes (`model.init_from`'s config.json gives
+    the LM's)."""
+
+    image_size: int
+    text_vocab: int  # the text tokenizer's ids
+    vocab_size: int  # the model's embedding rows (text_vocab padded)
+    model: ModelConfig
+
+    def to_dict(self) -> dict:
+        return _to_plain(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
+
+    @classmethod
+    def from_yaml(cls, text: str) -> "RunSpec":
+        d = yaml.safe_load(text)
+        if not isinstance(d, dict):
+            raise ConfigError(f"a run spec must be a mapping, got {type(d).__name__}")
+        return _from_plain(cls, d, prefix="spec.")
+
+    @classmethod
+    def of_config(cls, cfg: "Config", text_vocab: int, vocab_size: int) -> "RunSpec":
+        """The spec of a run from before run specs, whose config held the resolved values."""
+        return cls(int(cfg.sim.image_size), int(text_vocab), int(vocab_size), cfg.model)
 
 
 # --------------------------------------------------------------------------------------
@@ -388,29 +446,25 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
     return cfg
 
 
-# Bounds on the values of numeric keys, checked by check_values: sizes and counts are >= 1, rates
-# and scales > 0, keys whose 0 means "off" or "all" >= 0; fractions lie in [lo, hi] or [lo, hi).
-_AT_LEAST_1 = ("sim.control_hz", "sim.image_size", "sim.max_steps", "data.demos_per_task", "data.gen_batch",
-               "data.chunk", "data.group_by_length", "tokenizer.text_vocab", "tokenizer.vq_latent", "tokenizer.vq_hidden",
-               "tokenizer.vq_levels", "tokenizer.vq_codes", "tokenizer.vq_batch", "tokenizer.vq_steps",
-               "recipe.max_len", "train.steps", "train.batch_size", "train.grad_accum", "train.log_every",
-               "train.ckpt_every", "train.keep_checkpoints", "train.eval_samples", "eval.seeds", "eval.workers", "eval.max_new_tokens", "sweep.parallel_runs",
-               "tokenizer.bins", "model.patch", "model.vit_width", "model.vit_depth", "model.vit_heads", "model.vit_mlp",
-               "model.width", "model.depth", "model.heads", "model.kv_heads", "model.mlp")
-_AT_MOST = {"tokenizer.vq_codes": 4096, "tokenizer.bins": 4096}
-_AT_MOST_WHY = {"tokenizer.vq_codes": "each code is a token of the vocabulary; MiniVLA uses 256",
-                "tokenizer.bins": "each bin is a token of the vocabulary; OpenVLA uses 256"}
-_AT_LEAST_0 = ("train.eval_every", "sim.settle_steps", "sim.expert_noise", "data.prefetch", "train.warmup_steps",
-               "train.weight_decay", "train.grad_clip", "train.mesh.shard_threshold", "eval.seed_start",
-               "eval.batch", "eval.temperature", "eval.video", "eval.compile_slots", "sweep.gpus_per_run", "tokenizer.vq_commitment",
-               "tokenizer.vq_dead_threshold", "recipe.think_min")
-_POSITIVE = ("sim.physics_dt", "sim.action_pos_scale", "sim.action_rot_scale", "train.learning_rate",
-             "tokenizer.vq_lr")
-_FRACTIONS = {"model.crop_scale": (0.05, 1.0, True), "train.end_lr_fraction": (0.0, 1.0, True), "tokenizer.vq_ema_decay": (0.0, 1.0, False),
-              "tokenizer.vq_holdout": (0.0, 1.0, False)}
-_CHOICES = {"sim.split": SPLITS, "sim.expert_labels": ("executed", "clean"),
-            "tokenizer.action": ("vq", "bins"), "tokenizer.vq_commit_to": ("each_level", "final"),
-            "train.schedule": ("cosine", "constant")}
+def key_specs(cls=None, prefix: str = "", inherited: str = "refuse") -> dict[str, dict]:
+    """Every config key (dotted) with its field metadata (`opt`) and its resume policy, the
+    nearest one set on it or on a section above it (default `refuse`)."""
+    cls = Config if cls is None else cls
+    out: dict[str, dict] = {}
+    for f in fields(cls):
+        tp = _hints(cls)[f.name]
+        md = dict(f.metadata)
+        policy = md.get("resume", inherited)
+        if is_dataclass(tp):
+            out.update(key_specs(tp, prefix + f.name + ".", policy))
+        else:
+            out[prefix + f.name] = {**md, "resume": policy}
+    return out
+
+
+def resume_policy(key: str) -> str:
+    """`refuse`, `warn` or `free`: what a `--resume` with another value of `key` does."""
+    return _KEY_SPECS.get(key, {}).get("resume", "refuse")
 
 
 def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
@@ -435,35 +489,33 @@ def _get(cfg: Config, key: str) -> Any:
 
 
 def check_values(cfg: Config) -> None:
-    """Raise `ConfigError` naming the first key whose value is out of range or not a valid choice.
+    """Raise `ConfigError` naming the first key whose value is out of range or not a valid choice
+    (each field's `opt` metadata: bounds, choices), then the keys that depend on each other.
 
     Run on every loaded config, so a bad `--set` fails before any data is generated or any
     program compiled; the model's sizes and the recipe's knobs are checked where they are
     built (`model.layers.validate_model_config`, `recipes.validate_recipe_config`) and the mesh's
     sizes against the devices there are (`parallel.resolve_mesh_shape`).
     """
-    for key, v in flatten(cfg.to_dict()).items():  # every bound check below would pass NaN
+    values = flatten(cfg.to_dict())
+    for key, v in values.items():  # every bound check below would pass NaN
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"{key}={v!r} must be a finite number")
-    for key, hi in _AT_MOST.items():
-        if _get(cfg, key) > hi:
-            raise ConfigError(f"{key}={_get(cfg, key)!r} must be <= {hi} ({_AT_MOST_WHY[key]})")
-    for key in _AT_LEAST_1:
-        if _get(cfg, key) < 1:
-            raise ConfigError(f"{key}={_get(cfg, key)!r} must be >= 1")
-    for key in _AT_LEAST_0:
-        if _get(cfg, key) < 0:
-            raise ConfigError(f"{key}={_get(cfg, key)!r} must be >= 0")
-    for key in _POSITIVE:
-        if not _get(cfg, key) > 0:
-            raise ConfigError(f"{key}={_get(cfg, key)!r} must be > 0")
-    for key, (lo, hi, closed) in _FRACTIONS.items():
-        v = _get(cfg, key)
-        if not (lo <= v <= hi if closed else lo <= v < hi):
-            raise ConfigError(f"{key}={v!r} must lie in [{lo:g}, {hi:g}{']' if closed else ')'}")
-    for key, valid in _CHOICES.items():
-        v = _get(cfg, key)
-        if v not in valid:
+    for key, md in _KEY_SPECS.items():
+        v = values[key]
+        if "le" in md and v > md["le"]:
+            why = f" ({md['why']})" if "why" in md else ""
+            raise ConfigError(f"{key}={v!r} must be <= {md['le']}{why}")
+        if "ge" in md and v < md["ge"]:
+            raise ConfigError(f"{key}={v!r} must be >= {md['ge']}")
+        if "gt" in md and not v > md["gt"]:
+            raise ConfigError(f"{key}={v!r} must be > {md['gt']}")
+        if "within" in md:
+            lo, hi, closed = md["within"]
+            if not (lo <= v <= hi if closed else lo <= v < hi):
+                raise ConfigError(f"{key}={v!r} must lie in [{lo:g}, {hi:g}{']' if closed else ')'}")
+        if "choices" in md and v not in md["choices"]:
+            valid = md["choices"]
             raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
     parse_splits(cfg.eval.split)
     if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
@@ -676,3 +728,6 @@ def _deep_merge(base: dict, over: dict) -> dict:
         else:
             out[k] = v
     return out
+
+
+_KEY_SPECS: dict[str, dict] = key_specs()  # every key's checks and resume policy, from the fields' metadata

@@ -10,11 +10,14 @@ not mkstemp's 0600: datasets and runs are often shared between users or containe
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import shutil
 import tempfile
 from typing import Any, Optional
+
+import numpy as np
 
 
 def _umask() -> int:
@@ -67,9 +70,7 @@ def atomic_write_bytes(path: str, data: bytes, fsync: bool = False) -> None:
 
 def atomic_save_npy(path: str, arr, fsync: bool = False) -> None:
     """An array as a .npy file, whole or not at all (no pickles)."""
-    import io
 
-    import numpy as np
 
     buf = io.BytesIO()
     np.save(buf, np.asarray(arr), allow_pickle=False)
@@ -78,9 +79,7 @@ def atomic_save_npy(path: str, arr, fsync: bool = False) -> None:
 
 def atomic_savez(path: str, **arrays) -> None:
     """Arrays as one .npz file, whole or not at all."""
-    import io
 
-    import numpy as np
 
     buf = io.BytesIO()
     np.savez(buf, **arrays)
@@ -88,16 +87,35 @@ def atomic_savez(path: str, **arrays) -> None:
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str, keep_existing: bool = False):
+def atomic_file(path: str):
+    """A temporary path beside `path` (same extension), for writers that want a file name
+    (imageio, matplotlib): renamed to `path` when the block ends, removed on an exception."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str, keep_existing: bool = False, tmp_prefix: Optional[str] = None):
     """Build a directory under a temporary name beside `path` (yielded), then rename it into
     place, so that a reader finds the old directory or the new one, never a half-written one.
     An existing `path` is replaced (renamed aside first, then removed; a crash between the two
     renames leaves `path.old*` beside it and no `path`), or, with `keep_existing`, kept: a
     directory another process finished first wins and ours is dropped. On an exception the
-    temporary directory is removed and `path` is left as it was."""
+    temporary directory is removed and `path` is left as it was. `tmp_prefix`: the temporary
+    name's start (default `NAME.tmp-`), for readers that skip such names."""
     path = os.path.abspath(path)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=os.path.basename(path) + ".tmp-", dir=os.path.dirname(path))
+    tmp = tempfile.mkdtemp(prefix=tmp_prefix or os.path.basename(path) + ".tmp-", dir=os.path.dirname(path))
     os.chmod(tmp, 0o777 & ~_umask())
     try:
         yield tmp

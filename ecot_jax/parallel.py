@@ -23,8 +23,11 @@ import math
 import os
 from typing import Any, Optional, Sequence
 
+import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ecot_jax.config import Config, MeshConfig
@@ -130,7 +133,6 @@ def _fit_spec(shape: Sequence[int], spec: P, mesh: Mesh, path: str, threshold: i
 
 def _unbox(tree):
     """Split a flax boxed tree into (plain tree, logical names tree)."""
-    import flax.linen as nn
 
     def names_of(x):
         if isinstance(x, nn.Partitioned):
@@ -305,15 +307,11 @@ def device_name() -> str:
 def barrier(name: str) -> None:
     """Every process waits here until all have arrived."""
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 
 def bucket_sync(local_len: int) -> int:
     """Multi-process: every process pads its slice of the batch to the longest length of any."""
-    import jax.numpy as jnp
-    from jax.experimental import multihost_utils
 
     return int(np.max(np.asarray(multihost_utils.process_allgather(jnp.asarray(local_len, jnp.int32)))))
 
@@ -322,8 +320,6 @@ def check_same_config_everywhere(cfg: Config) -> None:
     """Processes that disagree on the config stop with a clear error instead of hanging."""
     if jax.process_count() == 1:
         return
-    import jax.numpy as jnp
-    from jax.experimental import multihost_utils
 
     digest = np.frombuffer(hashlib.sha256(cfg.to_yaml().encode()).digest()[:8], np.uint32).astype(np.int64)
     allv = np.asarray(multihost_utils.process_allgather(jnp.asarray(digest)))

@@ -40,24 +40,29 @@ prints what the model sees for N sampled steps.
 
 from __future__ import annotations
 
+import difflib
 import functools
 import logging
 import os
 import sys
+from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.config import RecipeConfig
-from ecot_jax.errors import ConfigError, LayoutError
 from ecot_jax.data import schema
+from ecot_jax.errors import ConfigError, LayoutError, UserError
+from ecot_jax.fsutil import atomic_write_json
+from ecot_jax.tokenize.cache import action_codes_path, tokenizer_cache_paths
+from ecot_jax.tokenize.text import TextTokenizer, num_action_codes
 
 log = logging.getLogger("ecot_jax.recipes")
 
 KIND: dict[str, int] = {"pad": 0, "prompt": 1, "thinking": 2, "reasoning": 3, "action_marker": 4,
                         "action": 5, "eos": 6}
 KIND_NAMES: tuple[str, ...] = tuple(sorted(KIND, key=KIND.get))
-RECIPES: tuple[str, ...] = ("vla", "ecot", "pretrain", "cotrain", "dropout", "scaffold", "thinking")
 PRETRAIN_STAGES: tuple[str, ...] = ("reasoning", "action")
 MODES: tuple[str, ...] = ("direct", "reason", "thinking:N")
 PROMPT_TEMPLATE = "What action should the robot take to {instruction}?"
@@ -89,7 +94,6 @@ class Mode(NamedTuple):
 
 def check_recipe_name(name: str) -> str:
     if name not in RECIPES:
-        import difflib
         near = difflib.get_close_matches(str(name), RECIPES, n=1, cutoff=0.0)
         raise ConfigError(f"unknown recipe {name!r}; valid recipes: {', '.join(RECIPES)}"
                           + (f" (nearest: {near[0]})" if near else ""))
@@ -116,27 +120,19 @@ def validate_recipe_config(cfg: RecipeConfig) -> RecipeConfig:
 
 def stages(recipe_name: str, train_cfg, recipe_cfg: RecipeConfig) -> list[tuple[str, int]]:
     """The trainer's stages: (stage name, steps). pretrain: reasoning then action."""
-    check_recipe_name(recipe_name)
-    if recipe_name == "pretrain":
-        n1 = recipe_cfg.reasoning_steps if recipe_cfg.reasoning_steps is not None else train_cfg.steps // 2
-        return [("reasoning", int(n1)), ("action", int(train_cfg.steps))]
-    return [("main", int(train_cfg.steps))]
-
-
-# Recipes whose training signal is the reasoning annotations (vla and thinking use none).
-REASONING_RECIPES = ("ecot", "pretrain", "cotrain", "dropout", "scaffold")
+    return get_recipe(recipe_name).stage_steps(train_cfg, recipe_cfg)
 
 
 def drops_unannotated(drop_no_reasoning: bool, recipe_name: str, stage: str) -> bool:
     """Whether `data.drop_no_reasoning` leaves out the steps without reasoning in this stage: it
     applies where reasoning is trained, not to pretrain's action stage (a standard VLA on all of
     the data)."""
-    return bool(drop_no_reasoning) and not (recipe_name == "pretrain" and stage == "action")
+    return bool(drop_no_reasoning) and stage not in get_recipe(recipe_name).all_data_stages
 
 
 def batch_multiplier(recipe_name: str) -> int:
     """How many layouts per base batch element: 2 for cotrain (PAPER.md: 256 vs 128), else 1."""
-    return 2 if check_recipe_name(recipe_name) == "cotrain" else 1
+    return get_recipe(recipe_name).batch_multiplier
 
 
 # --------------------------------------------------------------------------------------
@@ -321,10 +317,62 @@ def layout_thinking(p: _Pieces, sample: dict, rng: np.random.Generator, cfg: Rec
     return lay, _info(len(p.steps(sample.get("reasoning"))), 0, n - cut, cut, "thinking")
 
 
-_RECIPE_FNS: dict[str, Callable] = {
-    "vla": layout_vla, "ecot": layout_ecot, "cotrain": layout_cotrain, "dropout": layout_dropout,
-    "scaffold": layout_scaffold, "thinking": layout_thinking,
-}
+@dataclass(frozen=True)
+class Recipe:
+    """One recipe as data: its stages (name, layout function), how it batches, how it is
+    tested, and what the paper calls it. Every switch on a recipe reads these fields."""
+
+    name: str
+    layouts: tuple[tuple[str, Callable], ...]  # (stage, layout function), in training order
+    default_mode: str = "direct"  # the paper's test-time mode
+    batch_multiplier: int = 1  # layouts per base batch element (cotrain: 2)
+    trains_reasoning: bool = False  # its training signal includes the reasoning annotations
+    mixes_layouts: bool = False  # samples of very different lengths in one batch (reasoning or not)
+    all_data_stages: tuple[str, ...] = ()  # stages that keep steps without reasoning (drop_no_reasoning)
+    thinking: bool = False  # filler tokens between the prompt and the actions (recipe.think_min/max)
+    column: str = ""  # the paper's name for it (the sweep's report)
+
+    def stage_steps(self, train_cfg, recipe_cfg: RecipeConfig) -> list[tuple[str, int]]:
+        """(stage, steps) per stage: one stage of train.steps; two-stage pretrain: reasoning for
+        recipe.reasoning_steps (default train.steps // 2), then action for train.steps."""
+        if len(self.layouts) == 1:
+            return [(self.layouts[0][0], int(train_cfg.steps))]
+        n1 = recipe_cfg.reasoning_steps if recipe_cfg.reasoning_steps is not None else train_cfg.steps // 2
+        return [(self.layouts[0][0], int(n1)), (self.layouts[1][0], int(train_cfg.steps))]
+
+    def layout(self, stage: Optional[str] = None) -> Callable:
+        """The layout function of `stage` (None: the only stage of a one-stage recipe)."""
+        names = [n for n, _ in self.layouts]
+        if len(names) == 1 and stage in (None, names[0]):
+            return self.layouts[0][1]
+        for n, fn in self.layouts:
+            if n == stage:
+                return fn
+        if len(names) == 1:
+            raise ConfigError(f"recipe {self.name} has one stage ('{names[0]}'), got stage {stage!r}")
+        raise ConfigError(f"recipe {self.name} needs stage {' or '.join(repr(n) for n in names)}, got {stage!r}")
+
+
+RECIPE_TABLE: dict[str, Recipe] = {r.name: r for r in (
+    Recipe("vla", (("main", layout_vla),), column="standard VLA"),
+    Recipe("ecot", (("main", layout_ecot),), default_mode="reason", trains_reasoning=True, column="full ECoT"),
+    Recipe("pretrain", (("reasoning", layout_reasoning), ("action", layout_vla)), trains_reasoning=True,
+           all_data_stages=("action",), column="pre-train"),
+    Recipe("cotrain", (("main", layout_cotrain),), batch_multiplier=2, trains_reasoning=True, mixes_layouts=True,
+           column="co-train"),
+    Recipe("dropout", (("main", layout_dropout),), trains_reasoning=True, mixes_layouts=True, column="dropout"),
+    Recipe("scaffold", (("main", layout_scaffold),), trains_reasoning=True, mixes_layouts=True, column="scaffold"),
+    # thinking:200: the middle of the paper's 100/200/300 settings
+    Recipe("thinking", (("main", layout_thinking),), default_mode="thinking:200", thinking=True, column="thinking"),
+)}
+RECIPES: tuple[str, ...] = tuple(RECIPE_TABLE)  # the names, defined once: by the records
+# Recipes whose training signal is the reasoning annotations (vla and thinking use none).
+REASONING_RECIPES: tuple[str, ...] = tuple(n for n, r in RECIPE_TABLE.items() if r.trains_reasoning)
+
+
+def get_recipe(name: str) -> Recipe:
+    """The record of a recipe name (ConfigError naming the valid ones otherwise)."""
+    return RECIPE_TABLE[check_recipe_name(name)]
 
 
 def make_layout_fn(recipe_name: str, tokenizer, recipe_cfg: RecipeConfig, stage: Optional[str] = None,
@@ -335,17 +383,10 @@ def make_layout_fn(recipe_name: str, tokenizer, recipe_cfg: RecipeConfig, stage:
     kept_steps, thinking_tokens, truncated (tokens cut to fit max_len) and form (which layout
     was built: vla, ecot, reasoning, dropout, scaffold, thinking).
     """
-    check_recipe_name(recipe_name)
+    recipe = get_recipe(recipe_name)
     validate_recipe_config(recipe_cfg)
-    if recipe_name == "pretrain":
-        if stage not in PRETRAIN_STAGES:
-            raise ConfigError(f"recipe pretrain needs stage 'reasoning' or 'action', got {stage!r}")
-        inner = layout_reasoning if stage == "reasoning" else layout_vla
-    else:
-        if stage not in (None, "main"):
-            raise ConfigError(f"recipe {recipe_name} has one stage ('main'), got stage {stage!r}")
-        inner = _RECIPE_FNS[recipe_name]
-    if recipe_name == "thinking" and recipe_cfg.think_max + NUM_ACTION_TOKENS + 2 + 16 > recipe_cfg.max_len:
+    inner = recipe.layout(stage)
+    if recipe.thinking and recipe_cfg.think_max + NUM_ACTION_TOKENS + 2 + 16 > recipe_cfg.max_len:
         log.warning("recipe.think_max=%d with recipe.max_len=%d: long thinking draws will be truncated "
                     "(raise max_len to about think_max + 64)", recipe_cfg.think_max, recipe_cfg.max_len)
     pieces = _Pieces(tokenizer)
@@ -427,8 +468,7 @@ def parse_mode(mode: str | Mode) -> Mode:
 def default_mode(recipe_name: str) -> str:
     """The paper's test-time mode: ecot reasons, thinking uses 200 thinking tokens (the middle of
     its 100/200/300 settings), every other recipe decodes actions directly."""
-    check_recipe_name(recipe_name)
-    return {"ecot": "reason", "thinking": "thinking:200"}.get(recipe_name, "direct")
+    return get_recipe(recipe_name).default_mode
 
 
 def inference_prefix(mode: str | Mode, instruction: str, tokenizer) -> np.ndarray:
@@ -498,16 +538,9 @@ def format_layout(layout: Layout, tokenizer, colour: bool = False) -> str:
 
 
 def _load_tokenizer(args, ds, cfg):
-    from ecot_jax.tokenize.text import TextTokenizer
-    from ecot_jax.errors import UserError
-
-    from ecot_jax.tokenize.cache import tokenizer_cache_paths
-
     trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
     path = args.tokenizer or trained
     if args.tokenizer or os.path.isfile(os.path.join(path, "tokenizer.json")) or cfg.tokenizer.text_path:
-        from ecot_jax.tokenize.text import num_action_codes
-
         what = "--tokenizer" if args.tokenizer else "tokenizer.text_path" if cfg.tokenizer.text_path else "tokenizer"
         try:  # a user's tokenizer.json gets the action codes the config needs, as in training
             return TextTokenizer.load(path, num_action_codes=num_action_codes(cfg.tokenizer))
@@ -522,10 +555,7 @@ def _load_tokenizer(args, ds, cfg):
 def _action_codes_fn(args, ds, tokenizer, cfg):
     """step index -> 7 codes: the codes training uses (the VQ's, cached in DATA/tokenizers by the
     trainer; or the bin tokenizer's), else, before any VQ was fitted, 7 bins of the step's action."""
-    from ecot_jax.errors import UserError
-    from ecot_jax.tokenize.cache import tokenizer_cache_paths
 
-    from ecot_jax.tokenize.cache import action_codes_path
 
     cache = os.path.join(args.data, "tokenizers")
     _, vq_dir = tokenizer_cache_paths(cfg, cache)
@@ -546,9 +576,6 @@ def _action_codes_fn(args, ds, tokenizer, cfg):
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ecot_jax.errors import UserError
-    from ecot_jax.cli import make_parser, resolve_config
-
     parser = make_parser("python -m ecot_jax.recipes",
                          "Show the token layouts a recipe builds from a dataset: each run of tokens with its "
                          "kind and whether it carries loss ('*').")
@@ -628,14 +655,10 @@ def main(argv: Optional[list[str]] = None) -> int:
               f"{int(lay.loss_mask.sum())} with loss")
         print(format_layout(lay, tokenizer, colour=colour))
     if args.json:
-        from ecot_jax.fsutil import atomic_write_json
-
         atomic_write_json(args.json, summaries, indent=1, newline=True)
         print(f"\nwrote {args.json}")
     return 0
 
 
 if __name__ == "__main__":
-    from ecot_jax.cli import main_wrapper
-
     sys.exit(main_wrapper(main)())

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -30,11 +31,12 @@ import jax
 import orbax.checkpoint as ocp
 import yaml
 
-from ecot_jax.config import Config, flatten
+from ecot_jax.config import Config, MeshConfig, RunSpec, flatten, resume_policy
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_dir, atomic_write_json, atomic_write_text
 from ecot_jax.model.vla import abstract_params, padded_vocab
 from ecot_jax.model.weights import lm_config_from_hf
+from ecot_jax.parallel import make_mesh, param_shardings
 from ecot_jax.tokenize.bins import BinTokenizer
 from ecot_jax.tokenize.codec import ActionCodec
 from ecot_jax.tokenize.text import TextTokenizer
@@ -43,12 +45,14 @@ from ecot_jax.tokenize.vq import VQTokenizer
 log = logging.getLogger("ecot_jax.runs")
 
 ASSETS = "assets"
+SPEC_FILE = "run_spec.yaml"  # in assets/: the run's resolved model (config.RunSpec)
 
 
-def write_assets(out: str, cfg: Config, toks, ds) -> None:
-    """Make OUT self-describing: config, text tokenizer, action tokenizer, dataset statistics
-    (`toks`: tokenize.cache.Tokenizers). A reader finds the old assets/ or the new one."""
+def write_assets(out: str, cfg: Config, toks, ds, spec: RunSpec) -> None:
+    """Make OUT self-describing: config, run spec, text tokenizer, action tokenizer, dataset
+    statistics (`toks`: tokenize.cache.Tokenizers). A reader finds the old assets/ or the new one."""
     with atomic_dir(os.path.join(out, ASSETS)) as tmp:
+        atomic_write_text(os.path.join(tmp, SPEC_FILE), spec.to_yaml())
         toks.text.save(os.path.join(tmp, "text"))
         if cfg.tokenizer.action == "vq":  # a plain copy: no orbax save (collective) on one process
             shutil.copytree(toks.action_dir, os.path.join(tmp, "vq"), ignore=shutil.ignore_patterns("action_codes.npy*"))
@@ -138,20 +142,6 @@ class MetricsLog:
             self.tb.close()
 
 
-# Keys that may differ between a run's checkpoints and a --resume of it: output, logging,
-# checkpointing, device layout, padding and evaluation settings (the default dataset's settings
-# are covered by data.path). The optimisation and batching keys may change with a warning (e.g.
-# more steps); anything else (the model, the recipe, the tokenizers, the data) would continue
-# the checkpoint as another run, so it is refused.
-_RESUME_FREE = ("out", "preset", "eval.", "sweep.", "sim.", "train.log_every", "train.ckpt_every",
-                "train.keep_checkpoints", "train.async_checkpoint", "train.tensorboard", "train.mesh.",
-                "train.eval_every", "train.eval_samples", "data.heldout_path",
-                "data.prefetch", "data.suite", "data.demos_per_task", "data.gen_batch", "data.seed",
-                "data.reasoning_generator", "model.attention", "model.remat", "model.decode_unroll",
-                "model.init_from", "recipe.buckets")
-_RESUME_WARN = ("train.", "data.group_by_length", "data.drop_no_reasoning")
-
-
 class ConfigMismatch(UserError):
     """A run directory's checkpoints were trained with a different config; `diffs` says how."""
 
@@ -177,20 +167,21 @@ def check_resume_config(out: str, cfg: Config, ignore_data_path: bool = False, s
     now = flatten(cfg.to_dict())
     if ignore_data_path:
         now["data.path"] = saved.get("data.path")
-    if cfg.model.init_from:  # the saved config holds the sizes the checkpoint gave
+    if cfg.model.init_from and not os.path.exists(os.path.join(out, ASSETS, SPEC_FILE)):
+        # a run from before run specs: its saved config holds the sizes the checkpoint gave
         now.update({f"model.{k}": v for k, v in lm_config_from_hf(cfg.model.init_from).items()})
+    # each key's resume policy is its field's metadata (config.opt): free keys (output, logging,
+    # checkpointing, device layout, padding, evaluation) may differ; warn keys (optimisation and
+    # batching, e.g. more train.steps) may differ with a warning; the rest (the model, the recipe,
+    # the tokenizers, the data) would continue the checkpoints as another run, and are refused
     changed = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-
-    def matches(k, keys):
-        return any(k == f or (f.endswith(".") and k.startswith(f)) for f in keys)
-
-    changed = [k for k in changed if not matches(k, _RESUME_FREE)]
-    bad = [k for k in changed if strict or not matches(k, _RESUME_WARN)]
+    changed = [k for k in changed if resume_policy(k) != "free"]
+    bad = [k for k in changed if strict or resume_policy(k) != "warn"]
     if bad:
         diffs = "; ".join(f"{k}: {saved.get(k)!r} in the run, {now.get(k)!r} now" for k in bad)
         raise ConfigMismatch(f"--resume: {out} was trained with another config ({diffs}); resume with the run's "
                              f"own settings ({path}) or train into another --out", diffs)
-    warn = [k for k in changed if matches(k, _RESUME_WARN)]
+    warn = [k for k in changed if resume_policy(k) == "warn"]
     if warn:
         log.warning("--resume with changed training settings (the loss curve will differ from an "
                     "uninterrupted run): %s", "; ".join(f"{k} {saved.get(k)!r} -> {now.get(k)!r}" for k in warn))
@@ -231,11 +222,7 @@ class RunAssets:
     stats: dict  # the dataset's statistics (action normalisation)
     text: TextTokenizer
     codec: ActionCodec  # its action tokenizer: tokens <-> the actions executed
-
-    @property
-    def vocab(self) -> int:
-        """The model's (padded) vocabulary size."""
-        return padded_vocab(self.text.vocab_size)
+    spec: RunSpec  # its model: image size, vocabulary, sizes
 
 
 def load_run(run_dir: str, what: Optional[str] = None) -> RunAssets:
@@ -254,7 +241,13 @@ def load_run(run_dir: str, what: Optional[str] = None) -> RunAssets:
         codec = ActionCodec.from_vq(VQTokenizer.load(os.path.join(assets, "vq")), stats)
     else:
         codec = ActionCodec.from_bins(BinTokenizer(stats, n_bins=cfg.tokenizer.bins))
-    return RunAssets(os.path.abspath(run_dir), cfg, stats, text, codec)
+    spec_path = os.path.join(assets, SPEC_FILE)
+    if os.path.exists(spec_path):
+        with open(spec_path) as f:
+            spec = RunSpec.from_yaml(f.read())
+    else:  # a run from before run specs: its config held the resolved values
+        spec = RunSpec.of_config(cfg, text.vocab_size, padded_vocab(text.vocab_size))
+    return RunAssets(os.path.abspath(run_dir), cfg, stats, text, codec, spec)
 
 
 def checkpoint_steps(run_dir: str) -> list[int]:
@@ -269,12 +262,10 @@ def restore_params(run: RunAssets, step: int, mesh=None):
     """The parameters of checkpoint `step` alone (not the optimiser's state), restored onto
     `model.vla.abstract_params` of the run's model, replicated over `mesh` (default: every local
     device): what inference needs, on any device count."""
-    from ecot_jax.config import MeshConfig
-    from ecot_jax.parallel import make_mesh, param_shardings
 
-    cfg = run.cfg
+    spec = run.spec
     mesh = mesh if mesh is not None else make_mesh(MeshConfig(data=-1, fsdp=1))
-    boxed = abstract_params(cfg.model, run.vocab, cfg.sim.image_size)["params"]
+    boxed = abstract_params(spec.model, spec.vocab_size, spec.image_size)["params"]
     shardings = param_shardings(boxed, mesh, MeshConfig(data=-1, fsdp=1))
     target = jax.tree_util.tree_map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh),
                                     nn.meta.unbox(boxed), shardings)

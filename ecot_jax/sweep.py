@@ -37,13 +37,12 @@ policy's control rate), and `report.png` (a bar plot).
 
 from __future__ import annotations
 
-import csv
+import argparse
 import dataclasses
-import io
+import difflib
 import itertools
 import json
 import logging
-import math
 import os
 import re
 import subprocess
@@ -51,36 +50,26 @@ import sys
 import time
 from typing import Any, Optional
 
-from ecot_jax import workers
-from ecot_jax.errors import UserError
+from ecot_jax import recipes, workers
 from ecot_jax.cli import main_wrapper
+from ecot_jax.config import Config, ConfigError, apply_override, check_values, load_config, parse_splits, read_yaml_file
+from ecot_jax.errors import UserError
+from ecot_jax.eval.report import build_report
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
-from ecot_jax.config import SPLITS, Config, ConfigError, load_config, parse_splits, read_yaml_file
+from ecot_jax.model.vla import model_flops_per_token
+from ecot_jax.rollout import add_batch1_timing, evaluate
+from ecot_jax.runs import ConfigMismatch, check_resume_config
+from ecot_jax.sim.tasks import get_suite
+from ecot_jax.train import train
 
 log = logging.getLogger("ecot_jax.sweep")
 
-# PAPER.md, LIBERO-90 success (%): (recipe, mode) -> {split: value}.
-PAPER = {
-    ("ecot", "reason"): {"standard": 90.8, "perturb": 70.8, "distractors": 68.2, "average": 76.6},
-    ("vla", "direct"): {"standard": 82.0, "perturb": 61.4, "distractors": 58.9, "average": 67.4},
-    ("pretrain", "direct"): {"standard": 87.1, "perturb": 67.6, "distractors": 63.9, "average": 72.8},
-    ("cotrain", "direct"): {"standard": 84.2, "perturb": 63.1, "distractors": 60.5, "average": 69.3},
-    ("dropout", "direct"): {"standard": 89.4, "perturb": 70.8, "distractors": 69.1, "average": 76.4},
-    ("scaffold", "direct"): {"standard": 84.1, "perturb": 65.4, "distractors": 61.3, "average": 70.3},
-    ("thinking", "thinking:100"): {"standard": 79.5, "perturb": 58.3, "distractors": 54.0, "average": 63.9},
-    ("thinking", "thinking:200"): {"standard": 79.8, "perturb": 56.8, "distractors": 54.4, "average": 63.7},
-    ("thinking", "thinking:300"): {"standard": 78.9, "perturb": 57.2, "distractors": 54.0, "average": 63.4},
-}
-COLUMN_NAMES = {"ecot": "full ECoT", "vla": "standard VLA", "pretrain": "pre-train", "cotrain": "co-train",
-                "dropout": "dropout", "scaffold": "scaffold", "thinking": "thinking"}
 RUN_KEYS = {"name", "recipe", "modes", "set", "preset"}
 TOP_KEYS = {"name", "preset", "set", "data", "eval", "runs", "grid", "description", "sweep"}
 EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens", "workers"}
 
 
 def _check_keys(d: dict, allowed: set, where: str) -> None:
-    import difflib
-
     for k in d:
         if k not in allowed:
             near = difflib.get_close_matches(str(k), sorted(allowed), n=1, cutoff=0.0)
@@ -187,7 +176,6 @@ def load_plan(path: str) -> dict:
             raise UserError(f"{path}: two runs are named {name!r}; names must be unique")
         seen.add(name)
         r["set"] = _mapping(r.get("set"), f"{path}: run {name}: set")
-        from ecot_jax import recipes
 
         try:
             recipes.check_recipe_name(r["recipe"])
@@ -220,8 +208,6 @@ def load_plan(path: str) -> dict:
 def _check_evaluations(plan: dict) -> None:
     """Every run's evaluation settings, checked before anything trains: a bad seed count, suite
     or task name would otherwise surface only after the first run's training."""
-    from ecot_jax.config import check_values
-    from ecot_jax.sim.tasks import get_suite
 
     path = plan["path"]
     for run in plan["runs"]:
@@ -244,8 +230,6 @@ RUN_OVERHEAD_MIN = 1.0
 
 def estimate(plan: dict) -> list[dict]:
     """Rough plan: training samples and evaluation episodes per run."""
-    from ecot_jax import recipes
-    from ecot_jax.sim.tasks import get_suite
 
     rows = []
     for r in plan["runs"]:
@@ -261,12 +245,12 @@ def estimate(plan: dict) -> list[dict]:
         episodes = n_tasks * int(plan["eval"].get("seeds", cfg.eval.seeds)) * len(plan["splits"]) * len(r["modes"])
         # Cost: 6N(+attention) FLOPs per token over a typical sequence (image tokens, ~24 prompt
         # tokens, ~250 reasoning tokens when the recipe trains on reasoning, 8 action tokens).
-        from ecot_jax.model.vla import model_flops_per_token
 
-        reasoning = 250 if r["recipe"] in recipes.REASONING_RECIPES else 0
-        if r["recipe"] == "thinking":
+        rec = recipes.get_recipe(r["recipe"])
+        reasoning = 250 if rec.trains_reasoning else 0
+        if rec.thinking:
             reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
-        if r["recipe"] == "dropout" or r["recipe"] == "scaffold" or r["recipe"] == "cotrain":
+        if rec.mixes_layouts:  # about half of its samples carry reasoning
             reasoning //= 2
         seq = (cfg.sim.image_size // cfg.model.patch) ** 2 + 24 + reasoning + 8
         flops = samples * seq * model_flops_per_token(cfg.model, seq, cfg.tokenizer.text_vocab + 300,
@@ -290,7 +274,6 @@ def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
         sets.append(f"sim.suite={ev['suite']}")
     if ev.get("tasks"):
         sets.append("eval.tasks=[" + ", ".join(ev["tasks"]) + "]")
-    from ecot_jax.config import apply_override
 
     for s in sets:
         cfg = apply_override(cfg, s)
@@ -304,8 +287,6 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     no sweep record, so a later full sweep still evaluates the run. `batch1_timing=False` leaves
     the batch-1 latency to `retime_runs` (an evaluation beside a training would time the
     training's interference)."""
-    from ecot_jax.rollout import evaluate
-    from ecot_jax.train import train
 
     run_dir = os.path.join(out, "runs", run["name"])
     cfg: Config = run["cfg"].replace(out=run_dir)
@@ -313,7 +294,6 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     t0 = time.time()
     did_work = False
     if os.path.isdir(os.path.join(run_dir, "assets")):  # trained (or begun) earlier: with these settings?
-        from ecot_jax.runs import ConfigMismatch, check_resume_config
 
         try:
             data = plan.get("data")
@@ -371,7 +351,6 @@ def retime_runs(plan: dict, out: str) -> int:
     """Measure the batch-1 latency of every finished evaluation that lacks it (those a shared
     device ran beside a training), one after another with the device to itself, and update the
     run's record. Returns how many were measured."""
-    from ecot_jax.rollout import add_batch1_timing
 
     n = 0
     for run in plan["runs"]:
@@ -411,142 +390,6 @@ def _stale_eval(res_file: str, ecfg: Config, plan: dict) -> str:
         if done != set(ecfg.eval.tasks):
             diff.append(f"{len(done)} tasks -> {len(ecfg.eval.tasks)} other tasks")
     return "; ".join(diff)
-
-
-def _fmt(mean, se):
-    return f"{100 * mean:.1f} ± {100 * se:.1f}"
-
-
-def _num(v, fmt: str) -> str:
-    """A number for the tables; '-' for a missing, None or NaN value."""
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return "-"
-    try:
-        return format(float(v), fmt)
-    except (TypeError, ValueError):
-        return "-"
-
-
-def _average(res: dict, splits: list[str]) -> Optional[tuple[float, float, int, bool]]:
-    """Episode-weighted mean and its standard error over the splits present: (mean, se,
-    episodes, all of the paper's three splits present), or None with no episodes."""
-    ps = [res["splits"][s] for s in splits if s in res.get("splits", {})]
-    n = sum(p["episodes"] for p in ps)
-    if n == 0:
-        return None
-    mean = sum(p["mean"] * p["episodes"] for p in ps) / n
-    full = set(SPLITS) <= {s for s in splits if s in res["splits"]}
-    return mean, math.sqrt(mean * (1 - mean) / n), n, full
-
-
-def build_report(plan: dict, records: list[dict], out: str) -> dict:
-    """report.md, report.csv and report.png in the paper's table layout.
-
-    Rows: the plan's splits, then the average over them (episode-weighted); the paper's average
-    is shown beside ours only when all three splits were evaluated."""
-    splits = plan["splits"]
-    cols = []
-    for rec in records:
-        for mode, res in rec["evals"].items():
-            cols.append((rec, mode, res))
-    header = ["variant"] + [f"{rec['name']} [{mode}]" + (f" ({COLUMN_NAMES[rec['recipe']]})"
-                                                          if rec["recipe"] in COLUMN_NAMES else "")
-                            for rec, mode, _ in cols]
-    rows = []
-    for split in splits + ["average"]:
-        row = [split if split != "distractors" else "perturb + distractors"]
-        for rec, mode, res in cols:
-            paper = PAPER.get((rec["recipe"], mode), {}).get(split)
-            if split == "average":
-                avg = _average(res, splits)
-                if avg is None:
-                    row.append("-")
-                    continue
-                mean, se, _, full = avg
-                paper = paper if full else None
-            else:
-                p = res["splits"].get(split)
-                if p is None:
-                    row.append("-")
-                    continue
-                mean, se = p["mean"], p["stderr"]
-            row.append(_fmt(mean, se) + (f" (paper {paper:.1f})" if paper is not None else ""))
-        rows.append(row)
-    speed = ["control Hz (batch 1)"] + [_num(res["timing"].get("control_hz_batch1"), ".1f") for _, _, res in cols]
-    dec = ["decision Hz (batch 1)"] + [_num(res["timing"].get("decision_hz_batch1"), ".2f") for _, _, res in cols]
-    toks = ["tokens per decision"] + [_num(res["timing"].get("generated_tokens_per_decision"), ".0f")
-                                      for _, _, res in cols]
-    lines = [f"# Sweep report: {plan['name']}", "",
-             f"Success % (mean ± standard error over tasks x seeds); the paper's LIBERO-90 number beside ours "
-             f"where the recipe and test mode correspond (its average only beside an average over all three "
-             f"splits). Experiment file: `{plan['path']}`.", "",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for row in rows + [dec, speed, toks]:
-        lines.append("| " + " | ".join(row) + " |")
-    lines += ["", "| run | recipe | train steps | first action token acc (train batch) | held-out | "
-              "all action tokens (train batch) | train wall s | total wall s |",
-              "|---|---|---|---|---|---|---|---|"]
-    for rec in records:
-        tr = rec["train"] if isinstance(rec["train"], dict) else {}
-        m, held = tr.get("metrics") or {}, tr.get("heldout") or {}
-        lines.append(f"| {rec['name']} | {rec['recipe']} | {tr.get('final_step', '?')} | "
-                     f"{_num(m.get('action_acc_l0'), '.3f')} | {_num(held.get('action_acc_l0'), '.3f')} | "
-                     f"{_num(m.get('action_acc'), '.3f')} | "
-                     f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
-    os.makedirs(out, exist_ok=True)
-    atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
-    buf = io.StringIO(newline="")  # the CSV, written whole (atomically) below
-    w = csv.writer(buf)
-    w.writerow(["run", "recipe", "column", "mode", "split", "mean", "stderr", "episodes", "paper",
-                "control_hz_batch1", "decision_hz_batch1", "tokens_per_decision"])
-    for rec, mode, res in cols:
-        t = res["timing"]
-        speeds = [_num(t.get("control_hz_batch1"), ".3f"), _num(t.get("decision_hz_batch1"), ".3f"),
-                  _num(t.get("generated_tokens_per_decision"), ".1f")]
-        name = COLUMN_NAMES.get(rec["recipe"], rec["recipe"])
-        paper = PAPER.get((rec["recipe"], mode), {})
-        for split in splits:
-            p = res["splits"].get(split)
-            if p is None:
-                continue
-            w.writerow([rec["name"], rec["recipe"], name, mode, split, f"{p['mean']:.4f}", f"{p['stderr']:.4f}",
-                        p["episodes"], paper.get(split, "")] + speeds)
-        avg = _average(res, splits)
-        if avg is not None:
-            mean, se, n, full = avg
-            w.writerow([rec["name"], rec["recipe"], name, mode, "average", f"{mean:.4f}", f"{se:.4f}", n,
-                        paper.get("average", "") if full else ""] + speeds)
-    atomic_write_text(os.path.join(out, "report.csv"), buf.getvalue())
-    _plot(cols, splits, os.path.join(out, "report.png"))
-    return {"columns": len(cols), "report": os.path.join(out, "report.md")}
-
-
-def _plot(cols, splits, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(cols) + 2), 4))
-    width = 0.8 / max(len(splits), 1)
-    x = np.arange(len(cols))
-    for i, split in enumerate(splits):
-        means = [100 * res["splits"].get(split, {}).get("mean", np.nan) for _, _, res in cols]
-        ses = [100 * res["splits"].get(split, {}).get("stderr", 0) for _, _, res in cols]
-        ax.bar(x + (i - (len(splits) - 1) / 2) * width, means, width, yerr=ses, label=split, capsize=2)
-    ax.set_xticks(x)
-    ax.set_xticklabels([f"{rec['name']}\n{mode}\n{_num(res['timing'].get('control_hz_batch1'), '.0f')} Hz"
-                        for rec, mode, res in cols], fontsize=7)
-    ax.set_ylabel("success %")
-    ax.set_ylim(0, 100)
-    ax.legend(fontsize=8)
-    ax.set_title("success by recipe and test mode (control rate at batch 1 below)")
-    fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _longest_first(plan: dict) -> list[dict]:
@@ -680,8 +523,6 @@ def _spawn_parallel(plan: dict, args, out: str) -> None:
 
 @main_wrapper
 def main(argv=None):
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m ecot_jax.sweep", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("experiment", help="experiment YAML file (see experiments/)")

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from ecot_jax import recipes
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config
+from ecot_jax.config import Config, RunSpec
 from ecot_jax.data.default import ensure_default_dataset
 from ecot_jax.data.loader import Loader
 from ecot_jax.data.store import normalize, open_dataset
@@ -76,14 +76,13 @@ class HeldoutEval:
 
     def __init__(self, path: str, cfg: Config, toks: Tokenizers, stats: dict, layout_fn, model: VLA, mesh,
                  n_samples: int, batch_size: int, drop_no_reasoning: bool = False):
+        size = model.image_size
         if not os.path.isfile(os.path.join(path, "info.json")):
             raise UserError(f"data.heldout_path={path}: no dataset there (no info.json)")
         ds = open_dataset(path)
-        size = ds.image_shape[0]
-        if ds.image_shape[:2] != (cfg.sim.image_size, cfg.sim.image_size):
-            raise UserError(f"data.heldout_path={path} has {size}x{ds.image_shape[1]} images; the run trains on "
-                            f"{cfg.sim.image_size}x{cfg.sim.image_size}: generate it with sim.image_size="
-                            f"{cfg.sim.image_size}")
+        if ds.image_shape[:2] != (size, size):
+            raise UserError(f"data.heldout_path={path} has {ds.image_shape[0]}x{ds.image_shape[1]} images; the run "
+                            f"trains on {size}x{size}: generate it with sim.image_size={size}")
         codes = dataset_action_codes(toks.action, cfg.tokenizer.action, ds, stats, cfg.data.chunk)
         chunks = normalize(ds.action_chunks(cfg.data.chunk), stats["action"])
         loader = Loader(ds, layout_fn, batch_size=batch_size, seed=HELDOUT_SEED, buckets=cfg.recipe.buckets,
@@ -157,7 +156,6 @@ def make_optimizer(cfg: Config, steps: int):
 def loss_and_metrics(logits, tokens, loss_mask, kind):
     """Next-token cross-entropy over loss tokens, plus per-kind losses and teacher-forced accuracies."""
 
-
     logits = logits[:, :-1].astype(jnp.float32)
     targets = tokens[:, 1:]
     mask = loss_mask[:, 1:].astype(jnp.float32)
@@ -188,19 +186,18 @@ def loss_and_metrics(logits, tokens, loss_mask, kind):
 
 
 class Trainer:
-    """Owns the model, mesh, optimizer and the jitted step of one training stage."""
+    """Owns the model (of the run's spec), mesh, optimizer and the jitted step of one training
+    stage."""
 
-    def __init__(self, cfg: Config, vocab_size: int, steps: int, mesh, stage_start: int = 0):
-
-
-
+    def __init__(self, cfg: Config, spec: RunSpec, steps: int, mesh, stage_start: int = 0):
         self.cfg = cfg
+        self.spec = spec
         self.mesh = mesh
         self.stage_start = stage_start  # global step at which this stage's optimiser starts
-        self.vocab = padded_vocab(vocab_size)
-        self.model = VLA(cfg.model, vocab_size=self.vocab, image_size=cfg.sim.image_size)
+        self.vocab = spec.vocab_size
+        self.model = VLA(spec.model, vocab_size=self.vocab, image_size=spec.image_size)
         self.tx, self.schedule = make_optimizer(cfg, steps)
-        s = cfg.sim.image_size
+        s = spec.image_size
         dummy_img = jnp.zeros((1, s, s, 3), jnp.uint8)
         dummy_tok = jnp.zeros((1, 8), jnp.int32)
         self._init_args = (dummy_img, dummy_tok)
@@ -220,13 +217,13 @@ class Trainer:
             return nn.meta.unbox(self.model.init(key, *self._init_args))["params"]
 
         params = jax.jit(init, out_shardings=self.param_shardings)(jax.random.PRNGKey(seed))
-        src = self.cfg.model.init_from
+        src = self.spec.model.init_from
         if not src:
             return params
 
         v_hf = int(read_hf_config(src).get("vocab_size") or self.vocab)
         keep = min(keep_rows or self.vocab, self.vocab, v_hf)
-        lm = load_hf_lm(src, self.cfg.model, self.vocab, keep_rows=keep, seed=seed)
+        lm = load_hf_lm(src, self.spec.model, self.vocab, keep_rows=keep, seed=seed)
         merged = merge_lm_params({"params": params}, lm)["params"]  # LM leaves now host numpy (checked)
 
         def place(value, sharding):  # every process holds the whole checkpoint: take its shards
@@ -238,7 +235,6 @@ class Trainer:
         return jax.tree_util.tree_map(place, merged, self.param_shardings)
 
     def init_state(self, params):
-
         opt_state = jax.jit(self.tx.init)(params)
         step = jax.device_put(jnp.zeros((), jnp.int32), replicated(self.mesh))
         return {"params": params, "opt_state": opt_state, "step": step}
@@ -362,15 +358,18 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     img_h, img_w = ds.image_shape[:2]
     if img_h != img_w:
         raise UserError(f"dataset {data_dir} has {img_h}x{img_w} images; the model takes square images")
+    if img_h % cfg.model.patch:
+        raise UserError(f"dataset {data_dir} has {img_h}x{img_w} images, not a multiple of model.patch="
+                        f"{cfg.model.patch}: the ViT's patches tile the image")
     if cfg.sim.image_size != img_h:
-        log.info("dataset images are %dx%d: setting sim.image_size=%d", img_h, img_w, img_h)
-        cfg = cfg.replace(sim=dataclasses.replace(cfg.sim, image_size=img_h))
+        log.info("dataset images are %dx%d: the model takes %d x %d images (sim.image_size=%d is the camera's "
+                 "resolution when data is generated)", img_h, img_w, img_h, img_h, cfg.sim.image_size)
+    model_cfg = cfg.model  # the model's sizes, resolved: model.init_from's config.json gives the LM's
     if cfg.model.init_from:
-
-        cfg = cfg.replace(model=apply_hf_config(cfg.model, cfg.model.init_from))
+        model_cfg = apply_hf_config(cfg.model, cfg.model.init_from)
         log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
-                 cfg.model.init_from, cfg.model.width, cfg.model.depth, cfg.model.heads, cfg.model.kv_heads,
-                 cfg.model.mlp)
+                 cfg.model.init_from, model_cfg.width, model_cfg.depth, model_cfg.heads, model_cfg.kv_heads,
+                 model_cfg.mlp)
         if not cfg.tokenizer.text_path:
             log.warning("model.init_from without tokenizer.text_path: the checkpoint's embedding rows are kept "
                         "for the ids of a BPE fitted on this dataset, which are not the checkpoint's tokens; set "
@@ -398,8 +397,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         if not (cfg.tokenizer.text_path or cfg.tokenizer.vq_path):
             raise
         raise UserError(f"tokenizer (tokenizer.text_path / tokenizer.vq_path): {e}") from None
+    spec = RunSpec(image_size=int(img_h), text_vocab=int(toks.text.vocab_size),
+                   vocab_size=padded_vocab(toks.text.vocab_size), model=model_cfg)
     if is_main:
-        write_assets(out, cfg, toks, ds)
+        write_assets(out, cfg, toks, ds, spec)
         log.info("dataset %s (%d steps, %d episodes); config saved to %s", data_dir, len(ds), ds.num_episodes,
                  os.path.join(out, "config.yaml"))
 
@@ -414,7 +415,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
 
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
-    n_img = (cfg.sim.image_size // cfg.model.patch) ** 2
+    n_img = (spec.image_size // spec.model.patch) ** 2
 
     state = None
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
@@ -427,7 +428,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
             if start_step >= stage_end and stage_idx < len(stages) - 1:
                 stage_start = stage_end
                 continue
-            trainer = Trainer(cfg, toks.text.vocab_size, stage_steps, mesh, stage_start=stage_start)
+            trainer = Trainer(cfg, spec, stage_steps, mesh, stage_start=stage_start)
             abstract = trainer.abstract_state()
             state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
             if state is None:
@@ -480,8 +481,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                     dt = (time.perf_counter() - t_last) / max(n_last, 1)
                     rec.update(**m, step_time=dt, samples_per_s=global_batch / dt, tokens_per_s=tok_last / n_last / dt,
                                padding_fraction=loader.padding_fraction)
-                    fpt = model_flops_per_token(cfg.model, n_img + batch["tokens"].shape[1], trainer.vocab,
-                                                cfg.sim.image_size)
+                    fpt = model_flops_per_token(spec.model, n_img + batch["tokens"].shape[1], trainer.vocab,
+                                                spec.image_size)
                     if pf:
                         rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
                 if heldout is not None and (done % eval_every == 0 or lstep + 1 == stage_steps):

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from ecot_jax.data import annotate as A
+from ecot_jax.data import facts as F
 from ecot_jax.data import schema
 
 
@@ -32,95 +33,77 @@ def _line(T, step):
     ((0.001, -0.001, 0.001, 0.01, 0.0, 0.01, 0.01), "stop"),
 ])
 def test_move_label_known_motions(step, label):
-    labels = A.move_label(_line(12, step))
+    labels = F.move_label(_line(12, step))
     assert labels[:8] == [label] * 8
-    assert all(A.is_move_label(x) for x in labels)
+    assert all(F.is_move_label(x) for x in labels)
 
 
 def test_move_label_rule_details():
     # the cap rescales a large xyz move so a small component falls below the threshold
     s = _line(10, (0.05, 0.0, 0.005, 0, 0, 0, 0))  # 3 steps: d = (0.15, 0, 0.015); capped -> (0.0273.., 0, 0.0027)
-    assert A.move_label(s)[0] == "move forward"
+    assert F.move_label(s)[0] == "move forward"
     # without the cap the z component (0.015 > 0.01) would count
-    assert A.move_label(s, A.MoveRule(xyz_cap=10.0))[0] == "move forward up"
+    assert F.move_label(s, F.MoveRule(xyz_cap=10.0))[0] == "move forward up"
     # a fast equal diagonal: ECoT's cap (3 x threshold) rescales every axis to exactly the
     # threshold, so strict '>' labels it "stop"; our cap (4 x threshold) keeps all three axes
     s = _line(10, (0.02, 0.02, -0.02, 0, 0, 0, 0))
-    assert A.move_label(s)[0] == "move forward left down"
-    assert A.move_label(s * 3, A.ECOT_BRIDGE_RULE)[0] == "stop"
+    assert F.move_label(s)[0] == "move forward left down"
+    assert F.move_label(s * 3, F.ECOT_BRIDGE_RULE)[0] == "stop"
     # last step copies the previous label; windows near the end are truncated
     s = np.zeros((6, 7))
     s[5, 1] = 0.05  # a jump at the last step only
-    labels = A.move_label(s)
+    labels = F.move_label(s)
     assert labels[2] == "move left" and labels[4] == "move left" and labels[5] == labels[4]
     # angle wrapping: yaw going from +pi-0.05 to -pi+0.05 is +0.1 per step (counterclockwise)
     s = np.zeros((5, 7))
     s[:, 5] = np.array([np.pi - 0.05, -np.pi + 0.05, -np.pi + 0.15, -np.pi + 0.25, -np.pi + 0.35])
-    assert A.move_label(s)[0] == "rotate counterclockwise"
+    assert F.move_label(s)[0] == "rotate counterclockwise"
     # ECoT's Bridge constants are available and stricter for our small motions
-    assert A.move_label(_line(10, (0.005, 0, 0, 0, 0, 0, 0)), A.ECOT_BRIDGE_RULE)[0] == "stop"
-    assert A.move_label(np.zeros((1, 7))) == ["stop"]
+    assert F.move_label(_line(10, (0.005, 0, 0, 0, 0, 0, 0)), F.ECOT_BRIDGE_RULE)[0] == "stop"
+    assert F.move_label(np.zeros((1, 7))) == ["stop"]
     with pytest.raises(ValueError, match=r"\[T, 7\]"):
-        A.move_label(np.zeros((4, 6)))
+        F.move_label(np.zeros((4, 6)))
 
 
 def test_move_vocabulary():
-    assert A.is_move_label("move forward left down")
-    assert A.is_move_label("tilt up, close gripper")
-    assert not A.is_move_label("move left forward")  # ECoT's axis order
-    assert not A.is_move_label("close gripper, move up")
-    assert not A.is_move_label("move sideways")
-    assert not A.is_move_label(", tilt up")
+    assert F.is_move_label("move forward left down")
+    assert F.is_move_label("tilt up, close gripper")
+    assert not F.is_move_label("move left forward")  # ECoT's axis order
+    assert not F.is_move_label("close gripper, move up")
+    assert not F.is_move_label("move sideways")
+    assert not F.is_move_label(", tilt up")
     # every label the rule can produce is in the vocabulary
     rng = np.random.default_rng(0)
     for _ in range(200):
         v = rng.integers(-1, 2, size=7)
-        lab = A.describe_move(v)
-        assert A.is_move_label(lab), lab
+        lab = F.describe_move(v)
+        assert F.is_move_label(lab), lab
         words = lab.replace(", ", " ").split(" ")
         assert all(w in " ".join(A.MOVE_PRIMITIVES).split(" ") for w in words)
 
 
-def test_camera_axes_libero_agentview():
-    # LIBERO's agentview at +x looking back at the robot, tilted down
-    q = np.array([0.6380, 0.3048, 0.3048, 0.6380])
-    R = A.quat_to_matrix(q)
-    ax = A.camera_axes(R)
-    np.testing.assert_allclose(ax, A.DEFAULT_AXES, atol=1e-3)
-    # the world vector pointing to the image's left projects onto the left axis
-    np.testing.assert_allclose(ax[1] @ -R[:, 0], 1.0, atol=1e-3)
-
-
-def test_rotation_conversions():
-    v = np.array([0.0, 0.0, 0.3])
-    R = A.axis_angle_to_matrix(v)
-    np.testing.assert_allclose(R, A.quat_to_matrix([np.cos(0.15), 0, 0, np.sin(0.15)]), atol=1e-9)
-    rpy = A.rotation_to_rpy(R, np.eye(3))
-    np.testing.assert_allclose(rpy, [0, 0, 0.3], atol=1e-9)
-
-
 def test_names_and_relations():
-    assert A.natural_name("akita_black_bowl_1") == "akita black bowl"
-    assert A.natural_name("plate") == "plate"
-    assert A.display_names(["black_bowl_1", "black_bowl_2", "plate"]) == ("black bowl 1", "black bowl 2", "plate")
-    assert A.relation_phrase(np.array([0.0, 0.1, 0.0])) == "to the left of"
-    assert A.relation_phrase(np.array([0.0, -0.1, 0.0])) == "to the right of"
-    assert A.relation_phrase(np.array([0.1, 0.0, 0.0])) == "behind"
-    assert A.relation_phrase(np.array([-0.1, 0.0, 0.0])) == "in front of"
-    assert A.relation_phrase(np.array([0.0, 0.1, -0.08])) == "to the left of and below"
-    assert A.relation_phrase(np.array([0.005, 0.0, 0.0])) is None
+    assert F.natural_name("akita_black_bowl_1") == "akita black bowl"
+    assert F.natural_name("plate") == "plate"
+    assert F.display_names(["black_bowl_1", "black_bowl_2", "plate"]) == ("black bowl 1", "black bowl 2", "plate")
+    assert F.relation_phrase(np.array([0.0, 0.1, 0.0])) == "to the left of"
+    assert F.relation_phrase(np.array([0.0, -0.1, 0.0])) == "to the right of"
+    assert F.relation_phrase(np.array([0.1, 0.0, 0.0])) == "behind"
+    assert F.relation_phrase(np.array([-0.1, 0.0, 0.0])) == "in front of"
+    assert F.relation_phrase(np.array([0.0, 0.1, -0.08])) == "to the left of and below"
+    assert F.relation_phrase(np.array([0.005, 0.0, 0.0])) is None
 
 
 def test_parse_subtask():
-    st = A.parse_subtask("move to the black bowl")
+    st = F.parse_subtask("move to the black bowl")
     assert (st.kind, st.obj, st.target) == ("reach", "black bowl", None)
-    st = A.parse_subtask("move the black bowl to the plate")
+    st = F.parse_subtask("move the black bowl to the plate")
     assert (st.kind, st.obj, st.target) == ("carry", "black bowl", "plate")
-    st = A.parse_subtask("place the black bowl on the plate")
+    st = F.parse_subtask("place the black bowl on the plate")
     assert (st.kind, st.obj, st.target) == ("place", "black bowl", "plate")
-    assert A.parse_subtask("grasp the black bowl").kind == "grasp"
-    assert A.parse_subtask("release the black bowl").kind == "release"
-    assert A.parse_subtask("open the top drawer").obj == "top drawer"
+    assert F.parse_subtask("grasp the black bowl").kind == "grasp"
+    assert F.parse_subtask("release the black bowl").kind == "release"
+    assert F.parse_subtask("open the top drawer").obj == "top drawer"
 
 
 def _synthetic_episode(T=40):
@@ -164,7 +147,7 @@ def _synthetic_episode(T=40):
     visible[:, 1] = np.arange(T) % 2 == 0
     gpx = np.tile(np.array([32, 32]), (T, 1))
     gpx[3] = (-1, -1)
-    return A.EpisodeFacts(
+    return F.EpisodeFacts(
         instruction="put the black bowl on the plate", task="put_bowl_on_plate",
         subtasks=("move to the black bowl", "grasp the black bowl", "move the black bowl to the plate",
                   "release the black bowl"),
@@ -180,7 +163,7 @@ def test_annotate_episode_grounded():
         assert isinstance(r, schema.ReasoningRecord)
         assert r.plan == facts.subtasks
         assert r.subtask == facts.subtasks[facts.phase[t]]
-        assert A.is_move_label(r.move)
+        assert F.is_move_label(r.move)
         assert r.move_reason.endswith(f", thus the robot should {r.move}")
         assert r.subtask_reason
         assert schema.parse(schema.render(r)) == r
@@ -268,7 +251,7 @@ def test_fixture_phases_with_kinds():
     handle = np.tile(np.array([0.0, 0.16, 0.1]), (T, 1))
     handle[12:, 0] = ee[12:, 0]
     pos = np.stack([handle, handle, np.tile(np.array([0.1, 0.3, 0.0]), (T, 1))], 1)
-    facts = A.EpisodeFacts(
+    facts = F.EpisodeFacts(
         instruction="open the top drawer of the cabinet", task="open_drawer",
         subtasks=("move to the handle of the top drawer of the cabinet", "grasp the handle of the top drawer of the cabinet",
                   "pull the top drawer of the cabinet open", "release the handle"),

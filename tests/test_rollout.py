@@ -119,7 +119,7 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
 
     from ecot_jax.data import schema
     from ecot_jax.data.store import open_dataset
-    from ecot_jax.rollout import CheckpointPolicy
+    from ecot_jax.eval.policy import CheckpointPolicy
 
     run, data = ecot_ckpt
     ds = open_dataset(data)
@@ -142,7 +142,7 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
 
 def test_checkpoint_path_may_name_a_step(ecot_ckpt):
     from ecot_jax.errors import UserError
-    from ecot_jax.rollout import CheckpointPolicy
+    from ecot_jax.eval.policy import CheckpointPolicy
 
     run, _ = ecot_ckpt
     assert CheckpointPolicy(os.path.join(run, "checkpoints", "150"), mode="direct").step == 150
@@ -170,7 +170,8 @@ def test_checkpoint_rollout_is_deterministic(ecot_ckpt, tmp_path):
     assert a["timing"]["decision_hz_batch1"] > 0 and a["timing"]["generated_tokens_per_decision"] == 7
     # batch-1 timing decides on the first rendered image (saved), and can be measured again later,
     # alone on the device: what a shared-device sweep does once its trainings are done
-    from ecot_jax.rollout import _load_sample, add_batch1_timing
+    from ecot_jax.eval.report import load_sample as _load_sample
+    from ecot_jax.rollout import add_batch1_timing
 
     image, instruction = _load_sample(str(tmp_path / "b"))
     assert image.shape == (1, 32, 32, 3) and image.dtype == np.uint8 and image.any()
@@ -249,7 +250,8 @@ def test_resume_skips_recorded_waves(tmp_path):
     (here a made-up success that a no-op policy cannot score) and are not run again; a torn last
     line (an interruption mid-write) is dropped and its wave runs."""
     from ecot_jax.errors import UserError
-    from ecot_jax.rollout import JOURNAL_FILE, WaveJournal, _journal_key, evaluate
+    from ecot_jax.eval.journal import JOURNAL_FILE, WaveJournal, journal_key as _journal_key
+    from ecot_jax.rollout import evaluate
 
     cfg = _cfg(["sim.max_steps=10", "eval.batch=2"])  # two waves: one per task, seeds 0 and 1
     key = _journal_key(cfg, {"suite": "core", "policy": "noop", "checkpoint": None, "step": None, "mode": None},
@@ -304,7 +306,8 @@ def test_warm_policy_compiles_what_the_waves_need(ecot_ckpt):
     nothing more."""
     import jax
 
-    from ecot_jax.rollout import CheckpointPolicy, wave_instructions, warm_policy
+    from ecot_jax.eval.harness import wave_instructions
+    from ecot_jax.eval.policy import CheckpointPolicy, warm_policy
     from ecot_jax.sim.tasks import get_suite
 
     suite = get_suite("core")
@@ -349,7 +352,7 @@ def test_parallel_checkpoint_rollout_prewarms_the_workers_policy(ecot_ckpt, tmp_
 
 
 def test_policy_batches_round_to_few_shapes_with_little_padding():
-    from ecot_jax.rollout import round_batch
+    from ecot_jax.eval.policy import round_batch
 
     assert [round_batch(n) for n in (0, 1, 2, 3, 4, 5, 7, 9, 13, 150, 200, 300, 385)] == \
         [1, 1, 2, 3, 4, 6, 8, 12, 16, 192, 256, 384, 512]

@@ -264,7 +264,7 @@ def test_report_averages_and_missing_values(tmp_path):
     """The paper's average only beside an average over all three splits; '-' for missing values."""
     import csv
 
-    from ecot_jax.sweep import build_report
+    from ecot_jax.eval.report import build_report
 
     def res(splits, hz):
         return {"splits": {s: {"mean": m, "stderr": 0.1, "episodes": n, "tasks": {}} for s, (m, n) in splits.items()},

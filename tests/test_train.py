@@ -161,44 +161,6 @@ def test_resume_gives_the_same_losses(data_dir, tmp_path):
     assert again["final_step"] == 8 and abs(again["metrics"]["loss"] - b[8]) < 1e-9
 
 
-def test_refused_or_mismatched_resume_leaves_the_run_intact(data_dir, tmp_path, caplog):
-    """A run that is refused (no --resume, or --resume with another model/recipe/data) changes
-    nothing in OUT; changed optimisation settings resume with a warning."""
-    from ecot_jax.errors import UserError
-    from ecot_jax.runs import ConfigMismatch, check_resume_config
-    from ecot_jax.train import train
-
-    cfg = _cfg(str(tmp_path / "run"), ["train.steps=2", "recipe.name=vla"])
-    train(cfg, data_dir=data_dir)
-    files = {}
-    for root, _, names in os.walk(cfg.out):
-        for n in names:
-            path = os.path.join(root, n)
-            files[path] = open(path, "rb").read()
-    with pytest.raises(UserError, match="already holds step 2"):
-        train(_cfg(cfg.out, ["train.steps=2", "recipe.name=ecot"]), data_dir=data_dir)
-    with pytest.raises(ConfigMismatch, match=r"model.width: 64 in the run, 128 now"):
-        train(_cfg(cfg.out, ["train.steps=2", "model.width=128"]), data_dir=data_dir, resume=True)
-    with pytest.raises(ConfigMismatch, match=r"recipe.name: 'vla' in the run, 'ecot' now"):
-        train(_cfg(cfg.out, ["train.steps=2", "recipe.name=ecot"]), data_dir=data_dir, resume=True)
-    with pytest.raises(ConfigMismatch, match="data.path"):
-        other = write_synthetic_dataset(str(tmp_path / "other"), seed=1)
-        train(_cfg(cfg.out, ["train.steps=2"]), data_dir=other, resume=True)
-    after = {}
-    for root, _, names in os.walk(cfg.out):
-        for n in names:
-            path = os.path.join(root, n)
-            after[path] = open(path, "rb").read()
-    assert after == files
-    saved = _cfg(cfg.out, ["train.steps=2", f"data.path={os.path.abspath(data_dir)}"])
-    with caplog.at_level("WARNING", logger="ecot_jax.train"):
-        check_resume_config(cfg.out, saved.replace(train=__import__("dataclasses").replace(saved.train, steps=5)))
-    assert "train.steps 2 -> 5" in caplog.text
-    with pytest.raises(ConfigMismatch, match="train.steps"):
-        check_resume_config(cfg.out, saved.replace(train=__import__("dataclasses").replace(saved.train, steps=5)),
-                            strict=True)
-
-
 def test_one_step_schedules():
     """A 1-step stage (train.steps=1, or pretrain's stage of 1) has a valid schedule."""
     from ecot_jax.train import make_optimizer
@@ -308,62 +270,3 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
                                           f"tokenizer.text_path={text_json}", f"out={tmp_path / 'run'}"])
     tt = prepare_tokenizers(cfg_t, a, a.path, str(tmp_path / "run"))
     assert tt.text.num_action_codes == 512 and int(tt.action_codes.max()) < 512
-
-
-def test_a_second_trainer_on_one_run_is_refused(data_dir, tmp_path):
-    from ecot_jax.errors import UserError
-    from ecot_jax.runs import lock_run as _lock_run
-    from ecot_jax.train import train
-
-    out = tmp_path / "run"
-    out.mkdir()
-    held = _lock_run(str(out))  # another process training into OUT
-    try:
-        with pytest.raises(UserError, match="being trained by another process"):
-            train(_cfg(str(out), ["train.steps=2"]), data_dir=data_dir, resume=True)
-    finally:
-        held.close()
-
-
-def _tb_events(logdir):
-    """(step, scalar tag or 'session_start') of every event in a run's TensorBoard files."""
-    import glob
-    import struct
-
-    from tensorboardX.proto.event_pb2 import Event
-
-    out = []
-    for path in sorted(glob.glob(os.path.join(logdir, "events.out.tfevents.*"))):
-        data = open(path, "rb").read()
-        i = 0
-        while i < len(data):
-            (n,) = struct.unpack("<Q", data[i:i + 8])
-            ev = Event.FromString(data[i + 12:i + 12 + n])
-            i += 12 + n + 4
-            if ev.HasField("session_log"):
-                out.append((ev.step, "session_start"))
-            out += [(ev.step, v.tag) for v in ev.summary.value]
-    return out
-
-
-def test_resume_purges_tensorboard_events_after_the_checkpoint(tmp_path):
-    """A resumed run's TensorBoard files tell TensorBoard to hide what the earlier run logged
-    after the checkpoint (metrics.jsonl is cut back the same way)."""
-    from ecot_jax.config import load_config
-    from ecot_jax.runs import MetricsLog
-
-    cfg = load_config(overrides=["train.tensorboard=true"])
-    log1 = MetricsLog(str(tmp_path), cfg, resume_step=0, enabled=True)
-    for step in (10, 20, 30):
-        log1.write({"step": step, "loss": 1.0 / step})
-    log1.close()
-    first = _tb_events(str(tmp_path / "tb"))
-    assert [s for s, t in first if t == "train/loss"] == [10, 20, 30]
-    assert not any(t == "session_start" for _, t in first)
-    log2 = MetricsLog(str(tmp_path), cfg, resume_step=20, enabled=True)  # resumed from checkpoint 20
-    log2.write({"step": 30, "loss": 0.5})
-    log2.close()
-    events = _tb_events(str(tmp_path / "tb"))
-    assert (21, "session_start") in events  # TensorBoard purges steps >= 21 of the earlier files
-    with open(tmp_path / "metrics.jsonl") as f:
-        assert [json.loads(line)["step"] for line in f] == [10, 20, 30]

@@ -235,8 +235,11 @@ def test_trainer_starts_from_init_from(tmp_path):
     write_checkpoint(str(tmp_path / "hf"), HF, sd)
     cfg = load_config(overrides=["sim.image_size=32", f"model.init_from={tmp_path / 'hf'}",
                                  "model.dtype=float32"])
+    from ecot_jax.config import RunSpec
+    from ecot_jax.model.vla import padded_vocab
+
     cfg = cfg.replace(model=apply_hf_config(cfg.model, cfg.model.init_from))
-    trainer = Trainer(cfg, 60, 10, make_mesh(cfg.train.mesh))
+    trainer = Trainer(cfg, RunSpec.of_config(cfg, 60, padded_vocab(60)), 10, make_mesh(cfg.train.mesh))
     params = jax.device_get(trainer.init_params(0, keep_rows=40))
     lm = params["lm"]
     q = sd["model.layers.1.self_attn.q_proj.weight"]  # [heads*hd, width]

@@ -75,7 +75,7 @@ def test_check_cli_several_splits_one_compile(tmp_path):
 
 
 def test_rollout_merge_results():
-    from ecot_jax.rollout import merge_results
+    from ecot_jax.eval.report import merge_results
 
     def part(tasks, eps, rate, batch1=True):
         t = {"episodes": eps, "actions_per_decision": 10, "decisions_per_s_batched": rate,

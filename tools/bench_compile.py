@@ -34,7 +34,7 @@ def _timed(fn):
 
 def bench_scene(suite: str, scene: str, batch: int, chunk: int) -> dict:
     from ecot_jax.config import SimConfig
-    from ecot_jax.rollout import SceneRunner
+    from ecot_jax.eval.harness import SceneRunner
 
     runner, build_s = _timed(lambda: SceneRunner(suite, scene, SimConfig(suite=suite)))
     n_tasks = len(runner.env.tasks)

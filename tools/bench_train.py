@@ -30,8 +30,8 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
           profile: str | None = None, extra_sets: tuple[str, ...] = ()) -> dict:
     import jax
 
-    from ecot_jax.config import load_config
-    from ecot_jax.model.vla import count_params, model_flops_per_token
+    from ecot_jax.config import RunSpec, load_config
+    from ecot_jax.model.vla import count_params, model_flops_per_token, padded_vocab
     from ecot_jax.parallel import host_local_to_global, make_mesh
     from ecot_jax.recipes import KIND
     from ecot_jax.train import Trainer, peak_flops
@@ -46,7 +46,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     cfg = load_config(preset=preset, overrides=sets)
     vocab = 4096
     mesh = make_mesh(cfg.train.mesh)
-    trainer = Trainer(cfg, vocab, steps + 10, mesh)
+    trainer = Trainer(cfg, RunSpec.of_config(cfg, vocab, padded_vocab(vocab)), steps + 10, mesh)
     state = trainer.init_state(trainer.init_params(0))
     sh = jax.tree_util.tree_map(lambda a: a.sharding, state)
     step_fn = trainer.step_fn(sh)
@@ -93,7 +93,8 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
 
         ds = open_dataset(data)
         toks = prepare_tokenizers(cfg, ds, data, "/tmp/bench_train_out")
-        trainer2 = Trainer(cfg.replace(sim=cfg.sim), toks.text.vocab_size, steps + 10, mesh)
+        v = toks.text.vocab_size
+        trainer2 = Trainer(cfg, RunSpec.of_config(cfg, v, padded_vocab(v)), steps + 10, mesh)
         state2 = trainer2.init_state(trainer2.init_params(0))
         fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2))
         layout = recipes.make_layout_fn(recipe, toks.text, cfg.recipe, stage="action" if recipe == "pretrain" else None)

@@ -35,6 +35,8 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from ecot_jax.fsutil import atomic_file  # noqa: E402
+
 HEADLINE = "action_acc_l0"
 
 
@@ -74,7 +76,8 @@ def learning_curve(run: str, heldout: str | None = None, seeds: int = 10, seed_s
     from ecot_jax import recipes
     from ecot_jax.errors import UserError
     from ecot_jax.fsutil import atomic_write_text
-    from ecot_jax.rollout import CheckpointPolicy, evaluate
+    from ecot_jax.eval.policy import CheckpointPolicy
+    from ecot_jax.rollout import evaluate
     from ecot_jax.tokenize.cache import Tokenizers
     from ecot_jax.train import HeldoutEval
 
@@ -112,7 +115,7 @@ def learning_curve(run: str, heldout: str | None = None, seeds: int = 10, seed_s
         if stage not in evals:
             layout_fn = recipes.make_layout_fn(cfg.recipe.name, policy.text, cfg.recipe,
                                                stage=stage if cfg.recipe.name == "pretrain" else None)
-            evals[stage] = HeldoutEval(data, cfg, toks, policy.stats, layout_fn, policy.trainer, samples,
+            evals[stage] = HeldoutEval(data, cfg, toks, policy.stats, layout_fn, policy.model, policy.mesh, samples,
                                        cfg.train.batch_size * mult)
         rec = {"step": step, "stage": stage, "teacher_forced_on": source,
                **{f"tf_{k}": v for k, v in evals[stage](policy.train_params).items()}}
@@ -191,10 +194,9 @@ def plot_curve(curve: dict, path: str) -> None:
     ax2.legend(fontsize=8)
     fig.suptitle(f"{os.path.basename(curve['run'].rstrip('/'))}: {curve['recipe']} ({curve['mode']})", fontsize=10)
     fig.tight_layout()
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}") -> list[dict]:
@@ -228,10 +230,9 @@ def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}")
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7, title="run (success)", title_fontsize=7)
     fig.tight_layout()
-    tmp = out + ".tmp.png"
-    fig.savefig(tmp, dpi=110)
+    with atomic_file(out) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out)
     lines = [f"| run | {metric} at the end (step) | best | success |", "|---|---|---|---|"]
     for r in rows:
         succ = ", ".join(f"{s} {100 * v:.0f}%" for s, v in r["success"].items()) if r["success"] else "-"

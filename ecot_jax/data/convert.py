@@ -23,17 +23,16 @@ from __future__ import annotations
 import json
 import logging
 import os
-import shutil
 from dataclasses import replace
 from typing import Any, Iterator, Optional
 
 import numpy as np
 
-from ecot_jax.errors import UserError
-
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.data import schema
 from ecot_jax.data.store import PROPRIO_DIM, DatasetWriter, iter_episodes, open_dataset
+from ecot_jax.errors import UserError
+from ecot_jax.fsutil import atomic_dir
 
 log = logging.getLogger(__name__)
 
@@ -429,19 +428,11 @@ def export_rlds(store_dir: str, out: str, name: str = EXPORT_NAME, overwrite: bo
     if os.path.exists(out) and os.listdir(out):
         if not overwrite:
             raise UserError(f"output {out} exists and is not empty; choose another --out or pass --overwrite")
-    tmp = f"{out}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    with atomic_dir(out) as tmp:  # an existing --out (with --overwrite) is replaced whole
         tfds.dataset_builders.store_as_tfds_dataset(
             name=name, version=EXPORT_VERSION, features=rlds_features(ds.image_shape),
             split_datasets={"train": _rlds_examples(ds)}, data_dir=tmp,
             description=f"ecot_jax dataset exported from {ds.path}", disable_shuffling=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if os.path.exists(out):
-        shutil.rmtree(out)
-    os.replace(tmp, out)
     final = os.path.join(out, name, EXPORT_VERSION)
     log.info("exported %d episodes (%d steps) to %s", ds.num_episodes, len(ds), final)
     return final

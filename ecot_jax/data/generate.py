@@ -44,18 +44,33 @@ exists.
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import os
+import shutil
+import sys
 import time
 from typing import Optional, Sequence
 
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
-
-from ecot_jax.errors import UserError
+from tqdm import tqdm
 
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
-from ecot_jax.config import SPLITS, Config, ConfigError
+from ecot_jax.config import SPLITS, Config
 from ecot_jax.data import annotate
+from ecot_jax.data.store import DatasetWriter, iter_episodes, open_dataset
+from ecot_jax.errors import ConfigError, UserError
+from ecot_jax.fsutil import atomic_write_text
+from ecot_jax.sim.env import NOOP
+from ecot_jax.sim.episode import closed_loop_program
+from ecot_jax.sim.geometry import camera_axes, euler_to_mat_np
+from ecot_jax.sim.render import Renderer
+from ecot_jax.sim.scenes import FINGER_OPEN
+from ecot_jax.sim.tasks import get_suite
+from ecot_jax.workers import run_all, task_groups
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +111,6 @@ class SceneTables:
 
 def scene_tables(env, renderer) -> SceneTables:
     """Entities (objects, fixtures, their parts) and per-task phase metadata for annotation."""
-    import mujoco
 
     m = env.mj_model
     cs = env.cs
@@ -169,53 +183,43 @@ def make_rollout_chunk(env, expert, renderer, tables: SceneTables, chunk: int = 
     settle inside the same program avoids compiling a second physics program. `keys` [B] are
     per-episode keys: expert step k's noise is `fold_in(keys[b], k)`, so an episode does not
     depend on which others share its batch (resume gives the same demonstrations)."""
-    import jax
-    import jax.numpy as jnp
-
-    from ecot_jax.sim.env import NOOP, end_settle, settle_masked
-
     use_body = jnp.asarray(tables.body_ids >= 0)
     body_ids = jnp.asarray(np.maximum(tables.body_ids, 0))
     site_ids = jnp.asarray(np.maximum(tables.site_ids, 0))
     box_geoms = [list(g) for g in tables.box_geoms]
     proprio = jax.vmap(env.proprio_single)
-    step = jax.vmap(env.step_single)
     if env.cfg.expert_labels not in ("executed", "clean"):
         raise ConfigError(f"sim.expert_labels={env.cfg.expert_labels!r}; valid: executed, clean")
     clean_labels = env.cfg.expert_labels == "clean"
-    act = jax.vmap(expert.act_single_labelled)
+    labelled = jax.vmap(expert.act_single_labelled)
     noop = jnp.asarray(NOOP, jnp.float32)
     S = int(settle_steps)
 
-    def control(carry, t, keys):
-        state, es = carry
+    def observe(state):  # the camera and the privileged facts, before the step's action
         d = state.data
         obs = renderer.render_data(d)
         boxes, visible = renderer.boxes(obs["seg"], box_geoms)
         uv, gvis = renderer.gripper_pixel(obs["seg"])
         pos = jnp.where(use_body[None, :, None], d.xpos[:, body_ids], d.site_xpos[:, site_ids])
-        rec = {"image": obs["rgb"], "proprio": proprio(state), "boxes": boxes, "visible": visible,
-               "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
+        return {"image": obs["rgb"], "proprio": proprio(state), "boxes": boxes, "visible": visible,
+                "gripper": jnp.where(gvis[:, None], jnp.round(uv), -1.0).astype(jnp.int32), "pos": pos}
+
+    def act(es, state, keys, _x, t):  # expert step k's noise: fold_in(keys[b], k)
         k = jnp.maximum(t - S, 0)
-        es2, action, clean, phase = act(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
-        settling, action, es = settle_masked(t, S, action, es, es2)
+        es2, action, clean, phase = labelled(es, state, jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, k))
+        return es2, action, (clean, phase)
+
+    def record(rec, after, action, aux, settling):
+        clean, phase = aux
         label = jnp.where(settling, noop[None], clean) if clean_labels else action
-        state = end_settle(step(state, action), t == S - 1)
-        rec.update(action=label, phase=phase, success=state.success)
-        return (state, es), rec
+        return {**rec, "action": label, "phase": phase, "success": after.success}
 
-    @jax.jit
-    def run_chunk(state, es, keys, t0):
-        ts = t0 + jnp.arange(chunk, dtype=jnp.int32)
-        return jax.lax.scan(lambda c, t: control(c, t, keys), (state, es), ts)
-
-    return run_chunk
+    return closed_loop_program(env, act, chunk, settle=S, observe=observe, record=record,
+                               step=jax.vmap(env.step_single))
 
 
 def episode_keys(env, task_idx: np.ndarray, seeds: np.ndarray):
     """Per-episode expert-noise keys [B], from (task, seed) only."""
-    import jax
-    import jax.numpy as jnp
 
     ids = np.array([env.tasks[int(t)].stable_id & 0x7FFFFFFF for t in task_idx], np.int64)
     base = jax.vmap(jax.random.PRNGKey)(jnp.asarray(np.asarray(seeds, np.int64) & 0x7FFFFFFF, jnp.uint32))
@@ -265,16 +269,6 @@ def rollout_wave(env, expert, run_chunk, task_idx: np.ndarray, seeds: np.ndarray
 # --------------------------------------------------------------------------------------
 
 
-def _euler_to_mat(yaw: np.ndarray, pitch: np.ndarray, roll: np.ndarray) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll) [..., 3, 3] (the env's mount order), numpy."""
-    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
-
-
 def episode_facts(task, tables: SceneTables, task_idx: int, rec: dict, b: int, length: int,
                   axes: np.ndarray, success_step: Optional[int], finger_open: float) -> annotate.EpisodeFacts:
     """The annotator's view of episode `b` of a wave (its first `length` steps)."""
@@ -292,7 +286,7 @@ def episode_facts(task, tables: SceneTables, task_idx: int, rec: dict, b: int, l
         gripper_open=np.clip(prop[:, 6] / (2.0 * finger_open), 0.0, 1.0),
         object_names=tables.names, object_pos=rec["pos"][:L, b].astype(np.float64), boxes=boxes,
         visible=visible, gripper_px=rec["gripper"][:L, b].astype(np.int64),
-        ee_rot=_euler_to_mat(prop[:, 5], prop[:, 4], prop[:, 3]), axes=axes,
+        ee_rot=euler_to_mat_np(prop[:, 5], prop[:, 4], prop[:, 3]), axes=axes,
         phase_objects=tables.phase_objects[task_idx], phase_targets=tables.phase_targets[task_idx],
         phase_kinds=tables.phase_kinds[task_idx], success_step=success_step)
 
@@ -304,7 +298,6 @@ def episode_facts(task, tables: SceneTables, task_idx: int, rec: dict, b: int, l
 
 def _read_previous_generation(out_dir: str) -> Optional[dict]:
     """The "generation" record of an interrupted run (store's shards/info_extra.json), if any."""
-    import json
 
     p = os.path.join(out_dir, "shards", "info_extra.json")
     if not os.path.exists(p):
@@ -331,7 +324,6 @@ def _scene_programs(suite: str, scene: str, sim):
     second run in the same process, e.g. a resume, does not compile again)."""
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
-    from ecot_jax.sim.render import Renderer
 
     key = (suite, scene, sim)
     if key not in _PROGRAMS:
@@ -377,18 +369,12 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     XLA compiles each scene's rollout program on one CPU core; on a many-core host the scenes
     compile side by side. Each part is an ordinary resumable dataset, and the merge skips
     episodes already in OUT, so an interrupted parallel run resumes with the same command."""
-    import shutil
-    import sys
 
-    from ecot_jax.data.store import DatasetWriter, iter_episodes, open_dataset
-    from ecot_jax.workers import run_all, task_groups
 
     parts_dir = os.path.join(out_dir, ".parts")
     os.makedirs(parts_dir, exist_ok=True)
     cfg_path = os.path.join(parts_dir, "config.yaml")
-    with open(cfg_path + ".tmp", "w") as f:
-        f.write(cfg.to_yaml())
-    os.replace(cfg_path + ".tmp", cfg_path)
+    atomic_write_text(cfg_path, cfg.to_yaml())
     groups = task_groups(selected, workers)
     parts = [os.path.join(parts_dir, f"k{k:02d}_of_{len(groups):02d}") for k in range(len(groups))]
     cmds = []
@@ -453,11 +439,7 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     suite). Uses cfg.sim (image size, settle/max steps, expert noise, rates) and
     cfg.data (gen_batch, reasoning_generator). `workers` > 1 generates groups of scenes in
     that many processes and merges them (the dataset is the same set of episodes)."""
-    from tqdm import tqdm
 
-    from ecot_jax.data.store import DatasetWriter
-    from ecot_jax.sim.scenes import FINGER_OPEN
-    from ecot_jax.sim.tasks import get_suite
 
     try:
         st = get_suite(suite)
@@ -537,7 +519,7 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     steps_run = 0
     for scene, jobs in jobs_by_scene.items():
         env, expert, renderer, tables, run_chunk = _scene_programs(suite, scene, sim)
-        axes = annotate.camera_axes(renderer.cam_xmat)
+        axes = camera_axes(renderer.cam_xmat)
         B = min(cfg.data.gen_batch, len(jobs))
         for w0 in range(0, len(jobs), B):
             wave = jobs[w0:w0 + B]

@@ -46,7 +46,7 @@ import numpy as np
 
 from ecot_jax.data import schema
 from ecot_jax.errors import DatasetError
-from ecot_jax.fsutil import atomic_write_json
+from ecot_jax.fsutil import atomic_dir, atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -331,17 +331,15 @@ class DatasetWriter:
                     os.remove(p)
             self._finalised_on_disk = False
         name = f"{len(self._shards):05d}"
-        tmp = os.path.join(self.shards_dir, f".tmp-{name}-{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        os.makedirs(tmp)
-        _save_npy(os.path.join(tmp, "images.npy"), np.concatenate([e["images"] for e in self._buffer]))
-        _save_npy(os.path.join(tmp, "actions.npy"), np.concatenate([e["actions"] for e in self._buffer]))
-        _save_npy(os.path.join(tmp, "proprio.npy"), np.concatenate([e["proprio"] for e in self._buffer]))
         steps = sum(e["meta"]["length"] for e in self._buffer)
-        atomic_write_json(os.path.join(tmp, "episodes.json"),
-                          {"format": FORMAT, "version": VERSION, "num_steps": steps,
-                           "episodes": [e["meta"] for e in self._buffer]}, fsync=True)
-        os.replace(tmp, os.path.join(self.shards_dir, name))
+        # the readers skip names starting with .tmp- (and the next writer removes them)
+        with atomic_dir(os.path.join(self.shards_dir, name), tmp_prefix=f".tmp-{name}-") as tmp:
+            _save_npy(os.path.join(tmp, "images.npy"), np.concatenate([e["images"] for e in self._buffer]))
+            _save_npy(os.path.join(tmp, "actions.npy"), np.concatenate([e["actions"] for e in self._buffer]))
+            _save_npy(os.path.join(tmp, "proprio.npy"), np.concatenate([e["proprio"] for e in self._buffer]))
+            atomic_write_json(os.path.join(tmp, "episodes.json"),
+                              {"format": FORMAT, "version": VERSION, "num_steps": steps,
+                               "episodes": [e["meta"] for e in self._buffer]}, fsync=True)
         self._shards.append({"name": name, "steps": steps, "episodes": len(self._buffer)})
         for e in self._buffer:
             self._done.add((e["meta"]["task"], e["meta"]["demo_id"]))

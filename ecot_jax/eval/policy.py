@@ -97,8 +97,6 @@ class ExpertChunkPolicy(ExpertPolicy):
     name = "expert-chunk"
 
     def __init__(self, codec, source: Optional[str] = None):
-        import jax
-
         self.codec = codec
         self.chunk = int(codec.chunk)
         self.source = source  # the run or dataset the tokenizer came from (None: raw actions)
@@ -150,20 +148,20 @@ class CheckpointPolicy:
         recipes.parse_mode(self.mode)
         self.max_new = max_new_tokens
         self.temperature = temperature
-        cfg = self.cfg
-        vocab = self.run.vocab
+        spec = self.run.spec  # the run's model: image size, vocabulary, sizes
+        vocab = spec.vocab_size
         # the parameters alone, replicated on this machine's devices (any count): see load_step
         self.mesh = make_mesh(MeshConfig(data=-1, fsdp=1))
-        self.model = VLA(cfg.model, vocab_size=vocab, image_size=cfg.sim.image_size)
+        self.model = VLA(spec.model, vocab_size=vocab, image_size=spec.image_size)
         self.run_dir = self.run.run_dir
         self._ckpt_arg = ckpt_dir
-        self.decoder = Decoder(cfg.model, vocab, cfg.sim.image_size, action_base=int(self.text.action_ids[0]),
+        self.decoder = Decoder(spec.model, vocab, spec.image_size, action_base=int(self.text.action_ids[0]),
                                num_codes=len(self.text.action_ids), marker_id=self.text.action_marker_id,
                                eos_id=self.text.eos_id,
                                # never generated: filler, padding, bos, and the vocabulary's padding rows
                                banned_ids=[self.text.think_id, self.text.pad_id, self.text.bos_id]
                                + list(range(self.text.vocab_size, vocab)))
-        self.image_size = cfg.sim.image_size
+        self.image_size = spec.image_size
         self._prefix_cache: dict[str, np.ndarray] = {}
         self._decode_actions = jax.jit(self.codec.decode)
         self.load_step(step)

@@ -2,21 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from typing import Optional
 
-from ecot_jax.errors import UserError
-
 from ecot_jax.cli import main_wrapper
+from ecot_jax.config import MODEL_PRESETS, PRESETS
+from ecot_jax.errors import UserError
+from ecot_jax.model.vla import model_flops_per_token, param_breakdown, preset_model_config
 
 
 @main_wrapper
 def main(argv: Optional[list[str]] = None) -> int:
-    import argparse
-
-    from ecot_jax.config import MODEL_PRESETS, PRESETS
-    from ecot_jax.model.vla import model_flops_per_token, param_breakdown, preset_model_config
-
     p = argparse.ArgumentParser(prog="python -m ecot_jax.model", description=__doc__, allow_abbrev=False)
     p.add_argument("--presets", action="store_true", help="print each preset's parameter count")
     p.add_argument("--vocab", type=int, default=0,

@@ -22,8 +22,9 @@ import os
 import struct
 from typing import Any, Optional, Union
 
-import numpy as np
 import flax.linen as nn
+import jax
+import numpy as np
 
 from ecot_jax.config import ConfigError, ModelConfig
 
@@ -251,8 +252,6 @@ def hf_to_lm_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, vocab_size
     out: dict[str, Any] = {"embed_tokens": _extend_rows(emb, vocab_size, keep, rng, noise_scale),
                            "norm": {"scale": get("norm.weight", (w,))}}
     if cfg.scan_layers:
-        import jax
-
         out["layers"] = jax.tree_util.tree_map(lambda *a: np.stack(a), *layers)
     else:
         for i, lyr in enumerate(layers):
@@ -278,7 +277,6 @@ def load_hf_lm(ckpt_dir: str, cfg: ModelConfig, vocab_size: int, keep_rows: Opti
 def merge_lm_params(params, lm_params: dict):
     """`params` (boxed or plain VLA tree) with its `['params']['lm']` values replaced by `lm_params`,
     keeping the logical-axis boxes; shapes must match."""
-    import jax
 
     is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)  # noqa: E731
     old = params["params"]["lm"]

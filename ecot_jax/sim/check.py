@@ -21,18 +21,21 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
+import zlib
 from typing import Optional
 
 import jax
 import numpy as np
 
 from ecot_jax import config
-from ecot_jax.errors import UserError
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_json
+from ecot_jax.sim.episode import closed_loop_program
 from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
 from ecot_jax.workers import balance, run_all
 
@@ -40,39 +43,18 @@ CHUNK = 20
 
 
 def make_chunk(env, expert, settle: int = 0):
-    """One jitted program per scene: CHUNK control steps from step t0 of the episode.
+    """One jitted program per scene: CHUNK control steps of the expert from step t0 of the
+    episode (`sim.episode.closed_loop_program`: steps t < settle are the settling no-ops, and an
+    episode that is done keeps its result), fn(state, expert_state, key, t0) -> (state,
+    expert_state); the initial states come from `env.reset_host` (no compile)."""
+    program = closed_loop_program(env, lambda e, st, _key, k, _t: expert.act(e, st, k), CHUNK, settle=settle,
+                                  freeze_done=True, step_inputs=lambda key: jax.random.split(key, CHUNK))
 
-    Steps t < settle are the settling no-ops (`env.settle`'s semantics: action
-    [0,0,0,0,0,0,-1], the expert does not advance, and after the last one the step counter
-    and success flags are reset), run by the same program as the expert's steps, so a scene
-    compiles its physics once; the initial states come from `env.reset_host` (no compile)."""
-    import jax.numpy as jnp
-
-    from ecot_jax.sim.env import end_settle, settle_masked
-
-    S = int(settle)
-
-    @jax.jit
     def chunk(state, es, key, t0):
-        def body(c, xs):
-            st, e = c
-            k, t = xs
-            e2, a, _ = expert.act(e, st, k)
-            settling, a, e = settle_masked(t, S, a, e, e2)
-            prev = st
-            st = env.step(st, a)
-            # an episode that is done (success, or max_steps reached) keeps its result: a chunk
-            # may run past max_steps
-            frozen = prev.done & ~settling
-            st = st._replace(success=jnp.where(frozen, prev.success, st.success),
-                             done=jnp.where(frozen, True, st.done))
-            return (end_settle(st, t == S - 1), e), None
-
-        ts = t0 + jnp.arange(CHUNK, dtype=jnp.int32)
-        (state, es), _ = jax.lax.scan(body, (state, es), (jax.random.split(key, CHUNK), ts))
+        (state, es), _ = program(state, es, key, t0)
         return state, es
 
-    chunk.settle = S
+    chunk.settle = int(settle)
     return chunk
 
 
@@ -250,8 +232,6 @@ def main(argv: Optional[list[str]] = None) -> int:
         new, failed = _run_workers(base, balance(weights, args.workers), tmp)
         parts = prev + new
         if not failed:
-            import shutil
-
             shutil.rmtree(tmp, ignore_errors=True)
     else:
         try:
@@ -332,8 +312,6 @@ def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, 
 
 
 def _h(s: str) -> int:
-    import zlib
-
     return zlib.crc32(s.encode()) & 0x7FFFFFFF
 
 

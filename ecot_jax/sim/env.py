@@ -27,6 +27,7 @@ lax.scan / vmap in callers); the batched methods are jitted vmaps of them.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from typing import Any, Callable, NamedTuple, Optional
@@ -39,8 +40,9 @@ from mujoco import mjx
 
 from ecot_jax.config import SimConfig, control_substeps
 from ecot_jax.sim import predicates
-from ecot_jax.sim.scenes import (FINGER_JOINTS, FINGER_OPEN, ROBOT_JOINTS, ROBOT_RANGE, TABLE_TOP, HOME,
-                                 CompiledScene, build_scene, get_scene)
+from ecot_jax.sim.geometry import euler_to_mat, mat_to_euler, rotvec_to_mat, wrap
+from ecot_jax.sim.scenes import (FINGER_JOINTS, FINGER_OPEN, HOME, ROBOT_JOINTS, ROBOT_RANGE, TABLE_TOP, CompiledScene,
+                                 build_scene, get_scene)
 from ecot_jax.sim.tasks import SPLIT_SALT, TaskSpec, check_split, get_suite
 
 log = logging.getLogger(__name__)
@@ -57,7 +59,7 @@ class EnvState(NamedTuple):
     grip: jax.Array  # float32: last gripper command (+1 closed, -1 open)
 
 
-# ---- settling (shared by env.settle and the scanned episode programs) --------------------
+# ---- settling (shared by env.settle and the episode programs, sim.episode) ----------------
 
 
 def end_settle(state: EnvState, where=True) -> EnvState:
@@ -65,57 +67,6 @@ def end_settle(state: EnvState, where=True) -> EnvState:
     w = jnp.asarray(where, bool)
     return state._replace(step=jnp.where(w, 0, state.step).astype(state.step.dtype),
                           success=state.success & ~w, done=state.done & ~w)
-
-
-def settle_masked(t, settle: int, action, es_old, es_new):
-    """Step t of a scanned episode whose first `settle` steps are the settling no-ops:
-    (settling?, the action to execute [B,7], the expert state to keep). While settling the
-    action is NOOP and the expert does not advance."""
-    settling = t < settle
-    action = jnp.where(settling, jnp.asarray(NOOP, jnp.float32)[None], action)
-    return settling, action, jax.tree.map(lambda a, b: jnp.where(settling, a, b), es_old, es_new)
-
-
-# ---- rotation helpers (jittable) -------------------------------------------------------
-
-
-def euler_to_mat(yaw, pitch, roll):
-    """R = Rz(yaw) Ry(pitch) Rx(roll) (the mount's hinge order)."""
-    cy, sy, cp, sp, cr, sr = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch), jnp.cos(roll), jnp.sin(roll)
-    return jnp.array([
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-        [-sp, cp * sr, cp * cr],
-    ])
-
-
-def mat_to_euler(R):
-    """Inverse of euler_to_mat: (yaw, pitch, roll)."""
-    pitch = -jnp.arcsin(jnp.clip(R[2, 0], -1.0, 1.0))
-    yaw = jnp.arctan2(R[1, 0], R[0, 0])
-    roll = jnp.arctan2(R[2, 1], R[2, 2])
-    return yaw, pitch, roll
-
-
-def rotvec_to_mat(v):
-    th = jnp.linalg.norm(v)
-    k = v / jnp.maximum(th, 1e-9)
-    K = jnp.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    R = jnp.eye(3) + jnp.sin(th) * K + (1 - jnp.cos(th)) * K @ K
-    return jnp.where(th < 1e-9, jnp.eye(3), R)
-
-
-def mat_to_rotvec(R):
-    c = jnp.clip((jnp.trace(R) - 1) / 2, -1.0, 1.0)
-    th = jnp.arccos(c)
-    w = jnp.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = jnp.sin(th)
-    v = w * th / jnp.maximum(2 * s, 1e-9)
-    return jnp.where(th < 1e-6, w / 2, v)
-
-
-def wrap(a):
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 # ---- environment -------------------------------------------------------------------------
@@ -265,8 +216,6 @@ class Env:
         return task_idx, np.stack([self.init_qpos(int(t), int(s), split) for t, s in zip(task_idx, seeds)])
 
     def _host_reset(self, qpos: np.ndarray, task_idx: np.ndarray) -> EnvState:
-        import contextlib
-
         m = self.mj_model
         try:  # build the per-world pytrees on the host's CPU device, then transfer once
             on_host = jax.default_device(jax.devices("cpu")[0])

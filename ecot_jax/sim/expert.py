@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ecot_jax.sim.env import Env, EnvState, euler_to_mat, mat_to_rotvec
+from ecot_jax.sim.env import Env, EnvState
+from ecot_jax.sim.geometry import euler_to_mat, mat_to_rotvec
 from ecot_jax.sim.predicates import DOOR_OPEN
 from ecot_jax.sim.scenes import PAD_HALF, TABLE_TOP
 from ecot_jax.sim.tasks import Primitive, TaskSpec

@@ -40,12 +40,22 @@ import dataclasses
 import math
 import os
 import re
+import sys
 from typing import Iterable, Sequence
 
+import imageio.v2 as imageio
+import mujoco
+import numpy as np
+
+from ecot_jax.cli import main_wrapper, make_parser
+from ecot_jax.config import SimConfig
+from ecot_jax.errors import UserError
+from ecot_jax.fsutil import atomic_file
 from ecot_jax.sim import assets as A
-from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD,
-                                 YELLOW, Asset, Item, Part, box, cyl, site)
-from ecot_jax.sim.scenes import SceneSpec, register_scene
+from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
+                                 Asset, Item, Part, box, cyl, site)
+from ecot_jax.sim.render import Renderer
+from ecot_jax.sim.scenes import SceneSpec, get_scene, register_scene
 from ecot_jax.sim.tasks import Atom, Place, Primitive, TaskSpec, make_task, register_suite
 
 INSTRUCTIONS_FILE = os.path.join(os.path.dirname(__file__), "libero90_instructions.txt")
@@ -621,7 +631,6 @@ def _half_extents(a: Asset, yaw_lo: float, yaw_hi: float) -> tuple[float, float]
 def layout_problems(task: TaskSpec, splits: Sequence[str] = ("standard", "perturb")) -> list[str]:
     """Pairs of objects whose init regions may overlap (axis-aligned extents plus the regions'
     half sizes), per split. Empty when every pair is separated along x or y in the worst case."""
-    from ecot_jax.sim.scenes import get_scene
 
     spec = get_scene(task.scene)
     assets = {it.name: it.build() for it in spec.objects}
@@ -646,12 +655,8 @@ def layout_problems(task: TaskSpec, splits: Sequence[str] = ("standard", "pertur
 def render_scene_image(scene: str, size: int = 256, task: int = 0, seed: int = 0, split: str = "standard"):
     """uint8[size, size, 3]: the agentview frame of `scene` at the initial state of its task
     `task` (host forward kinematics with C MuJoCo, then the project's JAX renderer)."""
-    import mujoco
-    import numpy as np
 
-    from ecot_jax.config import SimConfig
     from ecot_jax.sim.env import Env
-    from ecot_jax.sim.render import Renderer
 
     env = Env("libero90", scene, SimConfig())
     m = env.mj_model
@@ -665,24 +670,19 @@ def render_scene_image(scene: str, size: int = 256, task: int = 0, seed: int = 0
 
 def write_scene_images(out_dir: str, size: int = 256, scenes: Sequence[str] = ()) -> list[str]:
     """One PNG per scene (`{out_dir}/{scene}.png`, written atomically); returns the paths."""
-    import imageio.v2 as imageio
 
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for scene in scenes or SUITE.scenes:
         img = render_scene_image(scene, size)
         path = os.path.join(out_dir, f"{scene}.png")
-        tmp = path + ".tmp.png"
-        imageio.imwrite(tmp, img)
-        os.replace(tmp, path)
+        with atomic_file(path) as tmp:
+            imageio.imwrite(tmp, img)
         paths.append(path)
     return paths
 
 
 def main(argv=None) -> int:
-    from ecot_jax.errors import UserError
-    from ecot_jax.cli import make_parser
-
     p = make_parser("python -m ecot_jax.sim.libero90", "List the libero90 suite or render one image per scene.")
     p.add_argument("--images", default=None, metavar="DIR", help="write {DIR}/{scene}.png for every scene")
     p.add_argument("--size", type=int, default=256, help="image side in pixels (16..512)")
@@ -703,8 +703,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
-    from ecot_jax.cli import main_wrapper
-
     sys.exit(main_wrapper(main)())

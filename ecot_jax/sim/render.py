@@ -6,7 +6,7 @@ per-geom type, size, colour and material, lights, visibility) is precomputed on 
 the per-step work is one jitted, vmapped function of the geom poses.
 
     r = Renderer(mj_model, height=128, width=128, camera="agentview")
-    r = make_renderer(mj_model, sim_cfg)      # square, at SimConfig.image_size (64..256)
+    r = make_renderer(mj_model, sim_cfg)      # square, at SimConfig.image_size (16..512)
     r = attach(env)                           # env.set_observer: env.observe(state) -> out
     out = r.render(geom_xpos, geom_xmat)      # [B,G,3], [B,G,3,3] -> dict of arrays
     out = r.render_data(mjx_data_batch)       # same, reading the poses from a batched mjx.Data
@@ -183,10 +183,9 @@ def _min_argmin(t, ids):
 
 def make_renderer(mj_model: mujoco.MjModel, sim_cfg=None, camera: str = "agentview",
                   **kwargs) -> "Renderer":
-    """A Renderer at the configured square resolution (SimConfig.image_size, default 128)."""
+    """A Renderer at the configured square resolution (SimConfig.image_size, default 128; its
+    bounds are the config's)."""
     size = 128 if sim_cfg is None else int(sim_cfg.image_size)
-    if not 64 <= size <= 256:
-        raise ValueError(f"sim.image_size={size} is not valid: use 64..256")
     return Renderer(mj_model, size, size, camera=camera, **kwargs)
 
 
@@ -220,7 +219,7 @@ class Renderer:
         for name, v in (("height", height), ("width", width)):
             if not isinstance(v, (int, np.integer)) or not 16 <= int(v) <= 1024:
                 raise ValueError(f"render {name}={v!r} is not valid: use an integer in 16..1024 "
-                                 "(the project uses 64..256, default 128)")
+                                 "(sim.image_size takes 16..512, default 128)")
         if batch_chunk < 1:
             raise ValueError(f"batch_chunk={batch_chunk} must be >= 1")
         m = mj_model

@@ -19,20 +19,18 @@ import json
 import os
 from typing import Optional
 
+import imageio.v3 as iio
+import jax
+import mujoco
 import numpy as np
 
-from ecot_jax.errors import UserError
-
 from ecot_jax.cli import log, main_wrapper, make_parser, resolve_config
+from ecot_jax.errors import UserError
+from ecot_jax.fsutil import atomic_write_bytes
+from ecot_jax.sim.render import make_renderer
+from ecot_jax.sim.tasks import SPLITS, get_suite
 
 CAMERA = "agentview"
-
-
-def _atomic_write(path: str, data: bytes) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -42,8 +40,6 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 
 
 def _png_bytes(rgb: np.ndarray) -> bytes:
-    import imageio.v3 as iio
-
     return iio.imwrite("<bytes>", rgb, extension=".png")
 
 
@@ -51,13 +47,13 @@ def write_snapshot(out_dir: str, xml: str, qpos: np.ndarray, camera: str, rgb: n
                    depth: np.ndarray, seg: np.ndarray, geoms: list[dict]) -> None:
     """Write the snapshot files into out_dir (created if missing), each atomically."""
     os.makedirs(out_dir, exist_ok=True)
-    _atomic_write(os.path.join(out_dir, "scene.xml"), xml.encode())
-    _atomic_write(os.path.join(out_dir, "qpos.npy"), _npy_bytes(np.asarray(qpos, np.float64)))
-    _atomic_write(os.path.join(out_dir, "camera.txt"), (camera + "\n").encode())
-    _atomic_write(os.path.join(out_dir, "rgb.png"), _png_bytes(np.asarray(rgb, np.uint8)))
-    _atomic_write(os.path.join(out_dir, "depth.npy"), _npy_bytes(np.asarray(depth, np.float32)))
-    _atomic_write(os.path.join(out_dir, "segmentation.npy"), _npy_bytes(np.asarray(seg, np.int32)))
-    _atomic_write(os.path.join(out_dir, "geoms.json"), json.dumps(geoms, indent=1).encode())
+    atomic_write_bytes(os.path.join(out_dir, "scene.xml"), xml.encode())
+    atomic_write_bytes(os.path.join(out_dir, "qpos.npy"), _npy_bytes(np.asarray(qpos, np.float64)))
+    atomic_write_bytes(os.path.join(out_dir, "camera.txt"), (camera + "\n").encode())
+    atomic_write_bytes(os.path.join(out_dir, "rgb.png"), _png_bytes(np.asarray(rgb, np.uint8)))
+    atomic_write_bytes(os.path.join(out_dir, "depth.npy"), _npy_bytes(np.asarray(depth, np.float32)))
+    atomic_write_bytes(os.path.join(out_dir, "segmentation.npy"), _npy_bytes(np.asarray(seg, np.int32)))
+    atomic_write_bytes(os.path.join(out_dir, "geoms.json"), json.dumps(geoms, indent=1).encode())
 
 
 def _pick_task(suite, task: str):
@@ -77,12 +73,8 @@ def _pick_task(suite, task: str):
 def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_dir: str,
              sim_cfg) -> dict:
     """Run the snapshot and write it; returns a small summary dict."""
-    import jax
-    import mujoco
 
     from ecot_jax.sim.env import make_env
-    from ecot_jax.sim.render import make_renderer
-    from ecot_jax.sim.tasks import SPLITS, get_suite
 
     if split not in SPLITS:
         raise UserError(f"--split {split!r} is not valid; use one of {', '.join(SPLITS)}")

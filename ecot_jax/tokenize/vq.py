@@ -29,9 +29,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import orbax.checkpoint as ocp
+from tqdm import tqdm
 
+from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.config import Config, TokenizerConfig
+from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_json
+from ecot_jax.tokenize.bins import compute_action_stats, normalize
 
 CONFIG_FILE = "vq_config.json"
 PARAMS_DIR = "params"
@@ -348,7 +353,6 @@ class VQTokenizer:
         t0 = time.perf_counter()
         bar = None
         if progress:
-            from tqdm import tqdm
             bar = tqdm(total=cfg.vq_steps, desc="vq", unit="step", dynamic_ncols=True)
         done, metrics, call = 0, {}, 0
         while done < cfg.vq_steps:
@@ -383,7 +387,6 @@ class VQTokenizer:
     # -- persistence -------------------------------------------------------------------
     def save(self, directory: str) -> None:
         """orbax params in `directory/params`, then `vq_config.json` (written last, atomically)."""
-        import orbax.checkpoint as ocp
 
         directory = os.path.abspath(directory)
         os.makedirs(directory, exist_ok=True)
@@ -399,7 +402,6 @@ class VQTokenizer:
     @classmethod
     def load(cls, directory: str) -> "VQTokenizer":
         """Load a directory written by `save` (or by the VQ command)."""
-        import orbax.checkpoint as ocp
 
         directory = os.path.abspath(os.fspath(directory))
         cfg_path = os.path.join(directory, CONFIG_FILE)
@@ -573,8 +575,6 @@ def load_training_chunks(data: str, chunk: int):
     Returns (normalised chunks float32[N, T, A], stats, where the stats came from, successor
     mask bool[N-1] or None for a .npy).
     """
-    from ecot_jax.errors import UserError
-    from ecot_jax.tokenize.bins import compute_action_stats, normalize
 
     if data.endswith(".npy"):
         if not os.path.isfile(data):
@@ -607,7 +607,6 @@ def successor_mask(step_episode) -> np.ndarray:
 
 def _dataset_chunks(path: str, chunk: int):
     """Raw action chunks [N, chunk, 7], stats and successor mask of a dataset dir (data.store)."""
-    from ecot_jax.errors import UserError
 
     try:
         from ecot_jax.data.store import open_dataset
@@ -619,9 +618,6 @@ def _dataset_chunks(path: str, chunk: int):
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    from ecot_jax.errors import UserError
-    from ecot_jax.cli import make_parser, resolve_config
-
     p = make_parser("python -m ecot_jax.tokenize.vq", "Train the residual VQ-VAE action tokenizer and write "
                     "it, metrics.json and action_stats.json to --out.")
     p.add_argument("--data", metavar="DIR_OR_NPY", default=None,
@@ -661,6 +657,4 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    from ecot_jax.cli import main_wrapper
-
     raise SystemExit(main_wrapper(main)())
