@@ -207,7 +207,8 @@ def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}")
     from ecot_jax.fsutil import atomic_write_text
 
     rows = []
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    colours = plt.get_cmap("tab20" if len(runs) > 10 else "tab10")
     for i, run in enumerate(runs):
         pts = [(r["step"], r[metric]) for r in logged_metrics(run) if metric in r]
         if not pts:
@@ -219,13 +220,13 @@ def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}")
                 succ = {s: r["mean"] for s, r in json.load(f)["splits"].items()}
         name = os.path.basename(run.rstrip("/"))
         label = name + (f" ({', '.join(f'{100 * v:.0f}%' for v in succ.values())})" if succ else "")
-        ax.plot(*zip(*pts), "-", color=f"C{i % 10}", label=label)
+        ax.plot(*zip(*pts), "-", color=colours(i % colours.N), lw=1.5, label=label)
         rows.append({"run": run, "name": name, "final_step": pts[-1][0], "final": pts[-1][1],
                      "best": max(v for _, v in pts), "success": succ})
     ax.set_xlabel("step")
     ax.set_ylabel(metric.replace("_", " "))
     ax.set_ylim(0, 1)
-    ax.legend(fontsize=7, title="run (success)", title_fontsize=7)
+    ax.legend(fontsize=7, title="run (success)", title_fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     fig.tight_layout()
     tmp = out + ".tmp.png"
     fig.savefig(tmp, dpi=110)
