@@ -239,8 +239,29 @@ class SweepConfig:
     parallel_runs: int = opt(1, ge=1)
 
 
+class _Serialised:
+    """YAML in and out, checked against the fields' types (Config and RunSpec)."""
+
+    def to_dict(self) -> dict:
+        return _to_plain(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        return _from_plain(cls, d, prefix="")
+
+    @classmethod
+    def from_yaml(cls, text: str):
+        d = yaml.safe_load(text) or {}
+        if not isinstance(d, dict):
+            raise ConfigError(f"{cls.__name__} YAML must be a mapping at the top level, got {type(d).__name__}")
+        return cls.from_dict(d)
+
+
 @dataclass(frozen=True)
-class Config:
+class Config(_Serialised):
     """The whole configuration of one run."""
 
     preset: str = opt("tiny", resume="free")
@@ -254,30 +275,12 @@ class Config:
     eval: EvalConfig = section(EvalConfig, resume="free")
     sweep: SweepConfig = section(SweepConfig, resume="free")
 
-    # -- serialisation ---------------------------------------------------------------
-    def to_dict(self) -> dict:
-        return _to_plain(self)
-
-    def to_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Config":
-        return _from_plain(cls, d, prefix="")
-
-    @classmethod
-    def from_yaml(cls, text: str) -> "Config":
-        d = yaml.safe_load(text) or {}
-        if not isinstance(d, dict):
-            raise ConfigError(f"config YAML must be a mapping at the top level, got {type(d).__name__}")
-        return cls.from_dict(d)
-
     def replace(self, **kw) -> "Config":
         return replace(self, **kw)
 
 
 @dataclass(frozen=True)
-class RunSpec:
+class RunSpec(_Serialised):
     """What a training run's model is, resolved once when the run starts and saved with it
     (RUN/assets/run_spec.yaml), so that no resolved value is written back into the user's
     config: the image size (the dataset's images; `sim.image_size` is the camera's resolution
@@ -289,19 +292,6 @@ class RunSpec:
     text_vocab: int  # the text tokenizer's ids
     vocab_size: int  # the model's embedding rows (text_vocab padded)
     model: ModelConfig
-
-    def to_dict(self) -> dict:
-        return _to_plain(self)
-
-    def to_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
-
-    @classmethod
-    def from_yaml(cls, text: str) -> "RunSpec":
-        d = yaml.safe_load(text)
-        if not isinstance(d, dict):
-            raise ConfigError(f"a run spec must be a mapping, got {type(d).__name__}")
-        return _from_plain(cls, d, prefix="spec.")
 
     @classmethod
     def of_config(cls, cfg: "Config", text_vocab: int, vocab_size: int) -> "RunSpec":
@@ -334,10 +324,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "tiny": {
         "model": dict(preset="tiny", **MODEL_PRESETS["tiny"]),
         "sim": dict(image_size=64),
-        "train": dict(steps=300, batch_size=16, learning_rate=1e-3, warmup_steps=30, log_every=10,
-                      ckpt_every=100),
+        # 9,000 action steps: where the core suite's curve flattens (experiments/RESULTS.md); the
+        # built-in pretrain run takes about 25 minutes on 2 CPU cores, 1,500 of them reasoning steps
+        "train": dict(steps=9000, batch_size=16, learning_rate=1e-3, warmup_steps=30, log_every=50,
+                      ckpt_every=1000),
         "tokenizer": dict(text_vocab=1024, vq_steps=1500, vq_batch=512),
-        "recipe": dict(max_len=448, buckets=(32, 64, 128, 256, 448), think_min=50, think_max=350),
+        "recipe": dict(max_len=448, buckets=(32, 64, 128, 256, 448), think_min=50, think_max=350,
+                       reasoning_steps=1500),
     },
     "small": {
         "model": dict(preset="small", **MODEL_PRESETS["small"]),

@@ -27,21 +27,8 @@ def _umask() -> int:
 
 
 def atomic_write_text(path: str, text: str, fsync: bool = False) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """`text` (UTF-8) into `path`, whole or not at all (fsync: to the disk before the rename)."""
+    atomic_write_bytes(path, text.encode("utf-8"), fsync=fsync)
 
 
 def atomic_write_json(path: str, obj: Any, indent: Optional[int] = None, fsync: bool = False,
@@ -50,7 +37,7 @@ def atomic_write_json(path: str, obj: Any, indent: Optional[int] = None, fsync: 
 
 
 def atomic_write_bytes(path: str, data: bytes, fsync: bool = False) -> None:
-    """`atomic_write_text` for bytes."""
+    """`data` into `path`, whole or not at all: a temporary file beside it, renamed over it."""
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=d)

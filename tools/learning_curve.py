@@ -124,6 +124,7 @@ def learning_curve(run: str, heldout: str | None = None, seeds: int = 10, seed_s
                            progress=progress, batch1_timing=False)
             rec["success"] = {s: r["mean"] for s, r in res["splits"].items()}
             rec["success_stderr"] = {s: r["stderr"] for s, r in res["splits"].items()}
+            rec["success_stderr_tasks"] = {s: r.get("stderr_tasks") for s, r in res["splits"].items()}
             rec["episodes"] = {s: r["episodes"] for s, r in res["splits"].items()}
             # the task is the statistical unit: its success rates, for a clustered standard error
             rec["task_success"] = {s: {t: v["successes"] / max(v["trials"], 1) for t, v in r["tasks"].items()}
@@ -151,11 +152,11 @@ def curve_markdown(curve: dict) -> str:
              f"({curve['teacher_forced_source']}, {curve['samples']} samples); success on seeds "
              f"{curve['seed_start']}..{curve['seed_start'] + curve['seeds'] - 1}", "",
              "| step | stage | first action token | all action tokens | loss | "
-             + " | ".join(f"success {s} (%)" for s in splits) + " |",
+             + " | ".join(f"success {s} (%, s.e. over tasks)" for s in splits) + " |",
              "|---|---|---|---|---|" + "---|" * len(splits)]
     for r in curve["records"]:
-        cells = [f"{100 * r['success'][s]:.1f} ± {100 * r['success_stderr'][s]:.1f}" if s in r.get("success", {})
-                 else "-" for s in splits]
+        cells = [f"{100 * r['success'][s]:.1f} ± {100 * (r.get('success_stderr_tasks', {}).get(s) or r['success_stderr'][s]):.1f}"
+                 if s in r.get("success", {}) else "-" for s in splits]
         lines.append(f"| {r['step']} | {r['stage']} | {r.get('tf_action_acc_l0', math.nan):.3f} | "
                      f"{r.get('tf_action_acc', math.nan):.3f} | {r.get('tf_loss', math.nan):.3f} | "
                      + " | ".join(cells) + " |")
@@ -186,10 +187,12 @@ def plot_curve(curve: dict, path: str) -> None:
     ax1.legend(fontsize=8)
     for i, s in enumerate(sorted({s for r in recs for s in r.get("success", {})})):
         pts = [r for r in recs if s in r.get("success", {})]
+        # error bars: the standard error over tasks (outcomes cluster by task), else over episodes
+        err = [r.get("success_stderr_tasks", {}).get(s) or r["success_stderr"][s] for r in pts]
         ax2.errorbar([r["step"] for r in pts], [100 * r["success"][s] for r in pts],
-                     yerr=[100 * r["success_stderr"][s] for r in pts], fmt="o-", color=f"C{i}", label=s, capsize=3)
+                     yerr=[100 * e for e in err], fmt="o-", color=f"C{i}", label=s, capsize=3)
     ax2.set_xlabel("step")
-    ax2.set_ylabel(f"success % ({curve['seeds']} seeds per task)")
+    ax2.set_ylabel(f"success % ({curve['seeds']} seeds per task; s.e. over tasks)")
     ax2.set_ylim(0, 100)
     ax2.legend(fontsize=8)
     fig.suptitle(f"{os.path.basename(curve['run'].rstrip('/'))}: {curve['recipe']} ({curve['mode']})", fontsize=10)

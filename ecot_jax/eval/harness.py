@@ -103,40 +103,31 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     sample = None  # (the first image [1, H, W, 3], its instruction): what batch-1 timing decides on
     carry = policy.start(runner, state) if uses_state else None
     while t < sim_cfg.max_steps:
-        if uses_state:
-            # a frame at each decision; the closed-loop expert's every EXPERT_FRAME_EVERY steps
+        if uses_state:  # the experts read the state; a frame at each decision (the closed loop's: every 10 steps)
             if video and t % max(chunk, EXPERT_FRAME_EVERY) == 0:
                 frames.append(np.asarray(runner.render(state)[:video]))
                 overlays.append([""] * min(video, b))
                 frame_steps.append(t)
-            rng, k = jax.random.split(rng)
-            if ready_s is None:
-                jax.block_until_ready(state)
-                ready_s = time.perf_counter() - t_enter
-                if on_ready is not None:
-                    on_ready()
-            t0 = time.perf_counter()
-            carry, out = policy.act_state(runner, carry, state, k)
-            jax.block_until_ready(out.actions)
-            dt = time.perf_counter() - t0
-            acts = jnp.asarray(out.actions)
-            info = out.info
+            inputs = state
         else:
-            images = runner.render(state)
-            rng, k = jax.random.split(rng)
-            if ready_s is None:
-                jax.block_until_ready(images)
-                ready_s = time.perf_counter() - t_enter
-                if on_ready is not None:
-                    on_ready()
-            t0 = time.perf_counter()
+            inputs = images = runner.render(state)
+        rng, k = jax.random.split(rng)
+        if ready_s is None:
+            jax.block_until_ready(inputs)
+            ready_s = time.perf_counter() - t_enter
+            if on_ready is not None:
+                on_ready()
+        t0 = time.perf_counter()
+        if uses_state:
+            carry, out = policy.act_state(runner, carry, state, k)
+        else:
             out = policy(images, instructions, k)
-            jax.block_until_ready(out.actions)
-            dt = time.perf_counter() - t0
-            if sample is None:
-                sample = (np.asarray(images[:1]), instructions[0])
-            acts = jnp.asarray(out.actions)
-            info = out.info
+        jax.block_until_ready(out.actions)
+        dt = time.perf_counter() - t0
+        if not uses_state and sample is None:
+            sample = (np.asarray(images[:1]), instructions[0])
+        acts = jnp.asarray(out.actions)
+        info = out.info
         if decisions == 0:
             first_call_s = dt
         else:

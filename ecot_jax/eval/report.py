@@ -34,12 +34,23 @@ def tally(per_task: dict, task_names: list[str], success) -> None:
 
 
 def split_summary(per_task: dict) -> dict:
-    """A split's record from its per-task tallies: mean and standard error over its episodes."""
+    """A split's record from its per-task tallies: the mean over its episodes, its binomial
+    standard error over episodes (`stderr`), and `stderr_tasks`, the standard error of the mean
+    of the tasks' success rates (outcomes cluster by task: with many tasks, the task is the
+    statistical unit; None with one task)."""
     succ = sum(r["successes"] for r in per_task.values())
     trials = sum(r["trials"] for r in per_task.values())
     m = succ / max(trials, 1)
-    return {"mean": m, "stderr": math.sqrt(m * (1 - m) / max(trials, 1)), "episodes": trials,
-            "tasks": dict(sorted(per_task.items()))}
+    return {"mean": m, "stderr": math.sqrt(m * (1 - m) / max(trials, 1)), "stderr_tasks": task_stderr(per_task),
+            "episodes": trials, "tasks": dict(sorted(per_task.items()))}
+
+
+def task_stderr(per_task: dict) -> Optional[float]:
+    """The standard error of the mean of the tasks' success rates (None for fewer than 2 tasks)."""
+    rates = [r["successes"] / r["trials"] for r in per_task.values() if r["trials"]]
+    if len(rates) < 2:
+        return None
+    return float(np.std(rates, ddof=1) / math.sqrt(len(rates)))
 
 
 def merge_results(parts: list[dict], wall: float) -> dict:
@@ -102,9 +113,11 @@ def write_results(out: str, results: dict) -> None:
                   f"mode {results['mode']}); {seeds}", ""]
     else:
         lines += [f"policy {results.get('policy')}; {seeds}", ""]
-    lines += ["| split | success % | s.e. | episodes |", "|---|---|---|---|"]
+    lines += ["| split | success % | s.e. (episodes) | s.e. (tasks) | episodes |", "|---|---|---|---|---|"]
     for split, r in results["splits"].items():
-        lines.append(f"| {split} | {100 * r['mean']:.1f} | {100 * r['stderr']:.1f} | {r['episodes']} |")
+        se_t = r.get("stderr_tasks")
+        lines.append(f"| {split} | {100 * r['mean']:.1f} | {100 * r['stderr']:.1f} | "
+                     f"{'-' if se_t is None else f'{100 * se_t:.1f}'} | {r['episodes']} |")
     lines += ["", "| task | " + " | ".join(results["splits"]) + " |", "|---|" + "---|" * len(results["splits"])]
     tasks = sorted({t for r in results["splits"].values() for t in r["tasks"]})
     for t in tasks:
