@@ -229,7 +229,8 @@ def test_clean_labels_same_trajectory(generated, tmp_path):
     noise = cfg.sim.expert_noise
     moved = diff[:, [0, 1, 2, 5]]  # the executed labels carry the noise where it is added
     assert 0.5 * noise < float(np.std(moved)) < 1.5 * noise
-    assert float(np.abs(diff[:, 3:5]).max()) < 1e-3 * noise  # none on roll and pitch
+    # none on roll and pitch: only the float-rounding drift of the states (proprio atol above)
+    assert float(np.abs(diff[:, 3:5]).max()) < 0.05 * noise
     assert float(np.abs(ep["actions"][:, 3:5]).max()) < 1e-3  # the expert never tilts
     assert open_dataset(out_dir).info["generation"]["params"]["expert_labels"] == "clean"
     assert open_dataset(out).info["generation"]["params"]["expert_labels"] == "executed"

@@ -227,7 +227,7 @@ def test_bad_config_and_inputs_raise_clear_errors(f32):
     with pytest.raises(ConfigError, match="remat"):
         init_params(jax.random.PRNGKey(0), preset_model_config("tiny", remat="most"), VOCAB, IMAGE)
     with pytest.raises(ConfigError, match="patch"):
-        init_params(jax.random.PRNGKey(0), preset_model_config("tiny"), VOCAB, 40)
+        init_params(jax.random.PRNGKey(0), preset_model_config("tiny"), VOCAB, 36)  # patch 8 or 16 does not divide 36
     with pytest.raises(ValueError, match="images"):
         VLA(f32["cfg"], VOCAB, IMAGE).apply(f32["params"], f32["images"][:, :16, :16], f32["tokens"])
 
