@@ -24,14 +24,34 @@ from ecot_jax.workers import die_with_parent_if_asked
 log = logging.getLogger("ecot_jax")
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A StreamHandler on whatever `sys.stderr` is when a record is written, not the stream it
+    was made with (a caller, pytest among them, may swap and close stderr)."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):  # StreamHandler.__init__ / setStream assign it: always sys.stderr
+        pass
+
+
 def setup_logging(level: int = logging.INFO) -> None:
     """Timestamped logging to stderr (process 0 only in multi-process runs)."""
     root = logging.getLogger()
     if getattr(root, "_ecot_configured", False):
         return
     pid = os.environ.get("ECOT_PROCESS_ID") or os.environ.get("JAX_PROCESS_ID") or "0"
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname).1s %(name)s: %(message)s", "%H:%M:%S"))
+    # a command's logging is ours alone: absl calls logging.basicConfig() the first time a
+    # library logs through it (orbax does at import), which would print every line twice
+    for h in list(root.handlers):
+        root.removeHandler(h)
     root.addHandler(handler)
     root.setLevel(level if pid == "0" else logging.WARNING)
     root._ecot_configured = True  # type: ignore[attr-defined]

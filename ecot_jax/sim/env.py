@@ -28,6 +28,7 @@ lax.scan / vmap in callers); the batched methods are jitted vmaps of them.
 from __future__ import annotations
 
 import contextlib
+import io
 import logging
 import math
 from typing import Any, Callable, NamedTuple, Optional
@@ -36,7 +37,11 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# mujoco-mjx 4.2 prints "Failed to import warp: ..." to stdout at import when its optional Warp
+# backend is not installed; ecot_jax uses MJX's JAX backend, and the CLIs' stdout stays theirs
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from ecot_jax.config import SimConfig, control_substeps
 from ecot_jax.sim import predicates
