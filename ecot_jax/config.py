@@ -26,6 +26,11 @@ import yaml
 from ecot_jax.errors import ConfigError
 
 SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
+# the names some keys take (model.layers maps them to dtypes and jax.checkpoint policies)
+DTYPE_NAMES = ("float32", "bfloat16", "float16")
+REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
+ATTENTION_IMPLS = ("auto", "xla", "cudnn")
+STEMS = ("patch", "conv")
 
 
 # --------------------------------------------------------------------------------------
@@ -135,7 +140,7 @@ class ModelConfig:
 
     preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
     patch: int = opt(16, ge=1)
-    stem: str = "patch"  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
+    stem: str = opt("patch", choices=STEMS)  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
     # random-crop augmentation: the crop's share of the image area in training (resized back;
     # inference takes the centred crop of the same size); 1 = off, OpenVLA / MiniVLA use 0.9
     crop_scale: float = opt(1.0, within=(0.05, 1.0, True))
@@ -150,11 +155,11 @@ class ModelConfig:
     mlp: int = opt(128, ge=1)
     rope_theta: float = 10000.0
     tied_embeddings: bool = True
-    dtype: str = "auto"  # compute dtype (auto: float32 on a CPU, bfloat16 on accelerators); parameters stay float32
-    param_dtype: str = "float32"
-    remat: str = opt("none", resume="free")  # none | full | save_dots | save_dots_attn | save_attn_out
+    dtype: str = opt("auto", choices=("auto",) + DTYPE_NAMES)  # compute dtype (auto: float32 on a CPU, bfloat16 on accelerators); parameters stay float32
+    param_dtype: str = opt("float32", choices=DTYPE_NAMES)
+    remat: str = opt("none", choices=REMAT_POLICIES, resume="free")  # none | full | save_dots | save_dots_attn | save_attn_out
     scan_layers: bool = True
-    attention: str = opt("auto", resume="free")  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
+    attention: str = opt("auto", choices=ATTENTION_IMPLS, resume="free")  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
     init_from: Optional[str] = opt(None, resume="free")  # local HF Qwen2 checkpoint dir to load the LM from
     norm_eps: float = 1e-6  # RMSNorm epsilon (Qwen2's rms_norm_eps)
     decode_unroll: bool = opt(True, resume="free")  # unroll the layer scan inside the KV-cache decode step (speed)
@@ -166,10 +171,10 @@ class RecipeConfig:
 
     name: str = "vla"  # vla | ecot | pretrain | cotrain | dropout | scaffold | thinking
     reasoning_steps: Optional[int] = None  # pretrain stage-1 steps; None -> train.steps // 2
-    cotrain_prob: float = 0.5  # probability that a cotrain sample is reasoning-only
+    cotrain_prob: float = opt(0.5, within=(0.0, 1.0, True))  # probability that a cotrain sample is reasoning-only
     think_min: int = opt(50, ge=0)
     think_max: int = 350
-    max_len: int = opt(512, ge=1)  # longest token sequence (after the image); longer is truncated
+    max_len: int = opt(512, ge=11, why="room for a prompt and the 7 action tokens")  # longest token sequence (after the image); longer is truncated
     buckets: tuple[int, ...] = opt((32, 64, 128, 256, 512), resume="free")  # padded sequence lengths
 
 
@@ -485,22 +490,41 @@ def check_values(cfg: Config) -> None:
     """Raise `ConfigError` naming the first key whose value is out of range or not a valid choice
     (each field's `opt` metadata: bounds, choices), then the keys that depend on each other.
 
-    Run on every loaded config, so a bad `--set` fails before any data is generated or any
-    program compiled; the model's sizes and the recipe's knobs are checked where they are
-    built (`model.layers.validate_model_config`, `recipes.validate_recipe_config`) and the mesh's
-    sizes against the devices there are (`parallel.resolve_mesh_shape`).
+    Run on every loaded config (and by `sweep --dry-run` on every run's), so a bad `--set`
+    fails before any data is generated, anything written or any program compiled. What needs
+    more than the config is checked as early as it can be: the recipe's name against the
+    recipes (`recipes.check_recipe_name`), the mesh against the devices there are
+    (`parallel.resolve_mesh_shape`, at the start of training), the image size against the
+    dataset's images, and a `model.init_from` checkpoint's sizes once its config.json is read.
     """
-    values = flatten(cfg.to_dict())
+    check_fields(cfg)
+    parse_splits(cfg.eval.split)
+    if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
+        raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
+                          f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
+    control_substeps(cfg.sim)
+    check_model_sizes(cfg.model)
+    check_recipe_knobs(cfg.recipe)
+    check_mesh_sizes(cfg.train.mesh)
+
+
+def check_fields(obj: Any, prefix: str = "") -> None:
+    """Check the values of `obj` (a Config or one of its sections) against their fields' `opt`
+    metadata; raise `ConfigError` naming the first bad key (`prefix`: the section's dotted name,
+    e.g. "model.")."""
+    values = flatten(_to_plain(obj), prefix)
     for key, v in values.items():  # every bound check below would pass NaN
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"{key}={v!r} must be a finite number")
-    for key, md in _KEY_SPECS.items():
+    for key, md in key_specs(type(obj), prefix).items():
         v = values[key]
+        if v is None:  # an Optional key left unset (bounds apply to set values)
+            continue
+        why = f" ({md['why']})" if "why" in md else ""
         if "le" in md and v > md["le"]:
-            why = f" ({md['why']})" if "why" in md else ""
             raise ConfigError(f"{key}={v!r} must be <= {md['le']}{why}")
         if "ge" in md and v < md["ge"]:
-            raise ConfigError(f"{key}={v!r} must be >= {md['ge']}")
+            raise ConfigError(f"{key}={v!r} must be >= {md['ge']}{why}")
         if "gt" in md and not v > md["gt"]:
             raise ConfigError(f"{key}={v!r} must be > {md['gt']}")
         if "within" in md:
@@ -510,11 +534,56 @@ def check_values(cfg: Config) -> None:
         if "choices" in md and v not in md["choices"]:
             valid = md["choices"]
             raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
-    parse_splits(cfg.eval.split)
-    if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
-        raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
-                          f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
-    control_substeps(cfg.sim)
+
+
+def check_recipe_knobs(r: "RecipeConfig") -> None:
+    """The recipe section's values and the keys in it that depend on each other."""
+    check_fields(r, "recipe.")
+    if r.think_max < r.think_min:
+        raise ConfigError(f"recipe.think_max={r.think_max} must be >= recipe.think_min={r.think_min}")
+    if r.reasoning_steps is not None and r.reasoning_steps < 0:
+        raise ConfigError(f"recipe.reasoning_steps={r.reasoning_steps} must be >= 0 (or null: train.steps // 2)")
+    if not r.buckets or any(int(b) < 1 for b in r.buckets):
+        raise ConfigError(f"recipe.buckets={list(r.buckets)} must be one or more positive lengths")
+
+
+def check_model_sizes(m: "ModelConfig") -> None:
+    """The model keys that depend on each other: heads divide widths, rotary needs an even head
+    size, the conv stem halves the image per layer (and each key's own bounds and choices).
+    Raise `ConfigError` naming the keys."""
+    check_fields(m, "model.")
+    for name in ("patch", "vit_width", "vit_depth", "vit_heads", "vit_mlp", "width", "depth", "heads",
+                 "kv_heads", "mlp"):
+        if getattr(m, name) <= 0:
+            raise ConfigError(f"model.{name}={getattr(m, name)} must be positive")
+    if m.width % m.heads:
+        raise ConfigError(f"model.width={m.width} is not divisible by model.heads={m.heads}")
+    if (m.width // m.heads) % 2:
+        raise ConfigError(f"the head size model.width/model.heads = {m.width}/{m.heads} = {m.width // m.heads} "
+                          f"must be even (rotary positions rotate pairs of channels)")
+    if m.heads % m.kv_heads:
+        raise ConfigError(f"model.heads={m.heads} is not divisible by model.kv_heads={m.kv_heads}")
+    if m.vit_width % m.vit_heads:
+        raise ConfigError(f"model.vit_width={m.vit_width} is not divisible by model.vit_heads={m.vit_heads}")
+    if m.stem == "conv" and (m.patch < 2 or m.patch & (m.patch - 1)):
+        raise ConfigError(f"model.stem=conv halves the image once per layer: model.patch={m.patch} must be a "
+                          f"power of 2 (2, 4, 8, 16, ...)")
+    if m.attention == "cudnn" and m.dtype not in ("auto", "bfloat16", "float16"):
+        raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {m.dtype}")
+
+
+MESH_AXES = ("data", "fsdp", "tensor")
+
+
+def check_mesh_sizes(mesh: "MeshConfig") -> None:
+    """The mesh sizes' own rules (the device count is checked where the mesh is made)."""
+    sizes = [mesh.data, mesh.fsdp, mesh.tensor]
+    for name, v in zip(MESH_AXES, sizes):
+        if v == 0 or v < -1:
+            raise ConfigError(f"train.mesh.{name}={v}: mesh sizes must be positive or -1 (all remaining devices)")
+    if sizes.count(-1) > 1:
+        raise ConfigError(f"train.mesh: at most one of data/fsdp/tensor may be -1, got "
+                          f"{dict(zip(MESH_AXES, sizes))}")
 
 
 def control_substeps(sim: SimConfig) -> int:

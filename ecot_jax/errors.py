@@ -5,8 +5,9 @@ bad input; the command line (`cli.main_wrapper`) prints any of them as one line 
     ConfigError     a config value, key or file (config, --set, a preset or suite name)
     DatasetError    a dataset directory that cannot be read: incomplete, damaged, another format
     LayoutError     a sample that cannot be laid out under the recipe's settings (recipe.max_len)
+    RunError        a training run's directory that cannot be used: damaged assets or checkpoints
 
-The last three are also ValueErrors, so library callers may catch them as such.
+The last four are also ValueErrors, so library callers may catch them as such.
 """
 
 from __future__ import annotations
@@ -26,3 +27,8 @@ class DatasetError(UserError, ValueError):
 
 class LayoutError(UserError, ValueError):
     """A sample cannot be laid out under the recipe's settings (recipe.max_len too short)."""
+
+
+class RunError(UserError, ValueError):
+    """A training run's directory (its assets/ or checkpoints/) that cannot be used: a file that is
+    garbled or of the wrong structure, or no checkpoint step that can be restored."""

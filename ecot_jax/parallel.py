@@ -11,16 +11,22 @@ The one place that knows how arrays are laid out over devices:
 - `host_local_to_global(batch, mesh)`: process-local numpy batches -> global `jax.Array`s
   sharded over ("data", "fsdp") along the leading axis.
 - `maybe_initialize_distributed(...)`: `jax.distributed.initialize` from flags or the usual
-  cluster environment variables (SLURM, OpenMPI, TPU pods are detected by JAX itself).
+  cluster environment variables (SLURM, OpenMPI, TPU pods are detected by JAX itself), within
+  `init_timeout` seconds (--init-timeout) or a one-line error.
 - `device_name()`: the string that results and benchmarks record as the device they ran on.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import math
 import os
+import socket
+import sys
+import threading
+import time
 from typing import Any, Optional, Sequence
 
 import flax.linen as nn
@@ -231,15 +237,103 @@ def process_count() -> int:
 
 _CLUSTER_ENV = ("SLURM_JOB_ID", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES", "MEGASCALE_COORDINATOR_ADDRESS")
 
+DEFAULT_INIT_TIMEOUT = 120.0  # seconds every process waits for the others at a multi-process start
+_JAX_TIMEOUT_GRACE = 10  # jax's own deadline lies this much later: the watchdog's message comes first
+
+
+def parse_coordinator(address: str) -> tuple[str, int]:
+    """--coordinator HOST:PORT (an IPv6 host in brackets, [::1]:23456) -> (host, port); a
+    ConfigError naming what is wrong with it."""
+    host, sep, port = address.rpartition(":")
+    if not sep or not host:
+        raise ConfigError(f"--coordinator {address!r} must be HOST:PORT, e.g. 10.0.0.1:23456")
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(f"--coordinator {address!r}: the port {port!r} must be a number in 1..65535 "
+                          f"(HOST:PORT, e.g. 10.0.0.1:23456)")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        raise ConfigError(f"--coordinator {address!r}: write an IPv6 host in brackets, e.g. [{host}]:{port}")
+    return host, int(port)
+
+
+def wait_for_coordinator(address: str, timeout: float, process_id: int, num_processes: int) -> None:
+    """A process other than 0: retry a plain TCP connection to the coordinator `address` until it
+    accepts or `timeout` seconds pass, then a one-line UserError (jax.distributed would wait its
+    own timeout and abort the process with a C++ stack trace)."""
+    host, port = parse_coordinator(address)
+    deadline = time.monotonic() + timeout
+    last = "no answer"
+    while True:
+        left = deadline - time.monotonic()
+        try:
+            with socket.create_connection((host, port), timeout=max(0.1, min(2.0, left))):
+                return
+        except socket.gaierror as e:
+            raise UserError(f"--coordinator {address}: cannot resolve the host {host!r} ({e.strerror or e}); "
+                            f"check the address") from None
+        except OSError as e:
+            last = (e.strerror or type(e).__name__).lower()
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        time.sleep(min(0.5, left))
+    raise UserError(f"cannot reach the coordinator {address} within {timeout:g} s (process {process_id} of "
+                    f"{num_processes}; last try: {last}): start process 0 first, check the address, or raise "
+                    f"--init-timeout")
+
+
+def check_coordinator_port(address: str) -> None:
+    """Process 0 runs the coordinator on the port of `address`: a one-line UserError when it is
+    taken (jax.distributed would abort the process) or needs privileges."""
+    _, port = parse_coordinator(address)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("", port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise UserError(f"--coordinator {address}: port {port} is in use on this machine, where process 0 "
+                                f"runs the coordinator: choose a free port for every process, or stop the "
+                                f"process that holds it") from None
+            if e.errno == errno.EACCES:
+                raise UserError(f"--coordinator {address}: port {port} needs privileges to listen on; choose a "
+                                f"port above 1023") from None
+            log.debug("coordinator port %d: bind check inconclusive (%s)", port, e)
+
+
+def _start_watchdog(seconds: float, message: str) -> threading.Timer:
+    """After `seconds`, print `message` as the CLI prints a user error and exit with code 2: a
+    jax.distributed start that times out terminates the process from C++ (no Python exception),
+    after a stack trace; this ends it first, with one line. Cancel it once the start returned."""
+
+    def fire():
+        logging.shutdown()
+        sys.stderr.write(f"error: {message}\n")
+        sys.stderr.flush()
+        os._exit(2)
+
+    t = threading.Timer(seconds, fire)
+    t.daemon = True
+    t.start()
+    return t
+
 
 def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processes: Optional[int] = None,
                                  process_id: Optional[int] = None, local_device_ids: Optional[str] = None,
-                                 ) -> bool:
+                                 init_timeout: float = DEFAULT_INIT_TIMEOUT) -> bool:
     """Call `jax.distributed.initialize` when flags or cluster variables ask for several processes.
 
     Flags win over the environment; the variables ECOT_COORDINATOR, ECOT_NUM_PROCESSES and
     ECOT_PROCESS_ID (set by tools/launch_local.py) come next; SLURM / Open MPI / TPU pod
     variables are left to JAX's own cluster detection. Returns True when initialised.
+
+    Every process waits at most `init_timeout` seconds (--init-timeout) for the others: a
+    process other than 0 first checks that the coordinator's HOST:PORT accepts connections
+    (`wait_for_coordinator`), process 0 that its port is free; a start that still does not
+    complete in time ends the process with a one-line error and exit code 2. Bad settings (an
+    address without a valid port, a process id outside 0..N-1, one of the three missing) are
+    ConfigErrors.
     """
     env = os.environ
     coordinator = coordinator or env.get("ECOT_COORDINATOR") or env.get("JAX_COORDINATOR_ADDRESS")
@@ -254,15 +348,18 @@ def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processe
         num_processes = env_int("ECOT_NUM_PROCESSES")
     if process_id is None and env.get("ECOT_PROCESS_ID"):
         process_id = env_int("ECOT_PROCESS_ID")
+    if not (isinstance(init_timeout, (int, float)) and math.isfinite(init_timeout) and init_timeout > 0):
+        raise ConfigError(f"--init-timeout {init_timeout} must be a positive number of seconds")
     if num_processes is not None and num_processes < 1:
         raise ConfigError(f"--num-processes {num_processes} must be >= 1")
-    if process_id is not None and not 0 <= process_id < (num_processes or 1):
-        raise ConfigError(f"--process-id {process_id} must lie in 0..{(num_processes or 1) - 1} "
+    if process_id is not None and num_processes is None:
+        raise ConfigError(f"--process-id {process_id} needs --num-processes N (the number of processes; with "
+                          f"--coordinator HOST:PORT)")
+    if process_id is not None and not 0 <= process_id < num_processes:
+        raise ConfigError(f"--process-id {process_id} must lie in 0..{num_processes - 1} "
                           f"(--num-processes {num_processes})")
     if coordinator is not None:
-        host, _, port = coordinator.rpartition(":")
-        if not host or not port.isdigit():
-            raise ConfigError(f"--coordinator {coordinator!r} must be HOST:PORT, e.g. 10.0.0.1:23456")
+        parse_coordinator(coordinator)
     explicit = coordinator is not None or (num_processes or 1) > 1
     cluster = any(k in env for k in _CLUSTER_ENV) and env.get("ECOT_NO_DISTRIBUTED") != "1"
     if not explicit and not cluster:
@@ -282,9 +379,35 @@ def maybe_initialize_distributed(coordinator: Optional[str] = None, num_processe
         raise ConfigError("multi-process run needs --coordinator, --num-processes and --process-id "
                           "(or ECOT_COORDINATOR / ECOT_NUM_PROCESSES / ECOT_PROCESS_ID); got "
                           f"coordinator={coordinator}, num_processes={num_processes}, process_id={process_id}")
+    t0 = time.monotonic()
+    if explicit:
+        if process_id == 0:
+            check_coordinator_port(coordinator)
+            late = (f"the other processes did not all connect to the coordinator {coordinator} within "
+                    f"{init_timeout:g} s (process 0 of {num_processes}): start processes 1..{num_processes - 1} with "
+                    f"--coordinator {coordinator} --num-processes {num_processes}, or raise --init-timeout")
+        else:
+            log.info("process %d of %d: waiting up to %g s for the coordinator %s", process_id, num_processes,
+                     init_timeout, coordinator)
+            wait_for_coordinator(coordinator, init_timeout, process_id, num_processes)
+            late = (f"the processes did not all connect to the coordinator {coordinator} within {init_timeout:g} s "
+                    f"(process {process_id} of {num_processes}): start every process 0..{num_processes - 1} with the "
+                    f"same --coordinator and --num-processes, or raise --init-timeout")
+    else:
+        late = (f"jax.distributed did not start within {init_timeout:g} s (the cluster's variables: "
+                f"{', '.join(k for k in _CLUSTER_ENV if k in env)}): check that every process of the job started, "
+                f"or raise --init-timeout")
     if (env.get("JAX_PLATFORMS") or "").startswith("cpu") or env.get("ECOT_CPU_COLLECTIVES") == "1":
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(**kwargs)
+    left = max(1.0, init_timeout - (time.monotonic() - t0))
+    watchdog = _start_watchdog(left, late)
+    try:
+        jax.distributed.initialize(**kwargs, initialization_timeout=int(math.ceil(left)) + _JAX_TIMEOUT_GRACE)
+    except jax.errors.JaxRuntimeError as e:
+        raise UserError(f"jax.distributed could not start ({' '.join(str(e).split())[:300]}); check --coordinator, "
+                        f"--num-processes and --process-id of every process") from None
+    finally:
+        watchdog.cancel()
     log.info("jax.distributed: process %d of %d, %d local / %d global devices", jax.process_index(),
              jax.process_count(), jax.local_device_count(), jax.device_count())
     return True
@@ -308,6 +431,15 @@ def barrier(name: str) -> None:
     """Every process waits here until all have arrived."""
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices(name)
+
+
+def all_processes_agree(ok: bool) -> bool:
+    """True when `ok` holds on every process (one process: `ok` itself), so that the processes
+    take the same branch (e.g. which checkpoint step to restore) instead of hanging apart."""
+    if jax.process_count() == 1:
+        return bool(ok)
+    flags = np.asarray(multihost_utils.process_allgather(jnp.asarray(int(bool(ok)), jnp.int32)))
+    return bool(flags.all())
 
 
 def bucket_sync(local_len: int) -> int:

@@ -51,7 +51,7 @@ from typing import Any, Callable, NamedTuple, Optional, Sequence
 import numpy as np
 
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
-from ecot_jax.config import RecipeConfig
+from ecot_jax.config import RecipeConfig, check_recipe_knobs
 from ecot_jax.data import schema
 from ecot_jax.errors import ConfigError, LayoutError, UserError
 from ecot_jax.fsutil import atomic_write_json
@@ -103,18 +103,7 @@ def check_recipe_name(name: str) -> str:
 def validate_recipe_config(cfg: RecipeConfig) -> RecipeConfig:
     """Check the recipe section's values; raise ConfigError naming the bad one."""
     check_recipe_name(cfg.name)
-    if not 0.0 <= cfg.cotrain_prob <= 1.0:
-        raise ConfigError(f"recipe.cotrain_prob must be in [0, 1], got {cfg.cotrain_prob}")
-    if cfg.think_min < 0 or cfg.think_max < cfg.think_min:
-        raise ConfigError(f"recipe.think_min/think_max must satisfy 0 <= think_min <= think_max, got "
-                          f"{cfg.think_min}, {cfg.think_max}")
-    if cfg.max_len < NUM_ACTION_TOKENS + 4:
-        raise ConfigError(f"recipe.max_len={cfg.max_len} is too short for a prompt and "
-                          f"{NUM_ACTION_TOKENS} actions; use at least 32")
-    if not cfg.buckets or any(int(b) < 1 for b in cfg.buckets):
-        raise ConfigError(f"recipe.buckets must be positive lengths, got {list(cfg.buckets)}")
-    if cfg.reasoning_steps is not None and cfg.reasoning_steps < 0:
-        raise ConfigError(f"recipe.reasoning_steps must be >= 0 or None, got {cfg.reasoning_steps}")
+    check_recipe_knobs(cfg)
     return cfg
 
 
@@ -538,7 +527,7 @@ def format_layout(layout: Layout, tokenizer, colour: bool = False) -> str:
 
 
 def _load_tokenizer(args, ds, cfg):
-    trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"))
+    trained, _ = tokenizer_cache_paths(cfg, os.path.join(args.data, "tokenizers"), ds)
     path = args.tokenizer or trained
     if args.tokenizer or os.path.isfile(os.path.join(path, "tokenizer.json")) or cfg.tokenizer.text_path:
         what = "--tokenizer" if args.tokenizer else "tokenizer.text_path" if cfg.tokenizer.text_path else "tokenizer"
@@ -558,8 +547,8 @@ def _action_codes_fn(args, ds, tokenizer, cfg):
 
 
     cache = os.path.join(args.data, "tokenizers")
-    _, vq_dir = tokenizer_cache_paths(cfg, cache)
-    path = action_codes_path(cfg, cache, vq_dir) if vq_dir else ""
+    _, vq_dir = tokenizer_cache_paths(cfg, cache, ds)
+    path = action_codes_path(cfg, cache, vq_dir, ds) if vq_dir else ""
     if vq_dir and not os.path.isfile(path):
         log.warning("no VQ action tokenizer for these settings in %s yet (training fits it): showing each "
                     "step's action as 7 bin codes instead of the VQ's codes", vq_dir)

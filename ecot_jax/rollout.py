@@ -68,7 +68,7 @@ from ecot_jax.eval.policy import (POLICIES, STATE_POLICIES, CheckpointPolicy, No
 from ecot_jax.eval.report import (EXPERT_BATCH1, SAMPLE_FILE, load_sample, merge_results, save_sample, split_summary,
                                   tally, write_results, write_videos)
 from ecot_jax.parallel import device_name
-from ecot_jax.runs import latest_run, split_checkpoint
+from ecot_jax.runs import intact_checkpoint, latest_run, read_run_config, split_checkpoint
 from ecot_jax.sim.tasks import get_suite
 from ecot_jax.workers import SLOTS_ENV, CompileSlots, run_all, shared_device_env, task_groups
 
@@ -125,6 +125,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
         if len(groups) > 1:
             if policy_kind == "expert-chunk":  # fit the dataset's tokenizer here once, not in each worker
                 expert_chunk_policy(cfg, ckpt, cfg.data.path)
+            if policy_kind == "checkpoint":  # a damaged run or step: one error or warning here, not one per worker
+                ckpt = intact_checkpoint(ckpt)
             return _evaluate_parallel(cfg, groups, policy_kind, ckpt, out, batch1_timing, resume)
     ckpt_info: dict = {"checkpoint": None, "step": None, "recipe": None, "mode": None}
     policy = policy or make_policy(policy_kind, cfg, ckpt)
@@ -472,8 +474,10 @@ def main(argv=None):
         if args.policy == "checkpoint":
             args.checkpoint = args.checkpoint or latest_run()
         if args.checkpoint is not None:
-            cfg_file = os.path.join(split_checkpoint(args.checkpoint)[0], "assets", "config.yaml")
+            run_dir = split_checkpoint(args.checkpoint)[0]
+            cfg_file = os.path.join(run_dir, "assets", "config.yaml")
             if args.config is None and os.path.exists(cfg_file):
+                read_run_config(run_dir, f"--checkpoint {args.checkpoint}")  # a damaged one: RunError naming it
                 args.config = cfg_file
     # with no checkpoint to evaluate, `evaluate` names a bad argument, then the missing run
     cfg = resolve_config(args, extra, echo=args.policy != "checkpoint" or args.checkpoint is not None)

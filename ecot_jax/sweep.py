@@ -117,6 +117,16 @@ def _safe_name(name: str) -> str:
     return re.sub(f"[^{_NAME_CHARS}]+", "-", name).strip("-.") or "run"
 
 
+def check_name(name: str, where: str, what: str, folder: str) -> str:
+    """`name`, which becomes a directory in `folder` (as errors describe it): a UserError naming
+    it and what is valid when it would leave that folder or is not one plain directory name (a
+    '/', '..', an absolute path, a leading '.' or '-', other characters than _NAME_CHARS)."""
+    if not _NAME_OK.match(name) or ".." in name:
+        raise UserError(f"{where}: {what} {name!r} is not a plain directory name inside {folder}; use letters, "
+                        f"digits and _ . , : = + - (no '/', '..' or absolute path), starting with a letter or digit")
+    return name
+
+
 def load_plan(path: str) -> dict:
     """Parse an experiment file into {name, eval, data, runs: [{name, recipe, modes, cfg}]}."""
     try:
@@ -126,6 +136,13 @@ def load_plan(path: str) -> dict:
     if not isinstance(spec, dict):
         raise UserError(f"{path}: expected a mapping at the top level")
     _check_keys(spec, TOP_KEYS, path)
+    # the sweep's name is its output directory runs/sweeps/NAME (without --out); the file's own
+    # name stands in for a missing one
+    plan_name = spec.get("name")
+    if plan_name in (None, ""):
+        plan_name = _safe_name(os.path.splitext(os.path.basename(path))[0])
+    else:
+        plan_name = check_name(str(plan_name), path, "name", "runs/sweeps/ (a sweep's name is its directory there)")
     for key in ("set", "sweep"):
         spec[key] = _mapping(spec.get(key), f"{path}: {key}")
     ev = _mapping(spec.get("eval"), f"{path}: eval")
@@ -168,10 +185,8 @@ def load_plan(path: str) -> dict:
         _check_keys(r, RUN_KEYS, f"{path}: run {r.get('name', '?')}")
         if "recipe" not in r:
             raise UserError(f"{path}: run {r.get('name', '?')} has no recipe")
-        name = str(r.get("name") or r["recipe"])
-        if not _NAME_OK.match(name) or ".." in name:
-            raise UserError(f"{path}: run name {name!r}: a run's name is its directory under OUT/runs; use "
-                            f"letters, digits and _ . , : = + - (no '/' or '..'), starting with a letter or digit")
+        name = check_name(str(r.get("name") or r["recipe"]), path, "run name",
+                          "OUT/runs/ (a run's name is its directory there)")
         if name in seen:
             raise UserError(f"{path}: two runs are named {name!r}; names must be unique")
         seen.add(name)
@@ -199,8 +214,7 @@ def load_plan(path: str) -> dict:
         splits = list(parse_splits(",".join(str(s) for s in ev.get("splits") or ["standard"]), "eval.splits"))
     except ConfigError as e:
         raise UserError(f"{path}: {e}") from None
-    plan = {"name": spec.get("name") or os.path.splitext(os.path.basename(path))[0], "eval": ev, "splits": splits,
-            "data": spec.get("data"), "runs": runs, "path": path}
+    plan = {"name": plan_name, "eval": ev, "splits": splits, "data": spec.get("data"), "runs": runs, "path": path}
     _check_evaluations(plan)
     return plan
 

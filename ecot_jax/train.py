@@ -37,19 +37,21 @@ from tqdm import tqdm
 
 from ecot_jax import recipes
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config, RunSpec
+from ecot_jax.config import Config, RunSpec, check_values
 from ecot_jax.data.default import ensure_default_dataset
 from ecot_jax.data.loader import Loader
 from ecot_jax.data.store import normalize, open_dataset
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_text
+from ecot_jax.model.layers import validate_model_config
 from ecot_jax.model.vla import VLA, model_flops_per_token, padded_vocab
 from ecot_jax.model.weights import apply_hf_config, load_hf_lm, merge_lm_params, read_hf_config
-from ecot_jax.parallel import (batch_divisor, batch_sharding, bucket_sync, check_same_config_everywhere, describe_mesh,
-                               host_local_to_global, make_mesh, maybe_initialize_distributed, param_shardings,
-                               replicated)
+from ecot_jax.parallel import (DEFAULT_INIT_TIMEOUT, batch_divisor, batch_sharding, bucket_sync,
+                               check_same_config_everywhere, describe_mesh, host_local_to_global, make_mesh,
+                               maybe_initialize_distributed, param_shardings, replicated)
 from ecot_jax.recipes import KIND, NUM_ACTION_TOKENS, RECIPES
-from ecot_jax.runs import MetricsLog, check_resume_config, checkpoint_manager, lock_run, write_assets
+from ecot_jax.runs import (MetricsLog, check_resume_config, checkpoint_manager, lock_run, restore_train_state,
+                           write_assets)
 from ecot_jax.tokenize.cache import Tokenizers, dataset_action_codes, prepare_tokenizers
 
 log = logging.getLogger("ecot_jax.train")
@@ -333,6 +335,16 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     rname = cfg.recipe.name
     if rname not in RECIPES:
         raise UserError(f"recipe {rname!r} is not one of {', '.join(RECIPES)}")
+    # Everything the config alone decides is checked before any data is built or anything written
+    check_values(cfg)
+    recipes.validate_recipe_config(cfg.recipe)
+    validate_model_config(cfg.model)
+    mesh = make_mesh(cfg.train.mesh)
+    mult = recipes.batch_multiplier(rname)
+    global_batch = cfg.train.batch_size * mult
+    if global_batch % (batch_divisor(mesh) * cfg.train.grad_accum):
+        raise UserError(f"train.batch_size={cfg.train.batch_size} (x{mult} for {rname}) must be divisible by "
+                        f"data*fsdp={batch_divisor(mesh)} times train.grad_accum={cfg.train.grad_accum}")
     out = cfg.out or os.path.join("runs", rname)
     if os.path.exists(out) and not os.path.isdir(out):
         raise UserError(f"--out {out} is a file; give a directory for the run")
@@ -367,6 +379,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     model_cfg = cfg.model  # the model's sizes, resolved: model.init_from's config.json gives the LM's
     if cfg.model.init_from:
         model_cfg = apply_hf_config(cfg.model, cfg.model.init_from)
+        validate_model_config(model_cfg)
         log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
                  cfg.model.init_from, model_cfg.width, model_cfg.depth, model_cfg.heads, model_cfg.kv_heads,
                  model_cfg.mlp)
@@ -399,25 +412,26 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
         raise UserError(f"tokenizer (tokenizer.text_path / tokenizer.vq_path): {e}") from None
     spec = RunSpec(image_size=int(img_h), text_vocab=int(toks.text.vocab_size),
                    vocab_size=padded_vocab(toks.text.vocab_size), model=model_cfg)
+    # --resume continues from the newest checkpoint that restores (a damaged newer step is warned
+    # about and set aside: runs.restore_train_state); the train state's shapes and shardings are
+    # every stage's, so any stage's trainer gives them
+    state = None
+    if start_step > 0:
+        abstract = Trainer(cfg, spec, cfg.train.steps, mesh).abstract_state()
+        start_step, state = restore_train_state(mngr, out, abstract)
+        log.info("resuming from step %d", start_step)
     if is_main:
         write_assets(out, cfg, toks, ds, spec)
         log.info("dataset %s (%d steps, %d episodes); config saved to %s", data_dir, len(ds), ds.num_episodes,
                  os.path.join(out, "config.yaml"))
 
-    mesh = make_mesh(cfg.train.mesh)
     stages = recipes.stages(rname, cfg.train, cfg.recipe)
-    mult = recipes.batch_multiplier(rname)
-    global_batch = cfg.train.batch_size * mult
-    if global_batch % (batch_divisor(mesh) * cfg.train.grad_accum):
-        raise UserError(f"train.batch_size={cfg.train.batch_size} (x{mult} for {rname}) must be divisible by "
-                        f"data*fsdp={batch_divisor(mesh)} times train.grad_accum={cfg.train.grad_accum}")
     log.info("recipe %s: stages %s; global batch %d; mesh %s", rname, stages, global_batch, describe_mesh(mesh))
 
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
     n_img = (spec.image_size // spec.model.patch) ** 2
 
-    state = None
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0
     last_metrics: dict = {}
@@ -431,12 +445,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
             trainer = Trainer(cfg, spec, stage_steps, mesh, stage_start=stage_start)
             abstract = trainer.abstract_state()
             state_sh = jax.tree_util.tree_map(lambda a: a.sharding, abstract)
-            if state is None:
-                if start_step > 0:
-                    log.info("resuming from step %d", start_step)
-                    state = mngr.restore(start_step, args=ocp.args.StandardRestore(abstract))
-                else:
-                    state = trainer.init_state(trainer.init_params(cfg.train.seed, keep_rows=toks.text.bpe_vocab_size))
+            if state is None:  # a fresh run (a resumed one restored its state above)
+                state = trainer.init_state(trainer.init_params(cfg.train.seed, keep_rows=toks.text.bpe_vocab_size))
             if int(state["step"]) == stage_start and stage_idx > 0:
                 # New stage (pretrain stage 2): parameters carry over, the optimiser starts fresh.
                 log.info("stage %s: fresh optimiser from the previous stage's parameters", stage_name)
@@ -493,21 +503,22 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                     t_last += time.perf_counter() - t_eval
                     rec.update({f"heldout_{k}": v for k, v in hm.items()})
                     if is_main:
-                        log.info("step %d held-out (%s): first action token acc %.3f (all action tokens %.3f), "
-                                 "loss %.4f", done, os.path.basename(heldout.path.rstrip("/")), hm["action_acc_l0"],
-                                 hm["action_acc"], hm["loss"])
+                        log.info("step %d held-out (%s): %s, loss %.4f", done,
+                                 os.path.basename(heldout.path.rstrip("/")), action_summary(hm), hm["loss"])
                 if len(rec) > 2:
                     mlog.write(rec)
                 if logs:
                     last_metrics = rec
                     # the headline action metric is the first action token's accuracy: the finer VQ
                     # levels are easy to predict and their average hides a policy that learned nothing
-                    bar.set_postfix(loss=f"{m['loss']:.3f}", first_act=f"{m['action_acc_l0']:.2f}", refresh=False)
+                    post = {"loss": f"{m['loss']:.3f}"}
+                    if m.get("action_tokens", 1):
+                        post["first_act"] = f"{m['action_acc_l0']:.2f}"
+                    bar.set_postfix(post, refresh=False)
                     if is_main and (done % (cfg.train.log_every * 5) == 0 or lstep + 1 == stage_steps):
-                        log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) first action token acc %.3f "
-                                 "(all action tokens %.3f) reasoning acc %.3f | %.1f samples/s", done, stage_name,
-                                 m["loss"], m["reasoning_loss"], m["action_loss"], m["action_acc_l0"], m["action_acc"],
-                                 m["reasoning_acc"], rec["samples_per_s"])
+                        log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) %s reasoning acc %.3f | %.1f "
+                                 "samples/s", done, stage_name, m["loss"], m["reasoning_loss"], m["action_loss"],
+                                 action_summary(m), m["reasoning_acc"], rec["samples_per_s"])
                     t_last, n_last, tok_last = time.perf_counter(), 0, 0
                 if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
                     mngr.save(done, args=ocp.args.StandardSave(state))
@@ -540,6 +551,14 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     return summary
 
 
+def action_summary(m: dict) -> str:
+    """The action part of a log line: the first action token's accuracy (the headline) and all
+    action tokens'; a stage without action tokens (pretrain's reasoning stage) says so."""
+    if not m.get("action_tokens", 1):
+        return "no action tokens in this stage"
+    return f"first action token acc {m['action_acc_l0']:.3f} (all action tokens {m['action_acc']:.3f})"
+
+
 def remaining_steps(stage_steps: int, local_start: int, stop_after: Optional[int], stage_start: int) -> int:
     """Steps a stage still runs in this call (`stop_after`: the global step to stop at)."""
     n = stage_steps - local_start
@@ -554,6 +573,9 @@ def build_parser():
     p.add_argument("--coordinator", default=None, help="multi-process: coordinator host:port")
     p.add_argument("--num-processes", type=int, default=None, help="multi-process: number of processes")
     p.add_argument("--process-id", type=int, default=None, help="multi-process: this process's id")
+    p.add_argument("--init-timeout", type=float, default=DEFAULT_INIT_TIMEOUT, metavar="SECONDS",
+                   help="multi-process: how long a process waits for the coordinator and the other processes "
+                        "before it stops with an error")
     p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
     return p
 
@@ -562,7 +584,8 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
 
-    maybe_initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    maybe_initialize_distributed(args.coordinator, args.num_processes, args.process_id,
+                                 init_timeout=args.init_timeout)
     extra = [f"recipe.name={args.recipe}"] if args.recipe else []
     cfg = resolve_config(args, extra, echo=True)
     summary = train(cfg, data_dir=args.data, resume=args.resume, stop_after=args.stop_after)

@@ -103,13 +103,30 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     ("train.grad_clip=inf", "train.grad_clip=inf must be a finite number"),
     ("tokenizer.vq_codes=100000", "tokenizer.vq_codes=100000 must be <= 4096"),
     ("model.patch=0", "model.patch=0 must be >= 1"),
+    ("model.dtype=float7", "model.dtype='float7' is not valid; valid: auto, float32, bfloat16, float16"),
+    ("model.param_dtype=int8", "model.param_dtype='int8' is not valid"),
+    ("model.remat=most", "model.remat='most' is not valid; valid: none, full"),
+    ("model.attention=flash", "model.attention='flash' is not valid"),
+    ("model.stem=resnet", "valid: patch, conv"),
+    ("model.heads=3", "model.width=64 is not divisible by model.heads=3"),
+    ("model.kv_heads=3", "model.heads=4 is not divisible by model.kv_heads=3"),
+    ("model.heads=64", "must be even (rotary positions"),
+    ("model.vit_heads=3", "model.vit_width=64 is not divisible by model.vit_heads=3"),
+    ("model.stem=conv;model.patch=1", "must be a power of 2"),
+    ("model.attention=cudnn;model.dtype=float32", "model.attention=cudnn needs model.dtype=bfloat16"),
+    ("recipe.cotrain_prob=1.5", "recipe.cotrain_prob=1.5 must lie in [0, 1]"),
+    ("recipe.think_max=10", "recipe.think_max=10 must be >= recipe.think_min=50"),
+    ("recipe.reasoning_steps=-1", "recipe.reasoning_steps=-1 must be >= 0"),
+    ("recipe.max_len=8", "recipe.max_len=8 must be >= 11 (room for a prompt and the 7 action tokens)"),
+    ("train.mesh.data=0", "train.mesh.data=0: mesh sizes must be positive or -1"),
+    ("train.mesh.fsdp=-1", "at most one of data/fsdp/tensor may be -1"),
 ])
 def test_out_of_range_values_are_named(override, needle):
     """load_config checks every value up front: a bad --set fails before any work starts."""
     from ecot_jax.config import load_config
 
     with pytest.raises(ConfigError) as e:
-        load_config(overrides=[override])
+        load_config(overrides=override.split(";"))
     assert needle in str(e.value)
     load_config(overrides=["sim.physics_dt=0.01", "sim.image_size=32", "train.mesh.fsdp=-1", "train.mesh.data=1"])  # valid ones pass
 
@@ -157,3 +174,24 @@ def test_bad_config_files_are_named(tmp_path):
     (tmp_path / "b.yaml").write_bytes(b"train:\n  steps: \xff\xfe\n")
     with pytest.raises(ConfigError, match="not UTF-8"):
         load_config(yaml_file=str(tmp_path / "b.yaml"))
+
+
+def test_train_refuses_a_bad_config_before_any_work(tmp_path, monkeypatch):
+    """What the config alone decides (here: a mesh that the devices cannot fill, sizes that do
+    not divide) is refused before the default dataset is built or the run directory written."""
+    from ecot_jax import train as T
+    from ecot_jax.errors import UserError
+
+    def no_data(*a, **k):
+        raise AssertionError("the default dataset was built before the config was checked")
+
+    monkeypatch.setattr(T, "ensure_default_dataset", no_data)
+    out = tmp_path / "run"
+    for sets, needle in [(["train.mesh.data=3"], "train.mesh: data*fsdp*tensor = 3"),
+                         (["train.batch_size=6", "train.grad_accum=4"], "train.batch_size=6 (x1 for vla) must be "
+                                                                         "divisible")]:
+        with pytest.raises(UserError, match=re.escape(needle)):
+            T.train(load_config(overrides=sets + ["recipe.name=vla", f"out={out}"]))
+        assert not out.exists()
+    assert T.main(["--recipe", "vla", "--out", str(out), "--set", "model.dtype=float7"]) == 2
+    assert not out.exists()

@@ -325,9 +325,10 @@ def test_cli_inspect(tmp_path, tok, capsys):
     w.close()
     # the tokenizers where training caches them for the CLI's (tiny preset) settings
     from ecot_jax.config import load_config
+    from ecot_jax.data.store import open_dataset
     from ecot_jax.tokenize.cache import tokenizer_cache_paths
 
-    text_dir, vq_dir = tokenizer_cache_paths(load_config("tiny"), os.path.join(d, "tokenizers"))
+    text_dir, vq_dir = tokenizer_cache_paths(load_config("tiny"), os.path.join(d, "tokenizers"), open_dataset(d))
     tok.save(text_dir)
     out = str(tmp_path / "layouts.json")
     rc = recipes.main(["--recipe", "cotrain", "--data", d, "--n", "3", "--seed", "1", "--json", out])

@@ -270,3 +270,13 @@ def test_user_tokenizers_keep_each_datasets_codes(tmp_path):
                                           f"tokenizer.text_path={text_json}", f"out={tmp_path / 'run'}"])
     tt = prepare_tokenizers(cfg_t, a, a.path, str(tmp_path / "run"))
     assert tt.text.num_action_codes == 512 and int(tt.action_codes.max()) < 512
+
+
+def test_log_line_names_a_stage_without_action_tokens():
+    """pretrain's reasoning stage has no action tokens: its log says so rather than an accuracy of 0."""
+    from ecot_jax.train import action_summary
+
+    assert action_summary({"action_tokens": 0.0, "action_acc_l0": 0.0, "action_acc": 0.0}) == \
+        "no action tokens in this stage"
+    assert action_summary({"action_tokens": 112.0, "action_acc_l0": 0.25, "action_acc": 0.5}) == \
+        "first action token acc 0.250 (all action tokens 0.500)"

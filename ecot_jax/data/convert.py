@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 from dataclasses import replace
 from typing import Any, Iterator, Optional
 
@@ -413,9 +414,26 @@ def _check_apart(src: str, out: str) -> None:
         raise UserError(f"--out {out} overlaps the input {src}; write the output somewhere else")
 
 
+_TFDS_NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]*\Z")
+
+
+def check_export_name(name: str) -> str:
+    """`name` if it is a valid TFDS dataset name (a letter, then letters, digits and '_'; the
+    name TFDS itself accepts, restricted to ASCII), else a UserError. The name becomes a folder
+    under --out, so this also keeps the export inside --out: no '/', '..', absolute paths or
+    spaces."""
+    if not isinstance(name, str) or not _TFDS_NAME_RE.match(name):
+        raise UserError(f"--name {name!r} is not a valid dataset name: it becomes the folder --out/NAME and the "
+                        f"TFDS name, so use a letter then letters, digits or '_' (e.g. {EXPORT_NAME}); no path "
+                        f"separators, '..', spaces or other characters")
+    return name
+
+
 def export_rlds(store_dir: str, out: str, name: str = EXPORT_NAME, overwrite: bool = False) -> str:
     """Write the store at `store_dir` as a TFDS/RLDS dataset under `out`; returns the folder that
-    `tfds.builder_from_directory` opens (`out/NAME/1.0.0`). Written to a temporary folder first."""
+    `tfds.builder_from_directory` opens (`out/NAME/1.0.0`; `name`: see `check_export_name`).
+    Written to a temporary folder first."""
+    check_export_name(name)
     try:
         ds = open_dataset(store_dir)
     except (FileNotFoundError, ValueError) as e:
@@ -453,7 +471,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--reasoning", metavar="FILE.json", help="ECoT annotation file (Bridge or LIBERO layout) to join")
     p.add_argument("--split", default=None, help="RLDS split to import (default: all)")
     p.add_argument("--max-episodes", type=int, default=None, help="import only the first N episodes")
-    p.add_argument("--name", default=EXPORT_NAME, help="TFDS dataset name for --to-rlds")
+    p.add_argument("--name", default=EXPORT_NAME,
+                   help="TFDS dataset name for --to-rlds (a letter, then letters, digits or '_'): written to OUT/NAME")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     args = p.parse_args(argv)
     resolve_config(args, echo=False)  # validates --config/--set like every tool
@@ -462,6 +481,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.to_rlds:
         if args.reasoning:
             raise UserError("--reasoning only applies to --from-rlds (an exported store carries its reasoning)")
+        check_export_name(args.name)  # before anything is read or written
         path = export_rlds(args.to_rlds, args.out, name=args.name, overwrite=args.overwrite)
         print(path)
     else:

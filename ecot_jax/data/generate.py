@@ -1,7 +1,7 @@
 """Demonstration generation: the scripted expert in the batched MJX env, recorded and annotated.
 
     python -m ecot_jax.data.generate --suite core --demos-per-task 4 --out DIR [--split standard]
-        [--seed 0] [--config FILE] [--set sim.image_size=64 ...]
+        [--seed 0] [--tasks A,B] [--workers N] [--extend] [--config FILE] [--set sim.image_size=64 ...]
 
     info = generate_dataset("core", 4, "DIR", cfg)          # the Python API (the trainer's cache)
 
@@ -38,7 +38,11 @@ from an evaluation initial state as long as evaluation seeds stay below `DEMO_SE
 Resume: each wave is flushed as one atomic shard, so after an interruption the same command
 (same DIR) skips every (task, demo) already on disk (`DatasetWriter.done_keys`) and every
 demo already recorded as dropped, and continues; the dataset is complete once `info.json`
-exists.
+exists. The same command on a finished dataset has nothing to do and changes nothing. A run
+that asks for other demos (other --tasks or --demos-per-task) than the dataset in DIR holds,
+finished or interrupted, is refused, so that info.json's counts always describe what is on
+disk; `--extend` (`extend=True`) adds what is missing instead: the dataset then holds the
+demos of both requests (the union of the tasks, the larger number of demos per task).
 """
 
 from __future__ import annotations
@@ -302,8 +306,17 @@ def _read_previous_generation(out_dir: str) -> Optional[dict]:
     p = os.path.join(out_dir, "shards", "info_extra.json")
     if not os.path.exists(p):
         return None
-    with open(p) as f:
-        return json.load(f).get("generation")
+    try:
+        with open(p, "rb") as f:
+            extra = json.loads(f.read())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{p}: not valid JSON ({e}); the interrupted run in {out_dir} cannot be resumed: "
+                        f"delete {out_dir} (or use another --out)") from None
+    gen = extra.get("generation") if isinstance(extra, dict) else None
+    if gen is not None and not (isinstance(gen, dict) and isinstance(gen.get("per_task", {}), dict)):
+        raise UserError(f"{p}: its 'generation' record is not an object with per_task counts; the interrupted "
+                        f"run in {out_dir} cannot be resumed: delete {out_dir} (or use another --out)")
+    return gen
 
 
 def _summarise(tasks: Sequence[str], kept: dict, dropped: dict) -> dict:
@@ -362,6 +375,30 @@ def _param_diff(prev_generation: dict, params: dict) -> dict:
     return {k: (pp.get(k), v) for k, v in params.items() if pp.get(k) != v}
 
 
+def _request_of(generation: dict) -> tuple[list[str], int]:
+    """(task names, demos per task) that the run which wrote `generation` asked for."""
+    return list(generation.get("per_task", {})), int(generation.get("demos_per_task", 0))
+
+
+def _describe(tasks: Sequence[str], demos_per_task: int) -> str:
+    shown = ", ".join(list(tasks)[:4]) + (", ..." if len(tasks) > 4 else "")
+    return f"{demos_per_task} demos per task of {len(tasks)} task(s) ({shown})"
+
+
+def _check_request(out_dir: str, prev: dict, selected: Sequence[str], demos_per_task: int, finished: bool,
+                   extend: bool) -> None:
+    """Refuse a run that asks for other demos than the dataset in OUT was made with (unless
+    `extend`): its info.json would then count demos it does not hold, or miss some it holds."""
+    tasks, n = _request_of(prev)
+    if extend or (set(tasks) == set(selected) and n == demos_per_task):
+        return
+    what = "a finished dataset" if finished else "an interrupted run"
+    raise UserError(f"--out {out_dir} holds {what} of {_describe(tasks, n)}; this run asks for "
+                    f"{_describe(selected, demos_per_task)}: choose another --out, "
+                    + ("" if finished else "resume it with the same --tasks and --demos-per-task, ")
+                    + "or pass --extend to add the missing demos to it (it then holds both)")
+
+
 def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str, seed: int,
                        progress: bool, st, selected, workers: int) -> dict:
     """Generate scene groups in `workers` processes into OUT/.parts/kK, then merge them into OUT.
@@ -382,11 +419,18 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
     params = _gen_params(suite, split, seed, cfg.sim)
     for k, (names, part) in enumerate(zip(groups, parts)):
         if os.path.exists(os.path.join(part, "info.json")):  # finished by an earlier, interrupted run
-            diff = _param_diff(open_dataset(part).info.get("generation", {}), params)
+            part_gen = open_dataset(part).info.get("generation", {})
+            diff = _param_diff(part_gen, params)
             if diff:  # (an unfinished part is checked by its worker, as a single-process run is)
                 key, (old, new) = next(iter(diff.items()))
                 raise UserError(f"{out_dir} holds an interrupted run with {key}={old!r}, this run has {key}={new!r}; "
                                 f"resume it with the same settings, or delete {out_dir} (or use another --out)")
+            part_tasks, part_n = _request_of(part_gen)
+            if set(part_tasks) != set(names) or part_n != demos_per_task:
+                raise UserError(f"{out_dir} holds an interrupted run whose part {part} has "
+                                f"{_describe(*_request_of(part_gen))}, this run asks for "
+                                f"{_describe(names, demos_per_task)} there; resume it with the same --tasks, "
+                                f"--demos-per-task and --workers, or delete {out_dir} (or use another --out)")
             continue
         log.info("worker %d: %d tasks -> %s", k, len(names), part)
         cmds.append([sys.executable, "-m", "ecot_jax.data.generate", "--config", cfg_path, "--suite", suite,
@@ -432,13 +476,16 @@ def _generate_parallel(suite: str, demos_per_task: int, out_dir: str, cfg: Confi
 
 def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config, split: str = "standard",
                      seed: int = 0, progress: bool = True, tasks: Optional[Sequence[str]] = None,
-                     workers: int = 1) -> dict:
+                     workers: int = 1, extend: bool = False) -> dict:
     """Generate (or resume) an annotated demonstration dataset; returns info["generation"].
 
     `tasks` optionally restricts generation to these task names (default: every task of the
-    suite). Uses cfg.sim (image size, settle/max steps, expert noise, rates) and
-    cfg.data (gen_batch, reasoning_generator). `workers` > 1 generates groups of scenes in
-    that many processes and merges them (the dataset is the same set of episodes)."""
+    suite; an empty list is refused). Uses cfg.sim (image size, settle/max steps, expert
+    noise, rates) and cfg.data (gen_batch, reasoning_generator). `workers` > 1 generates groups
+    of scenes in that many processes and merges them (the dataset is the same set of episodes).
+    A dataset already in `out_dir` (finished or interrupted) must have been asked for with the
+    same tasks and demos per task (a finished one then has nothing to do and is left as it is),
+    unless `extend`: the missing demos of the union of both requests are added."""
 
 
     try:
@@ -457,6 +504,9 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     except ValueError as e:
         raise UserError(str(e)) from None
     if tasks is not None:
+        tasks = list(tasks)
+        if not tasks:
+            raise UserError(f"the task list names no task; valid: {', '.join(t.name for t in st.tasks)}")
         try:
             st.check_task_names(tasks)
         except ConfigError as e:
@@ -465,20 +515,38 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     _check_out_dir(out_dir)
     if not isinstance(workers, int) or workers < 1:
         raise UserError(f"--workers {workers!r} must be an integer >= 1")
-    if workers > 1 and len({t.scene for t in selected}) > 1 and not os.path.exists(os.path.join(out_dir, "info.json")):
-        if os.path.isdir(os.path.join(out_dir, "shards")) and not os.path.isdir(os.path.join(out_dir, ".parts")):
-            raise UserError(f"{out_dir} holds an interrupted single-process run; resume it without --workers")
-        return _generate_parallel(suite, demos_per_task, out_dir, cfg, split, seed, progress, st, selected, workers)
+    finished = os.path.exists(os.path.join(out_dir, "info.json"))
     sim = cfg.sim
     params = _gen_params(suite, split, seed, sim)
-
-    prev = _read_previous_generation(out_dir)
+    if finished:
+        ds = open_dataset(out_dir)  # a damaged dataset is refused here, before anything is written
+        prev = ds.info.get("generation")
+        if not isinstance(prev, dict):
+            raise UserError(f"--out {out_dir} holds a dataset that this generator did not write ({ds.num_episodes} "
+                            f"episodes); choose another --out")
+    else:
+        prev = _read_previous_generation(out_dir)
     if prev is not None:
         diff = _param_diff(prev, params)
         if diff:
             k, (old, new) = next(iter(diff.items()))
-            raise UserError(f"{out_dir} holds an interrupted run with {k}={old!r}, this run has {k}={new!r}; "
-                            f"use the same settings to resume, or another --out")
+            what = "a finished dataset" if finished else "an interrupted run"
+            raise UserError(f"{out_dir} holds {what} with {k}={old!r}, this run has {k}={new!r}; "
+                            f"use the same settings to resume or extend it, or another --out")
+        _check_request(out_dir, prev, [t.name for t in selected], demos_per_task, finished, extend)
+        if extend:  # both requests: the union of the tasks, the larger number of demos
+            prev_tasks, prev_n = _request_of(prev)
+            names = {t.name for t in selected} | set(prev_tasks)
+            selected = [t for t in st.tasks if t.name in names]
+            demos_per_task = max(demos_per_task, prev_n)
+        elif finished:
+            log.info("%s already holds the %s asked for: nothing to generate", out_dir,
+                     _describe([t.name for t in selected], demos_per_task))
+            return prev
+    if workers > 1 and len({t.scene for t in selected}) > 1 and not finished:
+        if os.path.isdir(os.path.join(out_dir, "shards")) and not os.path.isdir(os.path.join(out_dir, ".parts")):
+            raise UserError(f"{out_dir} holds an interrupted single-process run; resume it without --workers")
+        return _generate_parallel(suite, demos_per_task, out_dir, cfg, split, seed, progress, st, selected, workers)
     try:
         writer = DatasetWriter(out_dir, image_size=sim.image_size, resume=True)
     except (ValueError, FileExistsError) as e:
@@ -514,9 +582,13 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
                     continue
                 jobs_by_scene.setdefault(scene, []).append((ti, d))
     total = sum(len(j) for j in jobs_by_scene.values())
+    if finished and total == 0:  # --extend asking for nothing new: the dataset is left as it is
+        log.info("%s already holds every demo asked for: nothing to generate", out_dir)
+        return prev
     bar = tqdm(total=total, desc=f"generate {suite}", unit="demo", disable=not progress)
     t_start = time.time()
     steps_run = 0
+    new_kept = 0
     for scene, jobs in jobs_by_scene.items():
         env, expert, renderer, tables, run_chunk = _scene_programs(suite, scene, sim)
         axes = camera_axes(renderer.cam_xmat)
@@ -540,6 +612,7 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
                 records = annotate.annotate_episode(facts, rng, generator=generator)
                 episodes.append((task, d, L, records, b))
                 kept.setdefault(task.name, {})[str(d)] = L
+            new_kept += len(episodes)
             record_info()  # before the shard: a crash in between re-runs these demos on resume
             for task, d, L, records, b in episodes:
                 writer.add_episode(rec["image"][:L, b], rec["action"][:L, b], rec["proprio"][:L, b],
@@ -557,8 +630,9 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
                         f"check sim.max_steps={sim.max_steps} and sim.expert_noise={sim.expert_noise}")
     writer.close()
     elapsed = time.time() - t_start
-    log.info("generated %d demos (%d steps) and dropped %d in %.1f s (%.0f env steps/s simulated)",
-             gen["kept"], gen["kept_steps"], gen["dropped"], elapsed, steps_run / max(elapsed, 1e-9))
+    log.info("generated %d new demos of %d simulated in %.1f s (%.0f env steps/s); %s holds %d demos (%d steps), "
+             "%d dropped", new_kept, total, elapsed, steps_run / max(elapsed, 1e-9), out_dir, gen["kept"],
+             gen["kept_steps"], gen["dropped"])
     return gen
 
 
@@ -579,6 +653,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int, default=1,
                    help="processes to spread the scenes over (each scene compiles on one core)")
+    p.add_argument("--extend", action="store_true",
+                   help="--out holds a dataset made with other --tasks or --demos-per-task: add the missing demos "
+                        "(it then holds both: the union of the tasks, the larger number of demos per task)")
     args = p.parse_args(argv)
     if not args.out:
         raise UserError("--out DIR is required (the dataset directory)")
@@ -586,10 +663,18 @@ def main(argv: Optional[list[str]] = None) -> int:
     suite = args.suite or cfg.data.suite
     n = args.demos_per_task if args.demos_per_task is not None else cfg.data.demos_per_task
     seed = args.seed if args.seed is not None else cfg.data.seed
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    tasks = None
+    if args.tasks is not None:
+        tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+        if not tasks:
+            try:
+                valid = ", ".join(t.name for t in get_suite(suite).tasks)
+            except KeyError as e:
+                raise UserError(str(e).strip("'\"")) from None
+            raise UserError(f"--tasks {args.tasks!r} names no task; valid: {valid}")
     gen = generate_dataset(suite, n, args.out, cfg, split=args.split, seed=seed, progress=not args.no_progress,
-                           tasks=tasks, workers=args.workers)
-    print(f"kept {gen['kept']} demos ({gen['kept_steps']} steps), dropped {gen['dropped']}; wrote {args.out}")
+                           tasks=tasks, workers=args.workers, extend=args.extend)
+    print(f"{args.out}: {gen['kept']} demos ({gen['kept_steps']} steps) kept, {gen['dropped']} dropped")
     return 0
 
 

@@ -22,6 +22,7 @@ reprs and may hold anything.
 from __future__ import annotations
 
 import ast
+import json
 import math
 import numbers
 import re
@@ -150,7 +151,7 @@ def _value_text(record: ReasoningRecord, tag: str) -> str:
 
 
 def _check_no_header(text: str, what: str) -> None:
-    m = _HEADER_RE.search(text)
+    m = _HEADER_RE.search(text) if ":" in text else None  # every tag header ends with ':'
     if m:
         raise ValueError(f"{what}: text {text!r} contains the tag header {m.group(0)!r}, which "
                          f"would make the reasoning string ambiguous; reword it (tags are upper case)")
@@ -441,6 +442,118 @@ def from_libero_json(d: dict) -> ReasoningRecord:
                            move_reason=_json_text(d, "movement_reasoning", w), move=_json_text(d, "movement", w),
                            gripper=_rounded(gripper), bboxes=tuple((k, _rounded(v)) for k, v in boxes.items()),
                            task=d.get("task"))
+
+
+LIBERO_TEXT_KEYS = ("subtask", "subtask_reasoning", "movement", "movement_reasoning")
+LIBERO_REQUIRED_KEYS = ("plan",) + LIBERO_TEXT_KEYS
+
+
+class FieldError(ValueError):
+    """A LIBERO-layout entry that `from_libero_json` refuses: `field` is where inside the entry
+    (a JSON path such as `["bboxes"]["cup"]`, "" for the entry itself), `problem` what is wrong."""
+
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"{field}: {problem}" if field else problem)
+        self.field = field
+        self.problem = problem
+
+
+def json_type(v: Any) -> str:
+    """How a JSON value's type is named in messages: 'an object', 'a list', 'a string', ..."""
+    if isinstance(v, dict):
+        return "an object"
+    if isinstance(v, (list, tuple)):
+        return "a list"
+    if isinstance(v, str):
+        return "a string"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, numbers.Number):
+        return "a number"
+    if v is None:
+        return "null"
+    return type(v).__name__
+
+
+def _short(v: Any, n: int = 60) -> str:
+    r = repr(v)
+    return r if len(r) <= n else r[:n - 3] + "..."
+
+
+def _is_int_pair(p: Any) -> bool:
+    return type(p) is list and len(p) == 2 and type(p[0]) is int and type(p[1]) is int
+
+
+def check_libero_json(d: Any) -> None:
+    """Raise `FieldError` (naming the field) unless `from_libero_json(d)` accepts `d`.
+
+    Fast for the form `to_libero_json` writes (type checks, no record built), so a dataset's
+    whole reasoning.json can be checked when it is opened; other accepted spellings (float
+    pixel coordinates, flat boxes, a plan given as a string) are checked by converting them
+    exactly as `from_libero_json` does."""
+    if not isinstance(d, dict):
+        raise FieldError("", f"expected an object with the reasoning fields ({', '.join(LIBERO_REQUIRED_KEYS)}), "
+                             f"got {json_type(d)}")
+    missing = [k for k in LIBERO_REQUIRED_KEYS if k not in d]
+    if missing:
+        raise FieldError("", f"missing field(s) {', '.join(missing)}; it has {', '.join(map(str, d)) or 'no fields'}")
+    for key in LIBERO_TEXT_KEYS + ("task",):
+        v = d.get(key)
+        if key == "task" and v is None:
+            continue
+        if not isinstance(v, str):
+            raise FieldError(f'["{key}"]', f"expected a string{' or null' if key == 'task' else ''}, "
+                                           f"got {json_type(v)} {_short(v)}")
+        m = _HEADER_RE.search(v) if ":" in v else None  # every tag header ends with ':'
+        if m:
+            raise FieldError(f'["{key}"]', f"text {_short(v)} contains the tag header {m.group(0)!r}, which "
+                                           f"would make the reasoning string ambiguous")
+    plan = d["plan"]
+    if isinstance(plan, dict):
+        try:
+            [int(k) for k in plan]
+        except (TypeError, ValueError):
+            raise FieldError('["plan"]', f'keys must be step numbers ("0", "1", ...), got {_short(list(plan))}') from None
+    elif isinstance(plan, str):
+        try:
+            _plan_from_json(plan, "plan")
+        except ValueError as e:
+            raise FieldError('["plan"]', str(e)) from None
+    elif not isinstance(plan, (list, tuple)):
+        raise FieldError('["plan"]', f'expected an object {{"0": step, ...}}, a list or a string, got '
+                                     f"{json_type(plan)} {_short(plan)}")
+    box_key = "bboxes" if d.get("bboxes") else "objects" if d.get("objects") else None
+    if box_key is not None:
+        boxes = d[box_key]
+        if not isinstance(boxes, dict):
+            raise FieldError(f'["{box_key}"]', f"expected an object mapping object names to boxes "
+                                               f"[[x1, y1], [x2, y2]], got {json_type(boxes)} {_short(boxes)}")
+        for name, box in boxes.items():
+            if not isinstance(name, str):
+                raise FieldError(f'["{box_key}"]', f"object names must be strings, got {name!r}")
+            if type(box) is list and len(box) == 2 and _is_int_pair(box[0]) and _is_int_pair(box[1]):
+                continue
+            try:
+                _as_box(_rounded(box), "box")
+            except (ValueError, TypeError):
+                raise FieldError(f'["{box_key}"][{_json_key(name)}]',
+                                 f"expected a box [[x1, y1], [x2, y2]] of pixel coordinates, got {_short(box)}") from None
+    g_key = "gripper_position" if d.get("gripper_position") is not None else "gripper"
+    gripper = d.get(g_key)
+    if gripper is not None and not _is_int_pair(gripper):
+        g = _rounded(gripper)
+        try:
+            if not (isinstance(g, (list, tuple)) and len(g) == 2):
+                raise ValueError
+            _as_int(g[0], "gripper"), _as_int(g[1], "gripper")
+        except (ValueError, TypeError):
+            raise FieldError(f'["{g_key}"]', f"expected pixel coordinates [x, y] or null, got "
+                                             f"{_short(gripper)}") from None
+
+
+def _json_key(name: str) -> str:
+    """A JSON object key as a path element: `"name"` (double quotes, escaped)."""
+    return json.dumps(name, ensure_ascii=False)
 
 
 def _json_text(d: dict, key: str, what: str) -> str:

@@ -30,10 +30,22 @@ The top-level files are written to temporary names and renamed; `info.json` come
 
 Steps without reasoning are kept: they are simply absent from reasoning.json
 (`ds.reasoning(i)` is None, `ds.has_reasoning[i]` is False).
+
+Opening checks everything cheaply, before any work, so that a damaged dataset is refused with
+one line (`DatasetError`: "dataset DIR cannot be read: FILE: what is wrong; what was
+expected") and never fails, or trains on garbage, once training has started: every JSON file
+parses; index.json, info.json and each episodes.json agree on steps, episodes and shards;
+each shard's arrays have the dtype and shape index.json implies (read from the .npy headers:
+image contents are never read) and hold all their bytes; actions and proprio are finite;
+stats.json has every statistic, finite; reasoning.json is {file_path: {demo_id: {step:
+record}}} with every record one that `reasoning_from_json` accepts (records are still parsed
+only when asked for). `ds.fingerprint()` hashes what the tokenizers are fitted on (their
+caches are keyed by it: `ecot_jax.tokenize.cache`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -45,6 +57,7 @@ from typing import Any, Iterable, Optional, Sequence
 import numpy as np
 
 from ecot_jax.data import schema
+from ecot_jax.data.validate import ACTION_DIM, PROPRIO_DIM, DatasetChecker, is_int  # noqa: F401 (dims re-exported)
 from ecot_jax.errors import DatasetError
 from ecot_jax.fsutil import atomic_dir, atomic_write_json
 
@@ -52,8 +65,6 @@ log = logging.getLogger(__name__)
 
 FORMAT = "ecot_jax.store"
 VERSION = 1
-ACTION_DIM = 7
-PROPRIO_DIM = 8
 # Which action dims are normalised with the percentiles (all but the gripper, as OpenVLA).
 ACTION_MASK = (True,) * 6 + (False,)
 _SHARD_RE = re.compile(r"^\d{5}$")
@@ -72,8 +83,13 @@ def _save_npy(path: str, arr: np.ndarray) -> None:
 
 
 def _read_json(path: str) -> Any:
-    with open(path) as f:
-        return json.load(f)
+    """A JSON file's value; a file that is not JSON is a `DatasetError` naming it."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        return json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: not valid JSON ({e}); the file is damaged or truncated") from None
 
 
 # --------------------------------------------------------------------------------------
@@ -477,25 +493,37 @@ class Dataset:
                                    f"command that wrote it again (`python -m ecot_jax.data.generate` resumes), "
                                    f"or resume it with DatasetWriter({self.path!r}, resume=True) and close() it")
             raise FileNotFoundError(f"no dataset at {self.path} (missing info.json)")
-        self.info = _read_json(info_path)
-        if self.info.get("format") != FORMAT or int(self.info.get("version", -1)) > VERSION:
+        # Everything is checked here, before any work: a damaged file is named now, never met
+        # once training has started. Images are checked by their .npy headers only.
+        check = DatasetChecker(self.path)
+        self.info, _ = check.json_file("info.json")
+        if not isinstance(self.info, dict):
+            raise check.fail("info.json", f"expected an object, got {schema.json_type(self.info)}")
+        fmt, version = self.info.get("format"), self.info.get("version", -1)
+        if fmt != FORMAT or not is_int(version) or version > VERSION:
             raise DatasetError(f"{self.path} is not an {FORMAT} v{VERSION} dataset (info.json says "
-                             f"format={self.info.get('format')!r}, version={self.info.get('version')!r})")
-        index = _read_json(os.path.join(self.path, "index.json"))
-        self.stats = _read_json(os.path.join(self.path, "stats.json"))
+                               f"format={fmt!r}, version={version!r})")
+        index, _ = check.json_file("index.json")
+        shards = check.index(index)
         self.image_shape = tuple(index["image_shape"])
+        check.info_matches(self.info, index)
+        self.stats, _ = check.json_file("stats.json")
+        check.stats(self.stats, index)
         img_parts, act_parts, prop_parts = [], [], []
         self.episodes: list[dict] = []
-        raw_reasoning: list[dict] = []
-        for s in index["shards"]:
-            d = os.path.join(self.path, "shards", s["name"])
-            img_parts.append(np.load(os.path.join(d, "images.npy"), mmap_mode="r"))
-            act_parts.append(np.load(os.path.join(d, "actions.npy"), mmap_mode="r"))
-            prop_parts.append(np.load(os.path.join(d, "proprio.npy"), mmap_mode="r"))
-            if len(img_parts[-1]) != s["steps"]:
-                raise ValueError(f"shard {d} holds {len(img_parts[-1])} steps, index.json says {s['steps']}")
-            for ep in _read_json(os.path.join(d, "episodes.json"))["episodes"]:
-                raw_reasoning.append(ep.pop("reasoning", {}))
+        keys: set[tuple[str, int]] = set()
+        for s in shards:
+            rel = f"shards/{s['name']}"
+            n = s["steps"]
+            img_parts.append(check.array(f"{rel}/images.npy", np.uint8, (n,) + self.image_shape,
+                                         "uint8 pixels [steps, H, W, 3], [H, W, 3] = index.json's image_shape"))
+            act_parts.append(check.array(f"{rel}/actions.npy", np.float32, (n, ACTION_DIM),
+                                         f"float32 actions [steps, {ACTION_DIM}]", finite=s["step_start"]))
+            prop_parts.append(check.array(f"{rel}/proprio.npy", np.float32, (n, PROPRIO_DIM),
+                                          f"float32 proprio [steps, {PROPRIO_DIM}]", finite=s["step_start"]))
+            meta, _ = check.json_file(f"{rel}/episodes.json")
+            for ep in check.episodes(f"{rel}/episodes.json", meta, s, keys):
+                ep.pop("reasoning", None)  # reasoning.json is the source of truth (below)
                 self.episodes.append(ep)
         self.images = img_parts[0] if len(img_parts) == 1 else ShardedArray(img_parts)
         self.actions = act_parts[0] if len(act_parts) == 1 else np.concatenate(act_parts)
@@ -504,27 +532,61 @@ class Dataset:
         ends = np.cumsum(lengths)
         self.episode_bounds = np.stack([ends - lengths, ends], axis=1).astype(np.int64)
         n = int(ends[-1])
-        if n != len(self.actions):
-            raise ValueError(f"{self.path}: episodes cover {n} steps but the arrays hold {len(self.actions)}")
         self.step_episode = np.repeat(np.arange(len(lengths), dtype=np.int32), lengths)
         self.step_in_episode = (np.arange(n) - self.episode_bounds[self.step_episode, 0]).astype(np.int32)
 
         # reasoning.json (the LIBERO layout) is the source of truth for reasoning: a user may
-        # replace it with another annotation file in the same layout.
-        rpath = os.path.join(self.path, "reasoning.json")
-        table = _read_json(rpath) if os.path.exists(rpath) else {}
+        # replace it with another annotation file in the same layout. Its whole structure and
+        # every record are checked here; records are parsed when first asked for.
+        table, raw = check.json_file("reasoning.json")
+        check.reasoning(table)
+        self._reasoning_digest = hashlib.sha256(raw).hexdigest()
+        self._fingerprints: dict[str, str] = {}
         self._reasoning_json: list[Optional[dict]] = [None] * n
         self._records: list[Any] = [None] * n
         self.has_reasoning = np.zeros(n, bool)
+        beyond = []
         for e, ep in enumerate(self.episodes):
             steps = table.get(ep["file_path"], {}).get(str(ep["demo_id"]), {})
             start, length = int(self.episode_bounds[e, 0]), int(ep["length"])
             for k, v in steps.items():
                 t = int(k)
-                if 0 <= t < length:
+                if t < length:
                     self._reasoning_json[start + t] = v
                     self.has_reasoning[start + t] = True
+                else:
+                    beyond.append((ep["file_path"], ep["demo_id"], t, length))
+        if beyond:
+            fp, demo, t, length = beyond[0]
+            log.warning("%s: %d reasoning entries lie past the end of their episode and are ignored (e.g. "
+                        "[%s][\"%s\"][\"%d\"] of an episode of %d steps): is this annotation file for other "
+                        "episodes?", os.path.join(self.path, "reasoning.json"), len(beyond), json.dumps(fp), demo,
+                        t, length)
         self._chunk_cache: dict[int, np.ndarray] = {}
+
+    # -- content ---------------------------------------------------------------------
+    def fingerprint(self, text: bool = False) -> str:
+        """A hash (hex) of what the tokenizers are fitted on, so that their caches are keyed by
+        the data and a changed dataset at the same path never meets stale codes.
+
+        Actions (`text=False`, the action tokenizer and its codes): the actions' bytes, the
+        episode bounds and stats.json (normalisation). Text (`text=True`, the BPE): the episodes'
+        instructions, file paths, demo ids and lengths, and reasoning.json's bytes. Images and
+        proprio are in neither: no tokenizer is fitted on them. Computed from what this object
+        holds (reasoning.json as it was read when opened), once."""
+        key = "text" if text else "actions"
+        if key not in self._fingerprints:
+            h = hashlib.sha256(f"{FORMAT} v{VERSION} {key} fingerprint 1\n".encode())
+            if text:
+                h.update(json.dumps([[ep["instruction"], ep["file_path"], ep["demo_id"], ep["length"]]
+                                     for ep in self.episodes]).encode())
+                h.update(self._reasoning_digest.encode())
+            else:
+                h.update(memoryview(np.ascontiguousarray(self.actions, np.float32)).cast("B"))
+                h.update(np.ascontiguousarray(self.episode_bounds, np.int64).tobytes())
+                h.update(json.dumps(self.stats, sort_keys=True).encode())
+            self._fingerprints[key] = h.hexdigest()
+        return self._fingerprints[key]
 
     # -- sizes -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -603,8 +665,10 @@ def open_dataset(path: str) -> Dataset:
     """Open a finalised dataset directory for reading (no tensorflow needed).
 
     A missing directory or info.json raises FileNotFoundError; anything else that makes the
-    directory unreadable as a dataset (an interrupted writer, a damaged or missing file) raises
-    `DatasetError` naming the directory and the problem."""
+    directory unreadable as a dataset (an interrupted writer, a damaged or missing file, arrays
+    whose dtype or shape disagree with index.json, NaN actions or statistics, a reasoning.json
+    not in the LIBERO layout) raises `DatasetError`, one line naming the directory, the file
+    (and the place in it) and the problem (see the module docstring)."""
     try:
         return Dataset(path)
     except DatasetError:

@@ -33,7 +33,7 @@ from ecot_jax.errors import UserError
 from ecot_jax.model.decode import Decoder
 from ecot_jax.model.vla import VLA
 from ecot_jax.parallel import make_mesh
-from ecot_jax.runs import checkpoint_steps, load_run, restore_params, split_checkpoint
+from ecot_jax.runs import checkpoint_steps, load_run, restore_newest_params, restore_params, split_checkpoint
 from ecot_jax.tokenize.cache import prepare_tokenizers
 from ecot_jax.tokenize.codec import ActionCodec
 
@@ -113,7 +113,7 @@ def expert_chunk_policy(cfg: Config, checkpoint: Optional[str] = None,
     dataset under `cfg.tokenizer` (`data_dir`: fitted there if missing, as training would),
     or none (raw chunks of `cfg.data.chunk` actions)."""
     if checkpoint is not None:
-        run = load_run(split_checkpoint(checkpoint)[0], checkpoint)
+        run = load_run(split_checkpoint(checkpoint)[0], f"--checkpoint {checkpoint}")
         return ExpertChunkPolicy(run.codec, source=run.run_dir)
     if data_dir is None:
         log.info("expert-chunk with neither --checkpoint nor --data: raw chunks of %d actions (no tokenizer)",
@@ -140,7 +140,7 @@ class CheckpointPolicy:
                  temperature: float = 0.0, step: Optional[int] = None):
         run_dir, path_step = split_checkpoint(ckpt_dir)
         step = path_step if step is None else step
-        self.run = load_run(run_dir, ckpt_dir)
+        self.run = load_run(run_dir, f"--checkpoint {ckpt_dir}")
         self.cfg, self.stats, self.text, self.codec = self.run.cfg, self.run.stats, self.run.text, self.run.codec
         self.chunk = self.codec.chunk
         self.recipe = self.cfg.recipe.name
@@ -171,17 +171,21 @@ class CheckpointPolicy:
         return checkpoint_steps(self.run_dir)
 
     def load_step(self, step: Optional[int] = None) -> None:
-        """Restore the parameters of checkpoint `step` (None: the latest), not the optimiser's
-        state; the decoder's compiled programs are kept (the learning-curve tool evaluates step
-        after step)."""
+        """Restore the parameters of checkpoint `step` (None: the newest that restores: a damaged
+        newer step is skipped with a warning naming it), not the optimiser's state; a `step` asked
+        for that cannot be restored is an error naming it (`errors.RunError`). The decoder's
+        compiled programs are kept (the learning-curve tool evaluates step after step)."""
         steps = self.steps()
+        what = f"--checkpoint {self._ckpt_arg}"
         if step is not None and step not in steps:
-            raise UserError(f"--checkpoint {self._ckpt_arg}: no step {step} in {self.run_dir}/checkpoints; steps "
+            raise UserError(f"{what}: no step {step} in {self.run_dir}/checkpoints; steps "
                             f"there: {', '.join(map(str, steps)) or 'none'}")
-        step = step if step is not None else (steps[-1] if steps else None)
+        if not steps:
+            raise UserError(f"{what}: no checkpoint steps in {self.run_dir}/checkpoints")
         if step is None:
-            raise UserError(f"--checkpoint {self._ckpt_arg}: no checkpoint steps in {self.run_dir}/checkpoints")
-        params = restore_params(self.run, step, self.mesh)
+            step, params = restore_newest_params(self.run, self.mesh, what)
+        else:
+            params = restore_params(self.run, step, self.mesh, what)
         self.train_params = params  # as the trainer holds them (teacher-forced metrics)
         self.params = self.decoder.prepare_params({"params": params})  # flax variables, for decoding
         self.step = int(step)

@@ -16,12 +16,10 @@ import jax.numpy as jnp
 import flax.linen as nn
 from jax.ad_checkpoint import checkpoint_name
 
-from ecot_jax.config import ConfigError, ModelConfig
+from ecot_jax.config import REMAT_POLICIES, ConfigError, ModelConfig, check_model_sizes
 
 Dtype = Any
 
-REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
-ATTENTION_IMPLS = ("auto", "xla", "cudnn")
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 # Axis names used by this package (parallel.LOGICAL_RULES maps them to mesh axes).
@@ -109,32 +107,12 @@ embed_lookup.defvjp(_embed_fwd, _embed_bwd)
 
 
 def validate_model_config(cfg: ModelConfig) -> None:
-    """Raise `ConfigError` naming the bad field when sizes or names are inconsistent."""
-    to_dtype(cfg.dtype)
-    to_dtype(cfg.param_dtype)
-    if cfg.remat not in REMAT_POLICIES:
-        raise ConfigError(f"model.remat={cfg.remat!r} is not a remat policy; valid: {', '.join(REMAT_POLICIES)}")
-    if cfg.attention not in ATTENTION_IMPLS:
-        raise ConfigError(f"model.attention={cfg.attention!r}; valid: {', '.join(ATTENTION_IMPLS)}")
-    for name in ("patch", "vit_width", "vit_depth", "vit_heads", "vit_mlp", "width", "depth", "heads",
-                 "kv_heads", "mlp"):
-        if getattr(cfg, name) <= 0:
-            raise ConfigError(f"model.{name}={getattr(cfg, name)} must be positive")
-    if cfg.width % cfg.heads:
-        raise ConfigError(f"model.width={cfg.width} is not divisible by model.heads={cfg.heads}")
-    if (cfg.width // cfg.heads) % 2:
-        raise ConfigError(f"head size width/heads={cfg.width // cfg.heads} must be even for rotary positions")
-    if cfg.heads % cfg.kv_heads:
-        raise ConfigError(f"model.heads={cfg.heads} is not divisible by model.kv_heads={cfg.kv_heads}")
-    if cfg.vit_width % cfg.vit_heads:
-        raise ConfigError(f"model.vit_width={cfg.vit_width} is not divisible by model.vit_heads={cfg.vit_heads}")
-    if cfg.stem not in ("patch", "conv"):
-        raise ConfigError(f"model.stem={cfg.stem!r}; valid: patch, conv")
-    if cfg.stem == "conv" and (cfg.patch < 2 or cfg.patch & (cfg.patch - 1)):
-        raise ConfigError(f"model.stem=conv halves the image once per layer: model.patch={cfg.patch} must be a "
-                          f"power of 2 (2, 4, 8, 16, ...)")
+    """Raise `ConfigError` naming the bad field when sizes or names are inconsistent (the
+    config's own checks, `config.check_model_sizes`, and those that need the backend)."""
+    check_model_sizes(cfg)
     if cfg.attention == "cudnn" and to_dtype(cfg.dtype) not in (jnp.bfloat16, jnp.float16):
-        raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {cfg.dtype}")
+        raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {cfg.dtype} "
+                          f"(float32 on a CPU)")
 
 
 # cuDNN's fused attention: its forward kernel's outputs (the attention output and the softmax

@@ -2,10 +2,14 @@
 tokenizer (the residual VQ, or the bins) and every step's action tokens.
 
     toks = prepare_tokenizers(cfg, ds, data_dir, out_dir)   # Tokenizers(text, action, action_codes, ...)
-    text_dir, vq_dir = tokenizer_cache_paths(cfg, DATA/tokenizers)
+    text_dir, vq_dir = tokenizer_cache_paths(cfg, DATA/tokenizers, ds)
 
 The cache (DATA/tokenizers, or OUT/tokenizers when the dataset's directory is read-only) is
-keyed by the tokenizer settings, so runs with the same settings share it; runs that start
+keyed by the tokenizer settings and by the content they are fitted on (`ds.fingerprint()`:
+the BPE by the instructions and reasoning.json, the VQ and its codes by the actions, episode
+bounds and stats.json), so runs with the same settings on the same data share it, and a
+dataset rewritten at the same path (regenerated, re-imported, its reasoning.json replaced)
+gets tokenizers fitted on its new content, never stale codes; runs that start
 together on one dataset (a sweep's parallel runs) take a file lock: the first fits, the others
 load what it wrote. In a multi-process job every process takes part (orbax saves are
 collective) and barriers order the steps.
@@ -47,23 +51,28 @@ def _writable_dir(preferred: str, fallback: str) -> str:
         return fallback
 
 
-def tokenizer_cache_paths(cfg: Config, cache: str) -> tuple[str, str]:
-    """(text tokenizer dir, VQ dir or '') that `cfg` trains with, cached under `cache`
-    (DATA/tokenizers): keyed by the tokenizer settings, so runs with the same settings share them."""
+def tokenizer_cache_paths(cfg: Config, cache: str, ds) -> tuple[str, str]:
+    """(text tokenizer dir, VQ dir or '') that `cfg` trains with on dataset `ds`, cached under
+    `cache` (DATA/tokenizers): keyed by the tokenizer settings and by the content each is fitted
+    on (`ds.fingerprint(text=True)` for the BPE, `ds.fingerprint()` for the VQ), so runs with
+    the same settings on the same data share them and a changed dataset gets its own. A user's
+    `tokenizer.text_path` / `tokenizer.vq_path` is used as it is."""
     tc = cfg.tokenizer
-    text_dir = tc.text_path or os.path.join(cache, f"text-v{tc.text_vocab}-c{tc.vq_codes if tc.action == 'vq' else tc.bins}")
+    codes = tc.vq_codes if tc.action == "vq" else tc.bins
+    text_dir = tc.text_path or os.path.join(cache, f"text-v{tc.text_vocab}-c{codes}-d{ds.fingerprint(text=True)[:12]}")
     if tc.action != "vq":
         return text_dir, ""
     vq_keys = {k: v for k, v in dataclasses.asdict(tc).items() if k.startswith("vq_") and k != "vq_path"}
-    return text_dir, tc.vq_path or os.path.join(cache, f"vq-{short_hash([vq_keys, cfg.data.chunk])}")
+    return text_dir, tc.vq_path or os.path.join(cache, f"vq-{short_hash([vq_keys, cfg.data.chunk, ds.fingerprint()])}")
 
 
-def action_codes_path(cfg: Config, cache: str, action_dir: str) -> str:
+def action_codes_path(cfg: Config, cache: str, action_dir: str, ds) -> str:
     """Where the dataset's per-step VQ codes are cached: inside the VQ dir when the VQ was
-    fitted on this dataset (it lives in the dataset's cache), else, for a user's
+    fitted on this dataset (that dir is keyed by the dataset's content), else, for a user's
     `tokenizer.vq_path`, in the dataset's cache keyed by that tokenizer (its config and its
-    files' sizes and times), so that one VQ shared by several datasets keeps each dataset's codes
-    apart and never writes into the user's directory."""
+    files' sizes and times) and by the dataset's content (`ds.fingerprint()`), so that one VQ
+    shared by several datasets keeps each dataset's codes apart, a changed dataset gets new
+    codes, and nothing is written into the user's directory."""
     if not cfg.tokenizer.vq_path:
         return os.path.join(action_dir, "action_codes.npy")
     src = os.path.abspath(cfg.tokenizer.vq_path)
@@ -72,7 +81,7 @@ def action_codes_path(cfg: Config, cache: str, action_dir: str) -> str:
         for f in sorted(files):
             st = os.stat(os.path.join(root, f))
             stamp.append([os.path.relpath(os.path.join(root, f), src), st.st_size, st.st_mtime_ns])
-    return os.path.join(cache, f"codes-{short_hash([src, sorted(stamp), cfg.data.chunk])}.npy")
+    return os.path.join(cache, f"codes-{short_hash([src, sorted(stamp), cfg.data.chunk, ds.fingerprint()])}.npy")
 
 
 @dataclasses.dataclass
@@ -88,7 +97,8 @@ def prepare_tokenizers(cfg: Config, ds, data_dir: str, out_dir: str) -> Tokenize
     """Load or fit the text BPE and the action tokenizer; precompute every step's 7 action codes.
 
     Fitted tokenizers are cached in DATA_DIR/tokenizers (or OUT/tokenizers when the dataset
-    directory is read-only), keyed by their settings, so runs on one dataset share them.
+    directory is read-only), keyed by their settings and the dataset's content
+    (`tokenizer_cache_paths`), so runs on one dataset share them.
     Independent runs that start together on one dataset (a sweep's parallel runs) take a file
     lock on the cache: the first fits, the others wait and load what it wrote.
     """
@@ -108,7 +118,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
     first = jax.process_index() == 0
 
     # -- text ------------------------------------------------------------------------------
-    text_dir, action_dir = tokenizer_cache_paths(cfg, cache)
+    text_dir, action_dir = tokenizer_cache_paths(cfg, cache, ds)
     if tc.text_path:
         try:  # a user's tokenizer.json gets exactly the action codes this config needs
             text = text_tokenizer_from_config(tc)
@@ -126,7 +136,7 @@ def _prepare_tokenizers(cfg: Config, ds, cache: str) -> Tokenizers:
 
     # -- actions ---------------------------------------------------------------------------
     if tc.action == "vq":
-        codes_file = action_codes_path(cfg, cache, action_dir)
+        codes_file = action_codes_path(cfg, cache, action_dir, ds)
         if not os.path.exists(codes_file):
             # Every process takes part: orbax saves are collective in multi-process runs, and the
             # fit is deterministic, so all processes hold the same VQ.
