@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import struct
 
 import jax
@@ -201,14 +202,32 @@ def test_read_safetensors_rejects_garbage(tmp_path):
         b = json.dumps(h).encode()
         return struct.pack("<Q", len(b)) + b + raw[8 + n:]
 
-    cases = {"truncated": (raw[:-100], "truncated or damaged"),
-             "list header": (with_header([1, 2]), "not a JSON object"),
-             "no offsets": (with_header({"a": {"dtype": "F32", "shape": [16, 32]}}), "malformed header entry"),
-             "huge header": (struct.pack("<Q", 10 ** 12) + raw[8:], "truncated")}
-    for name, (data, msg) in cases.items():
+    cases = {"truncated": raw[:-100], "list header": with_header([1, 2]),
+             "no offsets": with_header({"a": {"dtype": "F32", "shape": [16, 32]}}),
+             "huge header": struct.pack("<Q", 10 ** 12) + raw[8:]}
+    for name, data in cases.items():
         p.write_bytes(data)
-        with pytest.raises(ConfigError, match=msg):
+        with pytest.raises(ConfigError, match="is not a safetensors file, or it is truncated or damaged") as e:
             read_safetensors(str(p))
+        assert str(p) in str(e.value), name
+    with pytest.raises(ConfigError, match="cannot be read"):
+        read_safetensors(str(tmp_path / "missing.safetensors"))
+
+
+def test_rope_base_from_either_place_and_scaling_refused():
+    """transformers 5 keeps the rotary base under rope_parameters.rope_theta: it is read there
+    too (not silently replaced by 10000); a scaled rotary variant is refused by name."""
+    top = {k: v for k, v in HF.items() if k != "rope_theta"}
+    assert lm_config_from_hf(dict(top, rope_parameters={"rope_type": "default", "rope_theta": 1e6}))["rope_theta"] == 1e6
+    assert lm_config_from_hf(dict(HF, rope_parameters={"rope_type": "default"}))["rope_theta"] == HF["rope_theta"]
+    assert lm_config_from_hf(dict(top, rope_scaling=None))["rope_theta"] == 10000.0
+    for bad, msg in ((dict(top, rope_parameters={"rope_type": "yarn", "rope_theta": 1e6, "factor": 4.0}),
+                      "rope_parameters.rope_type='yarn' is not supported"),
+                     (dict(HF, rope_scaling={"type": "linear", "factor": 2.0}), "rope_scaling.rope_type='linear'"),
+                     (dict(HF, rope_parameters={"rope_type": "default", "rope_theta": 5e5}), "disagree"),
+                     (dict(top, rope_theta="big"), "rope_theta must be a positive number")):
+        with pytest.raises(ConfigError, match=re.escape(msg)):
+            lm_config_from_hf(bad)
 
 
 def test_bad_checkpoint_configs_are_named(tmp_path):

@@ -9,8 +9,10 @@ tokens.
 
 Rows [0, keep_rows) of the embedding (and untied output head) are copied from the
 checkpoint; rows [keep_rows, vocab_size) are new: the mean checkpoint row plus small
-Gaussian noise. Safetensors are read by a small parser of the format (no framework needed;
-float32, float16 and bfloat16 tensors all load as float32).
+Gaussian noise. Safetensors are read with the `safetensors` library (float32, float16 and
+bfloat16 tensors all load as float32). The rotary base is config.json's `rope_theta`, or
+`rope_parameters.rope_theta` where transformers 5 keeps it; rotary scaling of any kind is
+refused rather than guessed.
 """
 
 from __future__ import annotations
@@ -19,19 +21,17 @@ import dataclasses
 import glob
 import json
 import os
-import struct
 from typing import Any, Optional, Union
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
+from safetensors import SafetensorError, safe_open
 
 from ecot_jax.config import ConfigError, ModelConfig
 
 SUPPORTED_TYPES = ("qwen2", "llama")
-
-_ST_DTYPES = {"F64": np.float64, "F32": np.float32, "F16": np.float16, "I64": np.int64, "I32": np.int32,
-              "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_}
 
 
 # ------------------------------------------------------------------------------------------
@@ -65,8 +65,7 @@ def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
     mtype = hf.get("model_type")
     if mtype not in SUPPORTED_TYPES:
         raise ConfigError(f"checkpoint model_type {mtype!r} is not supported; supported: {', '.join(SUPPORTED_TYPES)}")
-    if hf.get("rope_scaling"):
-        raise ConfigError(f"checkpoint uses rope_scaling={hf['rope_scaling']}, which is not supported")
+    rope_theta = _rope_theta(hf)
     if hf.get("use_sliding_window"):
         raise ConfigError("checkpoint uses sliding-window attention (use_sliding_window=true), not supported")
     need = ("hidden_size", "num_attention_heads", "num_hidden_layers", "intermediate_size")
@@ -90,9 +89,37 @@ def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
         raise ConfigError(f"checkpoint head_dim={hf['head_dim']} differs from hidden_size/heads={width // heads}")
     return dict(width=width, depth=int(hf["num_hidden_layers"]), heads=heads,
                 kv_heads=int(hf.get("num_key_value_heads") or heads), mlp=int(hf["intermediate_size"]),
-                rope_theta=float(hf.get("rope_theta", 10000.0)),
+                rope_theta=rope_theta,
                 tied_embeddings=bool(hf.get("tie_word_embeddings", False)),
                 norm_eps=float(hf.get("rms_norm_eps", 1e-6)))
+
+
+def _rope_theta(hf: dict) -> float:
+    """The checkpoint's rotary base. transformers 4 writes `rope_theta` at the top level (and
+    `rope_scaling` for scaled variants); transformers 5 writes `rope_parameters` = {"rope_type",
+    "rope_theta", ...}. Only plain rotary positions (`rope_type` default) are supported."""
+    theta = hf.get("rope_theta")
+    for key in ("rope_parameters", "rope_scaling"):
+        rope = hf.get(key)
+        if rope is None:
+            continue
+        if not isinstance(rope, dict):
+            raise ConfigError(f"checkpoint config.json: {key} must be an object, got {rope!r}")
+        kind = rope.get("rope_type", rope.get("type", "default"))
+        if kind != "default":
+            raise ConfigError(f"checkpoint config.json: {key}.rope_type={kind!r} is not supported: the LM has plain "
+                              f"rotary positions only (rope_type 'default'); scaled variants (linear, dynamic, yarn, "
+                              f"llama3, ...) would give other logits")
+        if rope.get("rope_theta") is not None:
+            if theta is not None and float(theta) != float(rope["rope_theta"]):
+                raise ConfigError(f"checkpoint config.json: rope_theta={theta!r} and {key}.rope_theta="
+                                  f"{rope['rope_theta']!r} disagree")
+            theta = rope["rope_theta"]
+    if theta is None:
+        return 10000.0  # transformers' Qwen2 and Llama default
+    if isinstance(theta, bool) or not isinstance(theta, (int, float)) or not theta > 0:
+        raise ConfigError(f"checkpoint config.json: rope_theta must be a positive number, got {theta!r}")
+    return float(theta)
 
 
 def apply_hf_config(cfg: ModelConfig, config: Union[str, dict]) -> ModelConfig:
@@ -116,48 +143,21 @@ def check_lm_config(cfg: ModelConfig, config: Union[str, dict]) -> None:
 
 
 def read_safetensors(path: str) -> dict[str, np.ndarray]:
-    """All tensors of one .safetensors file as numpy arrays (bf16/f16 -> float32)."""
-    with open(path, "rb") as f:
-        raw = f.read()
-    if len(raw) < 8:
-        raise ConfigError(f"{path} is not a safetensors file (too short)")
-    (n,) = struct.unpack("<Q", raw[:8])
-    if 8 + n > len(raw):
-        raise ConfigError(f"{path} is not a safetensors file or is truncated (its header claims {n} bytes, "
-                          f"the file has {len(raw)})")
+    """All tensors of one .safetensors file as numpy arrays (bf16/f16 -> float32), read with the
+    `safetensors` library; a file it cannot read is a ConfigError naming the file and the reason."""
     try:
-        header = json.loads(raw[8:8 + n])
-    except ValueError:
-        raise ConfigError(f"{path} is not a safetensors file (bad header)") from None
-    if not isinstance(header, dict):
-        raise ConfigError(f"{path} is not a safetensors file (its header is not a JSON object)")
-    base = 8 + n
-    out = {}
-    for name, info in header.items():
-        if name == "__metadata__":
-            continue
-        try:
-            start, end = (int(v) for v in info["data_offsets"])
-            shape = tuple(int(d) for d in info["shape"])
-            dtype = info["dtype"]
-        except (KeyError, TypeError, ValueError):
-            raise ConfigError(f"{path}: tensor {name!r} has a malformed header entry {info!r} (expected "
-                              f"dtype, shape and data_offsets)") from None
-        if dtype != "BF16" and dtype not in _ST_DTYPES:
-            raise ConfigError(f"{path}: tensor {name} has unsupported dtype {dtype}")
-        itemsize = 2 if dtype == "BF16" else np.dtype(_ST_DTYPES[dtype]).itemsize
-        if not 0 <= start <= end or base + end > len(raw) or end - start != itemsize * int(np.prod(shape)):
-            raise ConfigError(f"{path}: tensor {name} (shape {list(shape)}, {dtype}) does not fit its data "
-                              f"offsets [{start}, {end}] in a file of {len(raw)} bytes: truncated or damaged")
-        buf = raw[base + start:base + end]
-        if dtype == "BF16":
-            bits = np.frombuffer(buf, np.uint16).astype(np.uint32) << 16
-            arr = bits.view(np.float32).reshape(shape)
-        else:
-            arr = np.frombuffer(buf, _ST_DTYPES[dtype]).reshape(shape)
-            if arr.dtype == np.float16 or arr.dtype == np.float64:
-                arr = arr.astype(np.float32)
-        out[name] = arr
+        # framework "flax": numpy has no bfloat16 (the "numpy" reader refuses BF16 tensors); the
+        # arrays are made on the CPU and handed over to numpy
+        with jax.default_device(jax.devices("cpu")[0]), safe_open(path, framework="flax") as f:
+            out = {}
+            for name in f.keys():
+                arr = np.asarray(f.get_tensor(name))
+                out[name] = arr.astype(np.float32) if arr.dtype in (jnp.bfloat16, np.float16, np.float64) else arr
+    except SafetensorError as e:
+        raise ConfigError(f"{path} is not a safetensors file, or it is truncated or damaged (safetensors: {e})") \
+            from None
+    except OSError as e:
+        raise ConfigError(f"{path} cannot be read ({e.strerror or e})") from None
     return out
 
 
