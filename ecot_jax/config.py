@@ -12,18 +12,16 @@ raises `ConfigError` naming the key, the expected type and the nearest valid key
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import json
 import math
-import types
-import typing
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from typing import Any, Optional
 
 import yaml
 
 from ecot_jax.errors import ConfigError
+from ecot_jax.typed import coerce, deep_merge, field_type, from_plain, hints, nearest_hint, set_path, to_plain
 
 SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
 # the names some keys take (model.layers maps them to dtypes and jax.checkpoint policies)
@@ -248,14 +246,14 @@ class _Serialised:
     """YAML in and out, checked against the fields' types (Config and RunSpec)."""
 
     def to_dict(self) -> dict:
-        return _to_plain(self)
+        return to_plain(self)
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False)
 
     @classmethod
     def from_dict(cls, d: dict):
-        return _from_plain(cls, d, prefix="")
+        return from_plain(cls, d, prefix="")
 
     @classmethod
     def from_yaml(cls, text: str):
@@ -374,7 +372,7 @@ def preset_config(name: str) -> Config:
     """The `Config` of a named preset."""
     if not isinstance(name, str) or name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}"
-                          + _nearest_hint(str(name), PRESETS))
+                          + nearest_hint(str(name), PRESETS))
     d: dict[str, Any] = {"preset": name}
     for section, vals in PRESETS[name].items():
         d[section] = dict(vals)
@@ -433,9 +431,9 @@ def load_config(preset: Optional[str] = None, yaml_file: Optional[str] = None,
         if model_preset is not None:
             if not isinstance(model_preset, str) or model_preset not in MODEL_PRESETS:
                 raise ConfigError(f"model.preset: unknown model preset {model_preset!r}; valid: "
-                                  f"{', '.join(MODEL_PRESETS)}" + _nearest_hint(str(model_preset), MODEL_PRESETS))
+                                  f"{', '.join(MODEL_PRESETS)}" + nearest_hint(str(model_preset), MODEL_PRESETS))
             base["model"].update(MODEL_PRESETS[model_preset])
-        merged = _deep_merge(base, file_dict)
+        merged = deep_merge(base, file_dict)
         merged["preset"] = name
         cfg = Config.from_dict(merged)
     for ov in overrides or []:
@@ -450,7 +448,7 @@ def key_specs(cls=None, prefix: str = "", inherited: str = "refuse") -> dict[str
     cls = Config if cls is None else cls
     out: dict[str, dict] = {}
     for f in fields(cls):
-        tp = _hints(cls)[f.name]
+        tp = hints(cls)[f.name]
         md = dict(f.metadata)
         policy = md.get("resume", inherited)
         if is_dataclass(tp):
@@ -473,7 +471,7 @@ def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
     for n in [s for p in names for s in (SPLITS if p == "all" else (p,))]:
         if n not in SPLITS:
             raise ConfigError(f"{key}={value!r}: {n!r} is not a split; valid: {', '.join(SPLITS)}, all, or a "
-                              "comma-separated list such as standard,perturb" + _nearest_hint(n, SPLITS + ("all",)))
+                              "comma-separated list such as standard,perturb" + nearest_hint(n, SPLITS + ("all",)))
         if n not in out:
             out.append(n)
     return tuple(out)
@@ -512,7 +510,7 @@ def check_fields(obj: Any, prefix: str = "") -> None:
     """Check the values of `obj` (a Config or one of its sections) against their fields' `opt`
     metadata; raise `ConfigError` naming the first bad key (`prefix`: the section's dotted name,
     e.g. "model.")."""
-    values = flatten(_to_plain(obj), prefix)
+    values = flatten(to_plain(obj), prefix)
     for key, v in values.items():  # every bound check below would pass NaN
         if isinstance(v, float) and not math.isfinite(v):
             raise ConfigError(f"{key}={v!r} must be a finite number")
@@ -533,7 +531,7 @@ def check_fields(obj: Any, prefix: str = "") -> None:
                 raise ConfigError(f"{key}={v!r} must lie in [{lo:g}, {hi:g}{']' if closed else ')'}")
         if "choices" in md and v not in md["choices"]:
             valid = md["choices"]
-            raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + _nearest_hint(str(v), valid))
+            raise ConfigError(f"{key}={v!r} is not valid; valid: {', '.join(valid)}" + nearest_hint(str(v), valid))
 
 
 def check_recipe_knobs(r: "RecipeConfig") -> None:
@@ -602,17 +600,17 @@ def apply_override(cfg: Config, override: str) -> Config:
     key, raw = override.split("=", 1)
     key = key.strip()
     path = key.split(".")
-    tp = _field_type(Config, path, key)
+    tp = field_type(Config, path, key)
     value = parse_value(raw, tp, key)
     if key == "model.preset":
         if value not in MODEL_PRESETS:
             raise ConfigError(f"model.preset: unknown model preset {value!r}; valid: {', '.join(MODEL_PRESETS)}"
-                              + _nearest_hint(value, MODEL_PRESETS))
+                              + nearest_hint(value, MODEL_PRESETS))
         cfg = replace(cfg, model=replace(cfg.model, preset=value, **MODEL_PRESETS[value]))
         return cfg
     if key == "preset":
         raise ConfigError("preset cannot be changed with --set; use --preset NAME")
-    return _set_path(cfg, path, value)
+    return set_path(cfg, path, value)
 
 
 def parse_value(raw: str, tp: Any, key: str) -> Any:
@@ -622,174 +620,7 @@ def parse_value(raw: str, tp: Any, key: str) -> Any:
         obj = yaml.safe_load(raw) if raw != "" else ""
     except yaml.YAMLError:
         obj = raw
-    return _coerce(obj, tp, key, raw=raw)
-
-
-# --------------------------------------------------------------------------------------
-# Internals
-# --------------------------------------------------------------------------------------
-
-
-def _type_name(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        return " or ".join("None" if a is type(None) else _type_name(a) for a in args)
-    if origin in (tuple, list):
-        args = typing.get_args(tp)
-        inner = _type_name(args[0]) if args else "any"
-        return f"list of {inner}"
-    if is_dataclass(tp):
-        return f"section {tp.__name__}"
-    return getattr(tp, "__name__", str(tp))
-
-
-def _hints(cls) -> dict:
-    return typing.get_type_hints(cls)
-
-
-def _nearest_hint(name: str, options) -> str:
-    m = difflib.get_close_matches(name, list(options), n=1, cutoff=0.0)
-    return f" (nearest: {m[0]})" if m else ""
-
-
-def _all_keys(cls, prefix="") -> list[str]:
-    out = []
-    for f in fields(cls):
-        tp = _hints(cls)[f.name]
-        k = prefix + f.name
-        if is_dataclass(tp):
-            out.extend(_all_keys(tp, k + "."))
-        else:
-            out.append(k)
-    return out
-
-
-def _unknown_key(key: str) -> ConfigError:
-    keys = _all_keys(Config)
-    m = difflib.get_close_matches(key, keys, n=1, cutoff=0.0)
-    near = m[0] if m else keys[0]
-    return ConfigError(f"unknown config key {key!r}; nearest valid key: {near}")
-
-
-def _field_type(cls, path: list[str], full_key: str):
-    tp: Any = cls
-    for part in path:
-        if not is_dataclass(tp):
-            raise _unknown_key(full_key)
-        hints = _hints(tp)
-        if part not in hints:
-            raise _unknown_key(full_key)
-        tp = hints[part]
-    if is_dataclass(tp):
-        raise ConfigError(f"{full_key!r} is a section, not a value; set one of its keys, e.g. "
-                          f"{full_key}.{fields(tp)[0].name}=...")
-    return tp
-
-
-def _set_path(obj, path: list[str], value):
-    if len(path) == 1:
-        return replace(obj, **{path[0]: value})
-    child = getattr(obj, path[0])
-    return replace(obj, **{path[0]: _set_path(child, path[1:], value)})
-
-
-def _bad_type(key: str, tp, value, raw=None) -> ConfigError:
-    shown = raw if raw is not None else repr(value)
-    return ConfigError(f"{key}: expected {_type_name(tp)}, got {shown!r}")
-
-
-def _coerce(obj: Any, tp: Any, key: str, raw: Optional[str] = None) -> Any:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if obj is None or (isinstance(obj, str) and obj.lower() in ("none", "null") and type(None) in args):
-            if type(None) in args:
-                return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(obj, a, key, raw)
-            except ConfigError as e:
-                errors.append(e)
-        raise _bad_type(key, tp, obj, raw)
-    if origin in (tuple, list):
-        args = typing.get_args(tp)
-        inner = args[0] if args else Any
-        if isinstance(obj, str) and raw is not None and "," in obj:
-            obj = [yaml.safe_load(p.strip()) for p in obj.split(",")]
-        if not isinstance(obj, (list, tuple)):
-            raise _bad_type(key, tp, obj, raw)
-        vals = tuple(_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(obj)) if inner is not Any else tuple(obj)
-        return vals if origin is tuple else list(vals)
-    if tp is Any:
-        return obj
-    if tp is bool:
-        if isinstance(obj, bool):
-            return obj
-        raise _bad_type(key, tp, obj, raw)
-    if tp is int:
-        if isinstance(obj, bool) or not isinstance(obj, int):
-            if isinstance(obj, float) and obj.is_integer() and raw is None:
-                return int(obj)
-            raise _bad_type(key, tp, obj, raw)
-        return obj
-    if tp is float:
-        if isinstance(obj, bool):
-            raise _bad_type(key, tp, obj, raw)
-        if isinstance(obj, (int, float)):
-            return float(obj)
-        if isinstance(obj, str):
-            try:
-                return float(obj)  # yaml reads "1e-3" as a string
-            except ValueError:
-                pass
-        raise _bad_type(key, tp, obj, raw)
-    if tp is str:
-        if obj is None or (raw is not None and raw in ("None", "null", "~")):
-            raise _bad_type(key, tp, obj, raw)
-        if isinstance(obj, str):
-            return obj
-        if raw is not None:  # command line: "--set sim.suite=123" is the string "123"
-            return raw
-        raise _bad_type(key, tp, obj, raw)
-    if is_dataclass(tp):
-        if not isinstance(obj, dict):
-            raise _bad_type(key, tp, obj, raw)
-        return _from_plain(tp, obj, prefix=key + ".")
-    raise ConfigError(f"{key}: unsupported field type {tp}")
-
-
-def _from_plain(cls, d: dict, prefix: str):
-    if not isinstance(d, dict):
-        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a mapping, got {d!r}")
-    hints = _hints(cls)
-    kwargs = {}
-    for k, v in d.items():
-        if k not in hints:
-            raise _unknown_key(prefix + str(k))
-        kwargs[k] = _coerce(v, hints[k], prefix + k)
-    return cls(**kwargs)
-
-
-def _to_plain(obj):
-    if is_dataclass(obj):
-        return {f.name: _to_plain(getattr(obj, f.name)) for f in fields(obj)}
-    if isinstance(obj, (tuple, list)):
-        return [_to_plain(v) for v in obj]
-    return obj
-
-
-def _deep_merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _deep_merge(out[k], v)
-        else:
-            out[k] = v
-    return out
+    return coerce(obj, tp, key, raw=raw, root=Config)
 
 
 _KEY_SPECS: dict[str, dict] = key_specs()  # every key's checks and resume policy, from the fields' metadata
