@@ -203,7 +203,10 @@ def plot_curve(curve: dict, path: str) -> None:
 
 
 def compare_runs(runs: list[str], out: str, metric: str = f"heldout_{HEADLINE}") -> list[dict]:
-    """Overlay the logged held-out curves of several runs (see the module docstring)."""
+    """Overlay the logged held-out curves of several runs (see the module docstring); `out` is
+    the plot's path (".png" is added when it has no image extension)."""
+    if os.path.splitext(out)[1].lower() not in (".png", ".pdf", ".svg"):
+        out += ".png"
     import matplotlib
 
     matplotlib.use("Agg")
