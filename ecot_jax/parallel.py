@@ -36,12 +36,11 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from ecot_jax.config import Config, MeshConfig
+from ecot_jax.config import MESH_AXES, Config, MeshConfig, check_mesh_sizes
 from ecot_jax.errors import ConfigError, UserError
 
 log = logging.getLogger(__name__)
 
-MESH_AXES = ("data", "fsdp", "tensor")
 BATCH_AXES = ("data", "fsdp")
 
 # logical axis -> mesh axis (or a tuple of mesh axes, or None = replicated).
@@ -65,13 +64,9 @@ LOGICAL_RULES: tuple[tuple[str, Any], ...] = (
 
 def resolve_mesh_shape(mesh_cfg: MeshConfig, num_devices: int) -> tuple[int, int, int]:
     """Sizes of (data, fsdp, tensor) for `num_devices`; at most one size may be -1."""
+    check_mesh_sizes(mesh_cfg)
     sizes = [mesh_cfg.data, mesh_cfg.fsdp, mesh_cfg.tensor]
-    for name, s in zip(MESH_AXES, sizes):
-        if s == 0 or s < -1:
-            raise ConfigError(f"train.mesh.{name}={s}: mesh sizes must be positive or -1 (auto)")
     autos = [i for i, s in enumerate(sizes) if s == -1]
-    if len(autos) > 1:
-        raise ConfigError(f"train.mesh: at most one of data/fsdp/tensor may be -1, got {sizes}")
     fixed = math.prod(s for s in sizes if s != -1)
     if autos:
         if num_devices % fixed:
