@@ -477,13 +477,6 @@ def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
     return tuple(out)
 
 
-def _get(cfg: Config, key: str) -> Any:
-    v: Any = cfg
-    for part in key.split("."):
-        v = getattr(v, part)
-    return v
-
-
 def check_values(cfg: Config) -> None:
     """Raise `ConfigError` naming the first key whose value is out of range or not a valid choice
     (each field's `opt` metadata: bounds, choices), then the keys that depend on each other.
