@@ -23,7 +23,7 @@ import yaml
 from ecot_jax.errors import ConfigError
 from ecot_jax.typed import coerce, deep_merge, field_type, from_plain, hints, nearest_hint, set_path, to_plain
 
-SPLITS = ("standard", "perturb", "distractors")  # the suites' initial-state splits (sim.tasks)
+SPLITS = ("standard", "perturb", "perturb_distractors")  # the suites' initial-state splits (sim.tasks)
 # the names some keys take (model.layers maps them to dtypes and jax.checkpoint policies)
 DTYPE_NAMES = ("float32", "bfloat16", "float16")
 REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
@@ -67,7 +67,7 @@ class SimConfig:
     """Simulation: suite, split, control and physics rates, camera."""
 
     suite: str = "core"  # task suite name (sim.tasks.SUITES): core, libero10, libero90
-    split: str = opt("standard", choices=SPLITS)  # standard | perturb | distractors
+    split: str = opt("standard", choices=SPLITS)  # standard | perturb | perturb_distractors
     control_hz: int = opt(20, ge=1)  # policy/expert control rate
     physics_dt: float = opt(0.005, gt=0)  # physics timestep in seconds (substeps = 1/(hz*dt))
     image_size: int = opt(128, ge=16, le=512, why="the camera's square resolution")  # when data is generated; evaluation renders the model's
@@ -218,7 +218,7 @@ class EvalConfig:
 
     seeds: int = opt(50, ge=1)
     seed_start: int = opt(0, ge=0)
-    split: str = "standard"  # standard | perturb | distractors | all | a comma-separated list of splits
+    split: str = "standard"  # standard | perturb | perturb_distractors | all | a comma-separated list of splits
     mode: str = "auto"  # auto (the recipe's own: reason for ecot, else direct) | direct | reason | thinking:N
     batch: int = opt(0, ge=0)  # environments per wave; 0 -> all at once
     workers: int = opt(1, ge=1)  # processes the scenes are spread over (they compile side by side)
@@ -470,8 +470,10 @@ def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
     out: list[str] = []
     for n in [s for p in names for s in (SPLITS if p == "all" else (p,))]:
         if n not in SPLITS:
+            hint = (" (`distractors` is now `perturb_distractors`: the paper's perturb + distractors)"
+                    if n == "distractors" else nearest_hint(n, SPLITS + ("all",)))
             raise ConfigError(f"{key}={value!r}: {n!r} is not a split; valid: {', '.join(SPLITS)}, all, or a "
-                              "comma-separated list such as standard,perturb" + nearest_hint(n, SPLITS + ("all",)))
+                              "comma-separated list such as standard,perturb" + hint)
         if n not in out:
             out.append(n)
     return tuple(out)

@@ -69,7 +69,7 @@ from ecot_jax.eval.report import (EXPERT_BATCH1, SAMPLE_FILE, load_sample, merge
                                   tally, write_results, write_videos)
 from ecot_jax.parallel import device_name
 from ecot_jax.runs import intact_checkpoint, latest_run, read_run_config, split_checkpoint
-from ecot_jax.sim.tasks import get_suite
+from ecot_jax.sim.tasks import get_suite, uses_pool
 from ecot_jax.workers import SLOTS_ENV, CompileSlots, run_all, shared_device_env, task_groups
 
 log = logging.getLogger("ecot_jax.rollout")
@@ -176,13 +176,14 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             waves = todo
             if not waves:
                 continue
-            if scene not in runners:  # a new scene compiles: within a slot, until its first decision
-                compile_wait_s[scene] = slots.acquire()
+            key = (scene, uses_pool(split))  # the perturb_distractors split's env holds the distractor pool
+            if key not in runners:  # a new scene compiles: within a slot, until its first decision
+                compile_wait_s[scene] = compile_wait_s.get(scene, 0.0) + slots.acquire()
             try:  # the slot goes back at the first decision (on_ready), or on any failure before it
                 t_build = time.perf_counter()
-                if scene not in runners:
-                    runners[scene] = SceneRunner(suite.name, scene, cfg.sim)
-                runner = runners[scene]
+                if key not in runners:
+                    runners[key] = SceneRunner(suite.name, scene, cfg.sim, distractors=key[1])
+                runner = runners[key]
                 t_scene = time.perf_counter()
                 bar = tqdm(total=sum(len(w[1]) for w in waves), desc=f"{split}:{scene}", disable=not progress,
                            dynamic_ncols=True)
@@ -433,7 +434,7 @@ def build_parser():
     p.add_argument("--seeds", type=int, default=None, help="trials per task (default eval.seeds = 50)")
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default 0)")
     p.add_argument("--split", default=None,
-                   help="standard | perturb | distractors | all, or a comma-separated list (standard,perturb)")
+                   help="standard | perturb | perturb_distractors | all, or a comma-separated list (standard,perturb)")
     p.add_argument("--tasks", nargs="+", default=None, metavar="TASK", help="task names (default: all)")
     p.add_argument("--mode", default=None, help="direct | reason | thinking:N (default: the recipe's own)")
     p.add_argument("--policy", default="checkpoint", choices=POLICIES,

@@ -54,9 +54,11 @@ from ecot_jax import recipes, workers
 from ecot_jax.cli import main_wrapper
 from ecot_jax.config import Config, ConfigError, apply_override, check_values, load_config, parse_splits, read_yaml_file
 from ecot_jax.errors import UserError
+from ecot_jax.data.generate import generate_dataset
+from ecot_jax.eval.cost import estimate, print_cost
 from ecot_jax.eval.report import build_report
+from ecot_jax.eval.study import check_study, column_id, study_lines, update_results_file
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
-from ecot_jax.model.vla import model_flops_per_token
 from ecot_jax.rollout import add_batch1_timing, evaluate
 from ecot_jax.runs import ConfigMismatch, check_resume_config
 from ecot_jax.sim.tasks import get_suite
@@ -65,8 +67,11 @@ from ecot_jax.train import train
 log = logging.getLogger("ecot_jax.sweep")
 
 RUN_KEYS = {"name", "recipe", "modes", "set", "preset"}
-TOP_KEYS = {"name", "preset", "set", "data", "eval", "runs", "grid", "description", "sweep"}
-EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens", "workers"}
+TOP_KEYS = {"name", "preset", "set", "data", "eval", "runs", "grid", "description", "sweep", "generate", "baseline",
+            "claims", "budget_minutes"}
+EVAL_KEYS = {"seeds", "seed_start", "splits", "suite", "batch", "tasks", "video", "max_new_tokens", "workers",
+             "references", "reference_seeds"}
+GENERATE_KEYS = {"suite", "demos_per_task", "seed", "workers"}
 
 
 def _check_keys(d: dict, allowed: set, where: str) -> None:
@@ -216,7 +221,36 @@ def load_plan(path: str) -> dict:
         raise UserError(f"{path}: {e}") from None
     plan = {"name": plan_name, "eval": ev, "splits": splits, "data": spec.get("data"), "runs": runs, "path": path}
     _check_evaluations(plan)
+    plan["study"] = check_study(spec, [column_id(r["name"], m) for r in runs for m in r["modes"]], path)
+    plan["generate"] = _generate_spec(spec, ev, path)
+    budget = spec.get("budget_minutes")
+    if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, float)) or budget <= 0):
+        raise UserError(f"{path}: budget_minutes {budget!r} must be a positive number (GPU minutes on one H100)")
+    plan["budget_minutes"] = budget
     return plan
+
+
+def _generate_spec(spec: dict, ev: dict, path: str) -> Optional[dict]:
+    """The file's `generate:` mapping (the dataset `data:` names, made by the sweep when it is
+    missing or unfinished), checked; None without one."""
+    g = spec.get("generate")
+    if g is None:
+        return None
+    g = _mapping(g, f"{path}: generate")
+    _check_keys(g, GENERATE_KEYS, f"{path}: generate")
+    if not spec.get("data"):
+        raise UserError(f"{path}: generate: needs a `data:` directory to write the dataset to")
+    out = {"suite": str(g.get("suite") or ev.get("suite") or "core"), "seed": g.get("seed", 0),
+           "workers": g.get("workers", 1), "demos_per_task": g.get("demos_per_task")}
+    for k, lo in (("demos_per_task", 1), ("seed", 0), ("workers", 1)):
+        v = out[k]
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise UserError(f"{path}: generate.{k} {v!r} must be an integer >= {lo}")
+    try:
+        get_suite(out["suite"])
+    except KeyError as e:
+        raise UserError(f"{path}: generate.suite: {str(e).strip(chr(39) + chr(34))}") from None
+    return out
 
 
 def _check_evaluations(plan: dict) -> None:
@@ -232,50 +266,6 @@ def _check_evaluations(plan: dict) -> None:
                 get_suite(ecfg.sim.suite).check_task_names(ecfg.eval.tasks)
             except ConfigError as e:
                 raise UserError(f"{path}: run {run['name']}: evaluation: {e}") from None
-
-
-# MFU a run of each preset reaches on one H100, for the plan's time estimate: `small` 12.7-15.1%
-# (the quick sweep's ecot and dropout runs, 2026-12-15, at batch 64 and bucket 512 with half the
-# batch padding), `minivla` 36.6% (tools/bench_train.py, batch 64); `tiny` and `base` are guesses
-# between them. Plus about a minute per run for compiling and fitting the tokenizers.
-PRESET_MFU = {"tiny": 0.05, "small": 0.13, "base": 0.25, "minivla": 0.37}
-RUN_OVERHEAD_MIN = 1.0
-
-
-def estimate(plan: dict) -> list[dict]:
-    """Rough plan: training samples and evaluation episodes per run."""
-
-    rows = []
-    for r in plan["runs"]:
-        cfg: Config = r["cfg"]
-        stages = recipes.stages(r["recipe"], cfg.train, cfg.recipe)
-        steps = sum(s for _, s in stages)
-        samples = steps * cfg.train.batch_size * recipes.batch_multiplier(r["recipe"])
-        suite = plan["eval"].get("suite", cfg.sim.suite)
-        try:
-            n_tasks = len(plan["eval"].get("tasks") or get_suite(suite).tasks)
-        except Exception:
-            n_tasks = 0
-        episodes = n_tasks * int(plan["eval"].get("seeds", cfg.eval.seeds)) * len(plan["splits"]) * len(r["modes"])
-        # Cost: 6N(+attention) FLOPs per token over a typical sequence (image tokens, ~24 prompt
-        # tokens, ~250 reasoning tokens when the recipe trains on reasoning, 8 action tokens).
-
-        rec = recipes.get_recipe(r["recipe"])
-        reasoning = 250 if rec.trains_reasoning else 0
-        if rec.thinking:
-            reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
-        if rec.mixes_layouts:  # about half of its samples carry reasoning
-            reasoning //= 2
-        seq = (cfg.sim.image_size // cfg.model.patch) ** 2 + 24 + reasoning + 8
-        flops = samples * seq * model_flops_per_token(cfg.model, seq, cfg.tokenizer.text_vocab + 300,
-                                                      cfg.sim.image_size)  # forward + backward
-        rows.append({"name": r["name"], "recipe": r["recipe"], "model": cfg.model.preset, "stages": stages,
-                     "train_steps": steps, "train_samples": samples, "eval_episodes": episodes, "modes": r["modes"],
-                     "train_pflop": flops / 1e15,
-                     # at the preset's MFU on one H100 (989 TFLOP/s dense bf16), plus compilation
-                     "train_minutes_h100": flops / (PRESET_MFU.get(cfg.model.preset, 0.3) * 989e12) / 60
-                     + RUN_OVERHEAD_MIN})
-    return rows
 
 
 def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
@@ -318,6 +308,16 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
             raise UserError(f"{plan['path']}: run {run['name']}: {run_dir} holds a run trained with other "
                             f"settings than the file's ({e.diffs}); delete {run_dir} to train it again, or "
                             f"use another --out") from None
+    evals_left = [m for m in run["modes"]
+                  if not os.path.exists(os.path.join(run_dir, "eval_" + m.replace(":", "_"), "results.json"))]
+    if os.path.exists(summary_file) and not train_only and evals_left and \
+            not os.path.isdir(os.path.join(run_dir, "checkpoints")):
+        # carried from another machine (tools/gpu_carry.sh) without its checkpoint, with modes left to
+        # evaluate: train it again (the same settings and seed; on the same card type with
+        # deterministic XLA ops, the same weights), keeping the earlier summary beside it
+        log.info("[%s] trained elsewhere, its checkpoint not here, %s left to evaluate: training again",
+                 run["name"], ", ".join(evals_left))
+        os.replace(summary_file, os.path.join(run_dir, "train_summary.earlier.json"))
     if os.path.exists(summary_file):
         log.info("[%s] trained already: skipping training", run["name"])
         with open(summary_file) as f:
@@ -550,6 +550,9 @@ def main(argv=None):
                    help="train the runs (or resume them) and stop: no evaluation, no report")
     p.add_argument("--report-only", action="store_true",
                    help="train and evaluate nothing: rebuild the report from the runs finished so far")
+    p.add_argument("--results-md", default=None, metavar="FILE",
+                   help="also put the report into FILE (e.g. experiments/RESULTS.md), replacing its earlier "
+                        "version there (between the study's markers)")
     args = p.parse_args(argv)
     if args.report_only and (args.train_only or args.dry_run):
         raise UserError("--report-only cannot be combined with --train-only or --dry-run")
@@ -570,15 +573,20 @@ def main(argv=None):
               f"{r['train_pflop']:8.2f} {r['train_minutes_h100']:8.1f} {r['eval_episodes']:9d}  {','.join(r['modes'])}")
     print(f"total: {sum(r['train_samples'] for r in rows)} training samples, "
           f"{sum(r['train_pflop'] for r in rows):.2f} PFLOP of training (about "
-          f"{sum(r['train_minutes_h100'] for r in rows):.1f} min on one H100 at the presets' measured MFU, "
-          f"evaluation not included), "
+          f"{sum(r['train_minutes_h100'] for r in rows):.1f} min on one H100 at the presets' measured MFU), "
           f"{sum(r['eval_episodes'] for r in rows)} evaluation episodes")
+    print_cost(plan, rows)
     if args.dry_run:
         return 0
     if args.report_only:
         if not os.path.isdir(os.path.join(out, "runs")):
             raise UserError(f"--report-only: {out} holds no runs yet (no {os.path.join(out, 'runs')}); "
                             f"run the sweep first, or name its output with --out")
+    elif plan.get("generate") and not args.report_only:
+        g = plan["generate"]
+        gen = generate_dataset(g["suite"], g["demos_per_task"], plan["data"], plan["runs"][0]["cfg"], seed=g["seed"],
+                               workers=g["workers"], progress=False)
+        log.info("data %s: %d demos (%d steps)", plan["data"], gen["kept"], gen["kept_steps"])
     elif plan.get("data") and not os.path.isdir(plan["data"]):
         raise UserError(f"{args.experiment}: data: {plan['data']} is not a directory; generate it first "
                         f"(python -m ecot_jax.data.generate --out {plan['data']} ...; see the file's comments) "
@@ -605,10 +613,46 @@ def main(argv=None):
             log.warning("run %s has no record (failed?); left out of the report", run["name"])
     if args.report_only and not records:
         raise UserError(f"--report-only: no run in {os.path.join(out, 'runs')} has finished its evaluations yet")
+    refs = run_references(plan, out, evaluate_missing=not args.report_only and not args.train_only)
     if records:
-        rep = build_report(plan, records, out)
+        rep = build_report(plan, records, out, extra_lines=study_lines(plan, records, refs))
         print(f"report: {rep['report']}")
+        if args.results_md:
+            with open(rep["report"]) as f:
+                update_results_file(args.results_md, plan["name"], f.read().replace("# Sweep report:", "### Study:", 1))
+            print(f"report also in {args.results_md} (section {plan['name']})")
     return 0
+
+
+def run_references(plan: dict, out: str, evaluate_missing: bool = True) -> dict[str, dict]:
+    """The file's reference policies (`eval.references`: the expert, the expert-chunk ceiling)
+    on the same tasks, seeds and splits as the columns, in OUT/references/POLICY (resumable, like
+    a run's evaluation); with `evaluate_missing=False`, only those evaluated already. The
+    ceiling fits the dataset's VQ with the baseline run's tokenizer settings."""
+    study = plan.get("study") or {}
+    refs: dict[str, dict] = {}
+    base = study.get("baseline")
+    run = next((r for r in plan["runs"] if base and r["name"] == base.split("/")[0]), None)
+    for pol in study.get("references") or []:
+        d = os.path.join(out, "references", pol)
+        res_file = os.path.join(d, "results.json")
+        if run is None and not os.path.exists(res_file):
+            log.warning("reference %s: the baseline run %s is not in this sweep: left out", pol, base)
+            continue
+        if run is not None:
+            cfg = run["cfg"]
+            if plan.get("data"):
+                cfg = cfg.replace(data=dataclasses.replace(cfg.data, path=os.path.abspath(plan["data"])))
+            ecfg = _eval_cfg(cfg, plan, base.split("/", 1)[1])
+            if plan["eval"].get("reference_seeds"):
+                ecfg = apply_override(ecfg, f"eval.seeds={plan['eval']['reference_seeds']}")
+            stale = os.path.exists(res_file) and _stale_eval(res_file, ecfg, plan)
+            if evaluate_missing and (stale or not os.path.exists(res_file)):
+                evaluate(ecfg, policy_kind=pol, out=d, progress=False, batch1_timing=False, resume="auto")
+        if os.path.exists(res_file):
+            with open(res_file) as f:
+                refs[pol] = json.load(f)
+    return refs
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ set:
 eval:
   suite: libero90
   seeds: 50
-  splits: [standard, perturb, distractors]
+  splits: [standard, perturb, perturb_distractors]
   max_new_tokens: 400
 runs:
   - {name: ecot, recipe: ecot, modes: [reason]}

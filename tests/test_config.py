@@ -94,7 +94,7 @@ def test_partial_yaml_applies_on_preset(tmp_path):
     ("tokenizer.vq_holdout=1", "tokenizer.vq_holdout=1.0 must lie in [0, 1)"),
     ("sim.expert_labels=noisy", "valid: executed, clean"),
     ("sim.split=standrd", "(nearest: standard)"),
-    ("eval.split=standard,perturbed", "'perturbed' is not a split; valid: standard, perturb, distractors, all"),
+    ("eval.split=standard,perturbed", "'perturbed' is not a split; valid: standard, perturb, perturb_distractors, all"),
     ("sim.physics_dt=0.03", "into whole substeps"),
     ("sim.control_hz=0", "sim.control_hz=0 must be >= 1"),
     ("sim.image_size=100", "multiple of model.patch=8"),
@@ -135,7 +135,7 @@ def test_eval_splits_parse():
     from ecot_jax.config import SPLITS, load_config, parse_splits
 
     assert parse_splits("all") == SPLITS and parse_splits("perturb") == ("perturb",)
-    assert parse_splits(" distractors, standard,distractors") == ("distractors", "standard")
+    assert parse_splits(" perturb_distractors, standard,perturb_distractors") == ("perturb_distractors", "standard")
     assert load_config(overrides=["eval.split=standard,perturb"]).eval.split == "standard,perturb"
 
 

@@ -125,7 +125,7 @@ def spatial_envs(suite):
     from ecot_jax.sim.env import Env
 
     scenes = sorted({t.scene for t in suite.tasks if t.instruction in SPATIAL})
-    return {s: Env("libero90", s, SimConfig()) for s in scenes}
+    return {s: Env("libero90", s, SimConfig(), distractors=True) for s in scenes}
 
 
 def test_spatial_references_pick_the_intended_object(suite, spatial_envs):
@@ -170,14 +170,15 @@ def test_relative_goals_are_false_at_init(suite):
     assert len(rel) == 7
     envs = {}
     for t in rel:
-        env = envs.setdefault(t.scene, Env("libero90", t.scene, SimConfig()))
+        env = envs.setdefault(t.scene, Env("libero90", t.scene, SimConfig(), distractors=True))
         ti = env.tasks.index(t)
         bodies = {}
-        for it in get_scene(t.scene).fixtures:
-            bodies[it.name] = np.array([it.pos[0], it.pos[1], 0.9])
         for split in SPLITS:
             for seed in range(8):
-                q = env.init_qpos(ti, seed, split)
+                q, mocap = env.init_state(ti, seed, split)
+                bodies.update(zip(env._mocap_fixtures, mocap))  # fixtures jitter +-1 cm
+                for it in get_scene(t.scene).fixtures:
+                    bodies.setdefault(it.name, np.array([it.pos[0], it.pos[1], 0.9]))
                 for n in env.object_bodies:
                     adr = env.index.qadr(f"{n}_joint")
                     bodies[n] = q[adr:adr + 3]
@@ -238,13 +239,13 @@ def test_every_goal_is_false_at_reset(suite):
     from ecot_jax.sim.env import Env
 
     for scene in suite.scenes:
-        env = Env("libero90", scene, SimConfig())
+        env = Env("libero90", scene, SimConfig(), distractors=True)
         m = env.mj_model
         d = mujoco.MjData(m)
         for ti, t in enumerate(env.tasks):
             for split in SPLITS:
                 for seed in range(3):
-                    d.qpos[:] = env.init_qpos(ti, seed, split)
+                    env.set_init(d, ti, seed, split)
                     mujoco.mj_forward(m, d)
                     vals = []
                     for a in t.goal:
@@ -322,3 +323,40 @@ def test_expert_pulls_doors_past_the_open_threshold():
             assert all(tab["thr"][i, k] <= DOOR_OPEN - 0.05 for k in rows), (t.name, tab["thr"][i, rows])
             seen += 1
     assert seen >= 1
+
+
+def test_fixtures_jitter_like_libero_and_distractors_come_from_the_suite(suite):
+    """libero90's fixtures move +-1 cm (mocap bodies; 1.2x for a task-relevant fixture in
+    perturb); perturb_distractors adds 1-2 of the suite's objects the scene lacks, clear of the
+    rest; the other splits' envs leave the pool out."""
+    import mujoco
+
+    from ecot_jax.config import SimConfig
+    from ecot_jax.sim.env import Env
+    from ecot_jax.sim.tasks import FIXTURE_HALF, PERTURB_SCALE
+
+    env = Env("libero90", "kitchen_scene1", SimConfig(), distractors=True)
+    (cab,) = get_scene("kitchen_scene1").fixtures
+    assert env._mocap_fixtures == (cab.name,)
+    t = env.tasks.index(next(t for t in env.tasks if t.instruction == "open the top drawer of the cabinet"))
+    d = mujoco.MjData(env.mj_model)
+    for split, k in (("standard", 1.0), ("perturb", PERTURB_SCALE)):
+        offs = []
+        for seed in range(30):
+            env.set_init(d, t, seed, split)
+            mujoco.mj_forward(env.mj_model, d)
+            xy = d.xpos[env.index.body(cab.name)][:2] - np.array(cab.pos)
+            assert np.all(np.abs(xy) <= FIXTURE_HALF * k + 1e-6)
+            offs.append(xy)
+        assert np.ptp(np.array(offs), axis=0).min() > FIXTURE_HALF  # it does move
+    kinds = {it.display for it in get_scene("kitchen_scene1").objects}
+    for seed in range(10):
+        q = env.init_qpos(0, seed, "perturb_distractors")
+        on = [n for n in env.distractors if abs(q[env.index.qadr(f"{n}_joint") + 1]) < 0.6]
+        assert 1 <= len(on) <= 2 and not {env.cs.assets[n].display for n in on} & kinds
+        q = env.init_qpos(0, seed, "perturb")
+        assert all(abs(q[env.index.qadr(f"{n}_joint") + 1]) >= 0.9 for n in env.distractors)  # parked
+    plain = Env("libero90", "kitchen_scene1", SimConfig())
+    assert plain.distractors == ()
+    with pytest.raises(ValueError, match="needs the distractor pool"):
+        plain.init_qpos(0, 0, "perturb_distractors")

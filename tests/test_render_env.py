@@ -32,8 +32,8 @@ def scenes(tmp_path_factory):
     suite = get_suite("core")
     out = []
     for k, name in enumerate(suite.scenes[:3]):  # bounded test time as the suite grows
-        env = make_env("core", name, SimConfig(image_size=SIZE))
-        qpos = np.stack([env.init_qpos(i % len(env.tasks), 7 + i, "distractors") for i in range(2)])
+        env = make_env("core", name, SimConfig(image_size=SIZE), distractors=True)
+        qpos = np.stack([env.init_qpos(i % len(env.tasks), 7 + i, "perturb_distractors") for i in range(2)])
         xpos, xmat = poses(env.mj_model, qpos)
         r = Renderer(env.mj_model, SIZE, camera="agentview")
         ours = jax.device_get(r.render(xpos, xmat))
@@ -102,7 +102,7 @@ def test_snapshot_cli_host_path(tmp_path, scenes):
     from ecot_jax.sim.snapshot import main
 
     out = tmp_path / "snap"
-    rc = main(["--suite", "core", "--task", "0", "--seed", "3", "--split", "distractors",
+    rc = main(["--suite", "core", "--task", "0", "--seed", "3", "--split", "perturb_distractors",
                "--set", "sim.settle_steps=0", "--set", f"sim.image_size={SIZE}", "--out", str(out)])
     assert rc == 0
     for f in ("scene.xml", "qpos.npy", "camera.txt", "rgb.png", "depth.npy", "segmentation.npy",

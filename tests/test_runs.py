@@ -117,7 +117,7 @@ def test_resume_policy_is_field_metadata():
     assert resume_policy("model.width") == "refuse" and resume_policy("tokenizer.vq_codes") == "refuse"
     assert resume_policy("train.mesh.fsdp") == "free"  # the device layout, under a warn section
     specs = key_specs()
-    assert specs["train.steps"]["ge"] == 1 and specs["sim.split"]["choices"] == ("standard", "perturb", "distractors")
+    assert specs["train.steps"]["ge"] == 1 and specs["sim.split"]["choices"] == ("standard", "perturb", "perturb_distractors")
 
 
 def test_restore_params_reads_the_parameters_alone(data_dir, tmp_path):  # noqa: F811

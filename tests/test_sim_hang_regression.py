@@ -13,9 +13,9 @@ SCRIPT = textwrap.dedent("""
     import time, numpy as np, jax, jax.numpy as jnp
     from mujoco import mjx
     from ecot_jax.sim.env import make_env
-    env = make_env("core", "kitchen_table")
+    env = make_env("core", "kitchen_table", distractors=True)
     B = 16
-    st = env.reset(np.arange(B) % len(env.tasks), np.arange(B), "distractors")
+    st = env.reset(np.arange(B) % len(env.tasks), np.arange(B), "perturb_distractors")
     step = jax.jit(jax.vmap(mjx.step, in_axes=(None, 0)))
     d = st.data
     for i in range(50):

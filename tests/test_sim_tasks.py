@@ -116,7 +116,7 @@ def host_env():
     orig = env_mod.mjx.put_model
     env_mod.mjx.put_model = lambda m, impl=None: None  # host-only: skip the device model
     try:
-        e = env_mod.Env("core", "kitchen_table", SimConfig())
+        e = env_mod.Env("core", "kitchen_table", SimConfig(), distractors=True)
     finally:
         env_mod.mjx.put_model = orig
     return e
@@ -129,15 +129,29 @@ def test_init_deterministic_and_splits_differ(host_env):
         b = e.init_qpos(0, 3, split)
         assert a.dtype == np.float32 and np.array_equal(a, b)
     assert not np.array_equal(e.init_qpos(0, 3, "standard"), e.init_qpos(0, 4, "standard"))
-    # object xy spread grows from standard to perturb; distractors put more objects on the table
+    # object xy spread grows from standard to perturb; perturb_distractors put more objects on the table
     def xy(split, seed):
         q = e.init_qpos(0, seed, split)
         adr = e.index.qadr("black_bowl_1_joint")
         return q[adr:adr + 2]
 
-    std = np.std([xy("standard", s) for s in range(30)], axis=0)
-    per = np.std([xy("perturb", s) for s in range(30)], axis=0)
-    assert (per > 2 * std).all()
+    std = np.std([xy("standard", s) for s in range(40)], axis=0)
+    per = np.std([xy("perturb", s) for s in range(40)], axis=0)
+    assert (per > 1.1 * std).all()  # the black bowl is task-relevant: a 1.2x box, often in its band
+    t = e.tasks[0]
+    assert t.is_relevant("black_bowl_1") and t.is_relevant("plate_1") and not t.is_relevant("white_bowl_1")
+    for split in ("perturb", "perturb_distractors"):
+        for seed in range(12):  # each draw puts a task-relevant object outside its standard box
+            q = e.init_qpos(0, seed, split)
+            outside = []
+            for p, w in zip(t.init, t.regions(split)):
+                a = e.index.qadr(f"{p.obj}_joint")
+                dx, dy = abs(q[a] - p.x), abs(q[a + 1] - p.y)
+                assert dx <= w.hx + 1e-6 and dy <= w.hy + 1e-6
+                outside.append(dx > p.hx or dy > p.hy)
+                if not t.is_relevant(p.obj):
+                    assert w == p and not outside[-1]
+            assert any(outside), (split, seed)
 
     def on_table(split, seed):
         q = e.init_qpos(0, seed, split)
@@ -148,7 +162,12 @@ def test_init_deterministic_and_splits_differ(host_env):
         return sum(placed(n) for n in e.object_bodies)
 
     n_std = on_table("standard", 0)
-    n_dis = np.mean([on_table("distractors", s) for s in range(5)])
-    assert n_std == len(e.tasks[0].objects) and n_dis > n_std + 1
+    n_dis = [on_table("perturb_distractors", s) for s in range(8)]
+    assert n_std == len(e.tasks[0].objects)
+    assert set(n_dis) == {n_std + 1, n_std + 2}  # 1-2 distractors, all from the pool
+    pool = set(e.distractors)
+    assert len(pool) == 3 and not pool & set(e.tasks[0].objects)
+    scene_kinds = {it.display for it in get_scene("kitchen_table").objects}
+    assert not {e.cs.assets[n].display for n in pool} & scene_kinds  # none of the scene's own kinds
     with pytest.raises(ValueError, match="unknown split"):
         e.init_qpos(0, 0, "hard")

@@ -96,7 +96,7 @@ def test_single_names_where_lists_are_expected(tmp_path):
     assert plan["eval"]["tasks"] == ["kitchen_stove/turn_on_the_stove"]
     p.write_text("eval: {splits: all}\nruns: [{recipe: vla, modes: [direct, direct]}]\n")
     plan = load_plan(str(p))
-    assert plan["splits"] == ["standard", "perturb", "distractors"] and plan["runs"][0]["modes"] == ["direct"]
+    assert plan["splits"] == ["standard", "perturb", "perturb_distractors"] and plan["runs"][0]["modes"] == ["direct"]
     p.write_text("eval: {splits: [perturb, standard, perturb]}\nruns: [{recipe: vla}]\n")
     assert load_plan(str(p))["splits"] == ["perturb", "standard"]
     p.write_text("grid: {recipe: [dropout], modes: [direct, reason]}\n")
@@ -270,11 +270,11 @@ def test_report_averages_and_missing_values(tmp_path):
         return {"splits": {s: {"mean": m, "stderr": 0.1, "episodes": n, "tasks": {}} for s, (m, n) in splits.items()},
                 "timing": {"control_hz_batch1": hz, "decision_hz_batch1": None}}
 
-    all3 = {"standard": (0.9, 100), "perturb": (0.6, 50), "distractors": (0.3, 50)}
+    all3 = {"standard": (0.9, 100), "perturb": (0.6, 50), "perturb_distractors": (0.3, 50)}
     recs = [{"name": "e", "recipe": "ecot", "train": {"metrics": {"action_acc": None}}, "evals": {
                 "reason": res(all3, None), "direct": res({"standard": (0.5, 10)}, 12.0)}},
             {"name": "v", "recipe": "vla", "train": {}, "evals": {"direct": res({"perturb": (0.5, 40)}, float("nan"))}}]
-    plan = {"name": "t", "path": "t.yaml", "splits": ["standard", "perturb", "distractors"]}
+    plan = {"name": "t", "path": "t.yaml", "splits": ["standard", "perturb", "perturb_distractors"]}
     build_report(plan, recs, str(tmp_path))
     md = (tmp_path / "report.md").read_text()
     avg = next(l for l in md.splitlines() if l.startswith("| average"))

@@ -25,11 +25,11 @@ def test_balance_keeps_whole_scenes_and_evens_the_load():
 
 
 def test_parse_splits():
-    assert C.parse_splits(["all"]) == ["standard", "perturb", "distractors"]
+    assert C.parse_splits(["all"]) == ["standard", "perturb", "perturb_distractors"]
     assert C.parse_splits(["perturb", "standard", "perturb"]) == ["perturb", "standard"]
-    assert C.parse_splits(["distractors,perturb"]) == ["distractors", "perturb"]
-    assert C.parse_splits(["perturb", "all"]) == ["perturb", "standard", "distractors"]
-    with pytest.raises(Exception, match="'sideways'.*standard, perturb, distractors"):
+    assert C.parse_splits(["perturb_distractors,perturb"]) == ["perturb_distractors", "perturb"]
+    assert C.parse_splits(["perturb", "all"]) == ["perturb", "standard", "perturb_distractors"]
+    with pytest.raises(Exception, match="'sideways'.*standard, perturb, perturb_distractors"):
         C.parse_splits(["sideways"])
 
 

@@ -10,6 +10,7 @@
 #   sim     tools/bench_sim.py, core scene, batch 1024 and 8192
 #   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
 #   decode  tools/bench_decode.py --presets minivla
+#   decodecb  full reasoning at batch 1 (minivla), default flags against XLA command buffers
 #   train   tools/bench_train.py --presets minivla (MFU)
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
@@ -41,6 +42,12 @@
 #   rolld20 rolld with all 20 scenes compiling at once (eval.compile_slots=20, as before session
 #           13), in a compilation cache of its own (cold, like rolld's first run): the same-card
 #           baseline for the compile slots; after rolld, it prints whether its results equal rolld's
+#   study   experiments/libero90_study.yaml (STUDY_FILE), all nine columns: the finished work that
+#           earlier machines brought back ($STUDY_STATE, default
+#           experiments/results/libero90_study/carried.tgz, merged by tools/gpu_carry.py) is put
+#           back first and skipped; a column whose evaluation was cut off resumes from its
+#           journal, its run trained again (deterministic XLA ops: the same weights on the same
+#           card type). The report goes to $OUT/study. Time limit T_STUDY (default 3600 s)
 #   pgen / pceil / ptrain / peval / pcurve  issue 31's GPU part (tools/gpu_policy.sh): libero90
 #           with 50 demonstrations per task, the expert-chunk ceiling, a `small` vla with held-out
 #           teacher-forced accuracy, its success (P_STEPS training steps, default 20000)
@@ -106,6 +113,13 @@ stage_decode() {
     --out "$OUT/decode/decode.json"
 }
 
+# full reasoning at batch 1 (`minivla`, issue 34's >= 6 decisions/s): the default flags against the
+# whole decode loop as CUDA graphs (XLA command buffers, WHILE and CONDITIONAL included)
+stage_decodecb() {
+  local b="python3 tools/bench_decode.py --presets minivla --thinking '' --batches 1 --reasoning-tokens 300 --repeats 3"
+  run decodecb "$T_DECODE" bash -c "echo '## default'; $b --out $OUT/decodecb/default.json; \
+    echo '## cb'; XLA_FLAGS='$CB' $b --out $OUT/decodecb/cb.json"
+}
 # reasoning-mode decoding of the `small` policy at rollout batches, whole cache vs growing segments
 stage_decseg() {
   run decseg "$T_DECODE" python3 tools/bench_decode.py --presets small --thinking "" --batches 256,512 \
@@ -211,6 +225,20 @@ stage_pceil() { run pceil "${T_PCEIL:-420}" bash tools/gpu_policy.sh "$OUT/polic
 stage_ptrain() { run ptrain "${T_PTRAIN:-720}" bash tools/gpu_policy.sh "$OUT/policy" train; }
 stage_peval() { run peval "${T_PEVAL:-420}" bash tools/gpu_policy.sh "$OUT/policy" eval; }
 stage_pcurve() { run pcurve "${T_PCURVE:-900}" bash tools/gpu_policy.sh "$OUT/policy" curve; }
+stage_study() {
+  local Y=${STUDY_FILE:-experiments/libero90_study.yaml} ST=${STUDY_STATE:-experiments/results/libero90_study/carried.tgz}
+  local S=${SWEEP_OUT:-runs/sweeps}/libero90_study det="--xla_gpu_exclude_nondeterministic_ops=true"
+  mkdir -p "$S" "$OUT/study"
+  if [ -f "$ST" ]; then  # the earlier machines' work, where this machine has not gone further
+    local tmp; tmp=$(mktemp -d) && tar xzf "$ST" -C "$tmp" && cp -rn "$tmp/sweep_runs/." "$S/" && rm -rf "$tmp"
+    echo "=== study: carried over: $(ls "$S/runs" 2>/dev/null | tr '\n' ' ')" | tee -a "$SUMMARY"
+  fi
+  # deterministic ops where this XLA knows the flag (an unknown flag aborts every program)
+  XLA_FLAGS="${XLA_FLAGS:-} $det" python3 -c "import jax; jax.numpy.ones(2).block_until_ready()" 2>/dev/null || det=""
+  XLA_FLAGS="${SIM_FLAGS:-${XLA_FLAGS:-}} $det" run study "${T_STUDY:-3600}" python3 -m ecot_jax.sweep "$Y" --out "$S" \
+    --results-md "$OUT/study/RESULTS_section.md"
+  cp "$S"/report.md "$S"/report.csv "$S"/report.png "$OUT/study/" 2>/dev/null
+}
 # check and gen side by side (both mostly compile on the CPU cores; neither is a timing)
 stage_checkgen() {
   stage_check & local a=$!
@@ -220,7 +248,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen|pgen|pceil|ptrain|peval|pcurve) "stage_$s" ;;
+    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen|pgen|pceil|ptrain|peval|pcurve|study|decodecb) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done

@@ -73,7 +73,7 @@ from ecot_jax.sim.episode import closed_loop_program
 from ecot_jax.sim.geometry import camera_axes, euler_to_mat_np
 from ecot_jax.sim.render import Renderer
 from ecot_jax.sim.scenes import FINGER_OPEN
-from ecot_jax.sim.tasks import get_suite
+from ecot_jax.sim.tasks import get_suite, uses_pool
 from ecot_jax.workers import run_all, task_groups
 
 log = logging.getLogger(__name__)
@@ -332,16 +332,17 @@ def _summarise(tasks: Sequence[str], kept: dict, dropped: dict) -> dict:
 _PROGRAMS: dict = {}  # the last scene's (env, expert, renderer, tables, run_chunk): reused, not recompiled
 
 
-def _scene_programs(suite: str, scene: str, sim):
+def _scene_programs(suite: str, scene: str, sim, distractors: bool = False):
     """Env, expert, renderer, tables and the jitted rollout chunk of one scene (cached: a
-    second run in the same process, e.g. a resume, does not compile again)."""
+    second run in the same process, e.g. a resume, does not compile again); `distractors`:
+    with the scene's distractor pool (the perturb_distractors split)."""
     from ecot_jax.sim.env import make_env
     from ecot_jax.sim.expert import make_expert
 
-    key = (suite, scene, sim)
+    key = (suite, scene, sim, distractors)
     if key not in _PROGRAMS:
         _PROGRAMS.clear()  # one scene at a time: its compiled programs are large
-        env = make_env(suite, scene, sim)
+        env = make_env(suite, scene, sim, distractors=distractors)
         expert = make_expert(env, sim.expert_noise)
         renderer = Renderer(env.mj_model, sim.image_size, sim.image_size, camera="agentview")
         tables = scene_tables(env, renderer)
@@ -590,7 +591,7 @@ def generate_dataset(suite: str, demos_per_task: int, out_dir: str, cfg: Config,
     steps_run = 0
     new_kept = 0
     for scene, jobs in jobs_by_scene.items():
-        env, expert, renderer, tables, run_chunk = _scene_programs(suite, scene, sim)
+        env, expert, renderer, tables, run_chunk = _scene_programs(suite, scene, sim, distractors=uses_pool(split))
         axes = camera_axes(renderer.cam_xmat)
         B = min(cfg.data.gen_batch, len(jobs))
         for w0 in range(0, len(jobs), B):

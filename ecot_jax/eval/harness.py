@@ -2,7 +2,7 @@
 and one wave of episodes of any policy (`run_episodes`), with the waves an evaluation splits a
 scene into (`scene_waves`).
 
-    runner = scene_runner(suite, scene, sim_cfg)     # built once per process and settings
+    runner = SceneRunner(suite, scene, sim_cfg)      # scene_runners(): built once per process and settings
     res = run_episodes(runner, policy, task_idx, seeds, split, rng_seed=w0, video=2)
     res["success"], res["success_step"], res["frames"], ...
 
@@ -33,8 +33,8 @@ class SceneRunner:
     """Env + renderer + the open-loop chunk program (`sim.episode.OpenLoopRunner`) of one scene
     of a suite, and its noiseless scripted expert (built on first use)."""
 
-    def __init__(self, suite: str, scene: str, sim_cfg):
-        self.env = make_env(suite, scene, sim_cfg)
+    def __init__(self, suite: str, scene: str, sim_cfg, distractors: bool = False):
+        self.env = make_env(suite, scene, sim_cfg, distractors=distractors)
         self.sim_cfg = sim_cfg
         self.expert = None  # the scripted expert, built on first use
         self.renderer = Renderer(self.env.mj_model, height=sim_cfg.image_size, width=sim_cfg.image_size,
@@ -64,8 +64,9 @@ class SceneRunner:
 _RUNNERS: dict[tuple, dict[str, SceneRunner]] = {}  # (suite, sim config) -> scene -> runner, per process
 
 
-def scene_runners(suite: str, sim_cfg) -> dict[str, SceneRunner]:
-    """The runners this process has built for a suite and simulator settings, by scene: an
+def scene_runners(suite: str, sim_cfg) -> dict[tuple[str, bool], SceneRunner]:
+    """The runners this process has built for a suite and simulator settings, by (scene, with
+    the distractor pool): an
     evaluation adds the scenes it builds, and a later one (the curve tool's next checkpoint)
     finds their programs compiled."""
     return _RUNNERS.setdefault((suite, sim_cfg), {})

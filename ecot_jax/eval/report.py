@@ -200,15 +200,15 @@ def write_videos(out, split, scene, tix, seeds, res, n, runner, policy=None):
 
 # PAPER.md, LIBERO-90 success (%): (recipe, mode) -> {split: value}.
 PAPER = {
-    ("ecot", "reason"): {"standard": 90.8, "perturb": 70.8, "distractors": 68.2, "average": 76.6},
-    ("vla", "direct"): {"standard": 82.0, "perturb": 61.4, "distractors": 58.9, "average": 67.4},
-    ("pretrain", "direct"): {"standard": 87.1, "perturb": 67.6, "distractors": 63.9, "average": 72.8},
-    ("cotrain", "direct"): {"standard": 84.2, "perturb": 63.1, "distractors": 60.5, "average": 69.3},
-    ("dropout", "direct"): {"standard": 89.4, "perturb": 70.8, "distractors": 69.1, "average": 76.4},
-    ("scaffold", "direct"): {"standard": 84.1, "perturb": 65.4, "distractors": 61.3, "average": 70.3},
-    ("thinking", "thinking:100"): {"standard": 79.5, "perturb": 58.3, "distractors": 54.0, "average": 63.9},
-    ("thinking", "thinking:200"): {"standard": 79.8, "perturb": 56.8, "distractors": 54.4, "average": 63.7},
-    ("thinking", "thinking:300"): {"standard": 78.9, "perturb": 57.2, "distractors": 54.0, "average": 63.4},
+    ("ecot", "reason"): {"standard": 90.8, "perturb": 70.8, "perturb_distractors": 68.2, "average": 76.6},
+    ("vla", "direct"): {"standard": 82.0, "perturb": 61.4, "perturb_distractors": 58.9, "average": 67.4},
+    ("pretrain", "direct"): {"standard": 87.1, "perturb": 67.6, "perturb_distractors": 63.9, "average": 72.8},
+    ("cotrain", "direct"): {"standard": 84.2, "perturb": 63.1, "perturb_distractors": 60.5, "average": 69.3},
+    ("dropout", "direct"): {"standard": 89.4, "perturb": 70.8, "perturb_distractors": 69.1, "average": 76.4},
+    ("scaffold", "direct"): {"standard": 84.1, "perturb": 65.4, "perturb_distractors": 61.3, "average": 70.3},
+    ("thinking", "thinking:100"): {"standard": 79.5, "perturb": 58.3, "perturb_distractors": 54.0, "average": 63.9},
+    ("thinking", "thinking:200"): {"standard": 79.8, "perturb": 56.8, "perturb_distractors": 54.4, "average": 63.7},
+    ("thinking", "thinking:300"): {"standard": 78.9, "perturb": 57.2, "perturb_distractors": 54.0, "average": 63.4},
 }
 COLUMN_NAMES = {name: r.column for name, r in recipes.RECIPE_TABLE.items()}  # the paper's names
 
@@ -239,11 +239,12 @@ def _average(res: dict, splits: list[str]) -> Optional[tuple[float, float, int, 
     return mean, math.sqrt(mean * (1 - mean) / n), n, full
 
 
-def build_report(plan: dict, records: list[dict], out: str) -> dict:
+def build_report(plan: dict, records: list[dict], out: str, extra_lines: list[str] = ()) -> dict:
     """report.md, report.csv and report.png in the paper's table layout.
 
     Rows: the plan's splits, then the average over them (episode-weighted); the paper's average
-    is shown beside ours only when all three splits were evaluated."""
+    is shown beside ours only when all three splits were evaluated. `extra_lines` (markdown:
+    the study's sections, eval.study) follow the tables."""
     splits = plan["splits"]
     cols = []
     for rec in records:
@@ -254,7 +255,7 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
                             for rec, mode, _ in cols]
     rows = []
     for split in splits + ["average"]:
-        row = [split if split != "distractors" else "perturb + distractors"]
+        row = [split if split != "perturb_distractors" else "perturb + distractors"]
         for rec, mode, res in cols:
             paper = PAPER.get((rec["recipe"], mode), {}).get(split)
             if split == "average":
@@ -293,6 +294,7 @@ def build_report(plan: dict, records: list[dict], out: str) -> dict:
                      f"{_num(m.get('action_acc_l0'), '.3f')} | {_num(held.get('action_acc_l0'), '.3f')} | "
                      f"{_num(m.get('action_acc'), '.3f')} | "
                      f"{_num(rec.get('train_time_s', 0), '.0f')} | {_num(rec.get('wall_time_s', 0), '.0f')} |")
+    lines += list(extra_lines)
     os.makedirs(out, exist_ok=True)
     atomic_write_text(os.path.join(out, "report.md"), "\n".join(lines) + "\n")
     buf = io.StringIO(newline="")  # the CSV, written whole (atomically) below

@@ -1,6 +1,6 @@
 """Check the scripted expert on every task of a suite: `python -m ecot_jax.sim.check`.
 
-    python -m ecot_jax.sim.check --suite core [--split standard|perturb|distractors|all ...]
+    python -m ecot_jax.sim.check --suite core [--split standard|perturb|perturb_distractors|all ...]
         [--seeds 20] [--seed-start 0] [--scenes ...] [--workers N] [--json FILE [--resume]]
 
 For each scene, all tasks x seeds run in one batch: reset (on the host), `sim.settle_steps` no-op steps,
@@ -36,7 +36,7 @@ from ecot_jax.cli import main_wrapper, make_parser, resolve_config
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_json
 from ecot_jax.sim.episode import closed_loop_program
-from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names
+from ecot_jax.sim.tasks import SPLITS, get_suite, suite_names, uses_pool
 from ecot_jax.workers import balance, run_all
 
 CHUNK = 20
@@ -283,10 +283,13 @@ def _check(cfg, suite: str, splits: list[str], scenes: list[str], n_seeds: int, 
     res: dict = {}
     for scene in scenes:
         t0 = time.perf_counter()
-        env = make_env(suite, scene, cfg.sim)
-        ex = make_expert(env)
-        chunk = make_chunk(env, ex, cfg.sim.settle_steps)
+        built: dict[bool, tuple] = {}  # the perturb_distractors split's env holds the distractor pool
         for split in splits:
+            if uses_pool(split) not in built:
+                env = make_env(suite, scene, cfg.sim, distractors=uses_pool(split))
+                ex = make_expert(env)
+                built[uses_pool(split)] = env, ex, make_chunk(env, ex, cfg.sim.settle_steps)
+            env, ex, chunk = built[uses_pool(split)]
             # the key depends on (seed_start, scene, split) only, so any scene subset or worker
             # split reproduces the same episodes
             key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed_start), _h(scene)), _h(split))

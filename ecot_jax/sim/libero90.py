@@ -17,7 +17,7 @@ two objects sharing a name are shown numbered ("black bowl 1") by the sim core's
 
 Every same-name group is laid out so that the reference is unambiguous in every split: the
 regions of e.g. the front and the back butter stay disjoint and ordered along x even when
-widened by `tasks.PERTURB_XY` (checked by `layout_problems` and the tests).
+widened `tasks.PERTURB_SCALE` times (checked by `layout_problems` and the tests).
 
     from ecot_jax.sim.tasks import get_suite
     suite = get_suite("libero90")           # 90 TaskSpecs, in the instruction file's order
@@ -56,7 +56,8 @@ from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, CREAM, DARK_GREY, GREEN, OR
                                  Asset, Item, Part, box, cyl, site)
 from ecot_jax.sim.render import Renderer
 from ecot_jax.sim.scenes import SceneSpec, get_scene, register_scene
-from ecot_jax.sim.tasks import Atom, Place, Primitive, TaskSpec, make_task, register_suite
+from ecot_jax.sim.tasks import (FIXTURE_HALF, OBJECT_HALF, Atom, Place, Primitive, TaskSpec, make_task, register_suite,
+                                uses_pool)
 
 INSTRUCTIONS_FILE = os.path.join(os.path.dirname(__file__), "libero90_instructions.txt")
 PI2 = math.pi / 2
@@ -291,8 +292,8 @@ CABINET_AREA = (-0.28, 0.15, -0.34, -0.06)  # distractors stay clear of the cabi
 
 
 def P(obj: str, x: float, y: float, yaw: float = 0.0, on: str = "table") -> Place:
-    """A standard-split init region: +-5 mm and, in perturb, +-4.5 cm."""
-    return Place(obj, x, y, 0.005, 0.005, yaw, 0.0, on)
+    """A standard-split init region: LIBERO's +-2.5 cm (1.2x that in perturb, if task-relevant)."""
+    return Place(obj, x, y, OBJECT_HALF, OBJECT_HALF, yaw, 0.0, on)
 
 
 # --------------------------------------------------------------------------------------
@@ -306,7 +307,8 @@ _LINES = read_instructions()
 
 def _scene(name: str, fixtures: Iterable[Item], objects: Iterable[Item], area=None) -> str:
     kw = {} if area is None else {"distractor_area": area}
-    register_scene(SceneSpec(name=name, fixtures=tuple(fixtures), objects=tuple(objects), **kw))
+    register_scene(SceneSpec(name=name, fixtures=tuple(fixtures), objects=tuple(objects), fixture_half=FIXTURE_HALF,
+                             **kw))
     return name
 
 
@@ -446,7 +448,7 @@ def _kitchen_scene9():
     stove = Item("stove", "stove_1", "stove", (("rgba", DARK_GREY),), pos=(-0.15, 0.27))
     shelf = Item("l90_cabinet_shelf", "cabinet_shelf_1", "cabinet shelf", (("top_display", "top of the cabinet"),),
                  pos=(-0.16, -0.26))
-    s = _scene("kitchen_scene9", [stove, shelf], [PAN, WHITE_BOWL], (0.0, 0.15, -0.10, 0.10))
+    s = _scene("kitchen_scene9", [stove, shelf], [PAN, WHITE_BOWL], (-0.02, 0.20, -0.12, 0.30))
     base = [P("frying_pan_1", 0.13, 0.0, yaw=PI2), P("white_bowl_1", 0.09, -0.25)]
     sh = "cabinet_shelf_1"
     _task(41, "put the frying pan on the cabinet shelf", s, base, [on("frying_pan_1", f"{sh}_shelf_region")], KNOB_OFF)
@@ -658,10 +660,10 @@ def render_scene_image(scene: str, size: int = 256, task: int = 0, seed: int = 0
 
     from ecot_jax.sim.env import Env
 
-    env = Env("libero90", scene, SimConfig())
+    env = Env("libero90", scene, SimConfig(), distractors=uses_pool(split))
     m = env.mj_model
     d = mujoco.MjData(m)
-    d.qpos[:] = env.init_qpos(task, seed, split)
+    env.set_init(d, task, seed, split)
     mujoco.mj_forward(m, d)
     r = Renderer(m, size, size, camera="agentview")
     out = r.render(np.asarray(d.geom_xpos, np.float32)[None], np.asarray(d.geom_xmat, np.float32).reshape(1, -1, 3, 3))

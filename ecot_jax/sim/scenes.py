@@ -4,8 +4,11 @@ A scene is data (`SceneSpec`: fixtures with poses, objects); `build_scene(spec, 
 writes the MJCF and compiles it. Choice (documented cost): **one model per scene holding the
 objects of every task of that scene**; a task's unused objects are parked at table height
 1 m or more to the side (out of the camera's view and the gripper's reach) and the
-`distractors` split moves them onto the table. Cost: every parked object keeps its
-degrees of freedom and its table contacts (4 rows each), so keep scenes to <= ~8 objects.
+suite's distractor pool (`Suite.distractor_pool`, `extra_objects`) is parked the same way until
+the perturb_distractors split puts 1-2 of it on the table. Cost: every parked object keeps its
+degrees of freedom and its table contacts (4 rows each), so keep scenes to <= ~10 objects.
+Fixtures are static bodies, or mocap bodies where the scene's `fixture_half` > 0 (LIBERO
+jitters fixtures by +/-1 cm): the env then sets each world's fixture positions in `mocap_pos`.
 
 Contacts come only from explicit `<pair>`s (all geoms have contype=conaffinity=0):
 objects' base geoms vs `table_plane`, an invisible plane at the table top (friction 1);
@@ -65,6 +68,7 @@ class SceneSpec:
     # xy box on the table (xmin, xmax, ymin, ymax) where distractors are sampled
     distractor_area: tuple[float, float, float, float] = (-0.30, 0.15, -0.35, 0.35)
     extra_supports: tuple[tuple[str, str], ...] = ()  # (object, support entity) pairs to add
+    fixture_half: float = 0.0  # m: half side of each fixture's xy init box (LIBERO: 0.01); 0 = fixed
 
 
 SCENES: dict[str, SceneSpec] = {}
@@ -181,11 +185,13 @@ def support_geoms_of(name: str, assets: dict[str, Asset], parts: dict[str, Part]
     raise KeyError(f"unknown support entity {name!r}")
 
 
-def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), physics_dt: float = 0.005) -> CompiledScene:
+def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), physics_dt: float = 0.005,
+                extra_objects: Iterable[Item] = ()) -> CompiledScene:
     """Compile `spec`; `relations` are (object, support entity) pairs needing contacts
-    (from the tasks' goals and init placements)."""
+    (from the tasks' goals and init placements); `extra_objects` (the distractor pool) are
+    added after the scene's objects, parked."""
     fixtures = [it.build() for it in spec.fixtures]
-    objects = [it.build() for it in spec.objects]
+    objects = [it.build() for it in tuple(spec.objects) + tuple(extra_objects)]
     assets = {a.name: a for a in fixtures + objects}
     if len(assets) != len(fixtures) + len(objects):
         raise ValueError(f"scene {spec.name}: duplicate asset names")
@@ -197,6 +203,11 @@ def build_scene(spec: SceneSpec, relations: Iterable[tuple[str, str]] = (), phys
     body = []
     for it, a in zip(spec.fixtures, fixtures):
         xml = a.body_xml.replace("{pos}", _f((it.pos[0], it.pos[1], TABLE_TOP))).replace("{euler}", _f((0, 0, it.yaw)))
+        if spec.fixture_half > 0:  # its pose comes from each world's mocap_pos (set at reset)
+            head = f'<body name="{a.name}"'
+            if not xml.startswith(head):
+                raise ValueError(f"scene {spec.name}: fixture {a.name}'s MJCF does not start with {head!r}")
+            xml = head + ' mocap="true"' + xml[len(head):]
         body.append(xml)
     park: dict[str, tuple[float, float, float]] = {}
     for i, a in enumerate(objects):

@@ -28,7 +28,7 @@ from ecot_jax.cli import log, main_wrapper, make_parser, resolve_config
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_bytes
 from ecot_jax.sim.render import make_renderer
-from ecot_jax.sim.tasks import SPLITS, get_suite
+from ecot_jax.sim.tasks import SPLITS, get_suite, uses_pool
 
 CAMERA = "agentview"
 
@@ -87,15 +87,14 @@ def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_
     except KeyError as e:
         raise UserError(str(e).strip("'\"")) from None
     spec = _pick_task(suite, task)
-    env = make_env(suite_name, spec.scene, sim_cfg)
+    env = make_env(suite_name, spec.scene, sim_cfg, distractors=uses_pool(split))
     task_idx = env.tasks.index(spec)
     r = make_renderer(env.mj_model, sim_cfg, CAMERA)
     m = env.mj_model
     settle = int(sim_cfg.settle_steps)
     if steps == 0 and settle == 0:  # host path: the initial state, no MJX compile
-        qpos = env.init_qpos(task_idx, seed, split).astype(np.float64)
         d = mujoco.MjData(m)
-        d.qpos[:] = qpos
+        env.set_init(d, task_idx, seed, split)
         mujoco.mj_kinematics(m, d)
         out = r.render(d.geom_xpos[None], d.geom_xmat[None])
     else:
@@ -131,7 +130,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--suite", default=None, help="task suite (default: sim.suite of the config)")
     p.add_argument("--task", required=True, help="task index in the suite, or its name")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split", default=None, help="standard | perturb | distractors (default: sim.split)")
+    p.add_argument("--split", default=None, help="standard | perturb | perturb_distractors (default: sim.split)")
     p.add_argument("--steps", type=int, default=0, help="expert control steps after settling")
     args = p.parse_args(argv)
     if not args.out:

@@ -1,11 +1,21 @@
 """Task specs as data, the suite registry, and the `core` suite.
 
 A task is a frozen `TaskSpec`: scene, instruction, the objects it puts on the table, their
-init regions (standard split: narrow like LIBERO's fixed initial states; `perturb`: each
-region widened by PERTURB_XY m and PERTURB_YAW rad, fixture joints by PERTURB_JOINT;
-`distractors`: perturb plus every other object of the scene placed on the table), a goal
-(AND of predicate atoms), an expert program (primitives derived from the goal), and the plan
-(subtask phrases = the expert's phases).
+init regions, a goal (AND of predicate atoms), an expert program (primitives derived from the
+goal), and the plan (subtask phrases = the expert's phases).
+
+The initial-state splits (LIBERO_AND_MJX.md, "Initial-state regions and the paper's challenge
+splits"):
+- `standard`: each object uniform in its task's xy box (LIBERO's +/-2.5 cm for libero90's
+  objects, `OBJECT_HALF`; core keeps its narrower +/-1 cm), each fixture in a box of its scene's
+  `fixture_half` (LIBERO's +/-1 cm for libero90; core's fixtures do not move), fixture joints
+  in the task's ranges. Demonstrations come from this split only.
+- `perturb`: the boxes of the task-relevant objects and fixtures (`TaskSpec.relevant`: those
+  the goal or the expert's program names) widened `PERTURB_SCALE` (1.2x) in width and height,
+  and one of them, drawn uniformly, placed in the widened band outside its standard box.
+- `perturb_distractors`: perturb, plus 1-2 objects of the suite's object set that the scene
+  does not hold (`Suite.distractor_pool`: no large ones), placed in the scene's
+  `distractor_area` clear of every object and fixture.
 
     t = make_task("put the black bowl on the plate", scene="kitchen_table",
                   place=[Place("black_bowl_1", -0.05, -0.15), Place("plate_1", -0.05, 0.15)],
@@ -20,21 +30,27 @@ Primitives: pick_place(obj, target), open(drawer), close(drawer), turn_on(knob),
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import zlib
 from dataclasses import dataclass
 from typing import Iterable, Optional, Sequence
 
+import numpy as np
+
 from ecot_jax.config import SPLITS, ConfigError
 from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
                                  Item)
 from ecot_jax.sim.scenes import SceneSpec, display_names, get_scene, register_scene
 
-PERTURB_XY = 0.04  # m added to each side of an init region in perturb / distractors
-PERTURB_YAW = 0.3  # rad added to each side of an init yaw range
-PERTURB_JOINT = 0.02  # joint units added to each side of a fixture joint's init range
-SPLIT_SALT = {"standard": 0, "perturb": 1, "distractors": 2}
+OBJECT_HALF = 0.025  # m: LIBERO's object init boxes are +/-2.5 cm (region_half_len=0.025)
+FIXTURE_HALF = 0.01  # m: LIBERO's fixture init boxes are +/-1 cm (a scene's `fixture_half`)
+PERTURB_SCALE = 1.2  # the paper's perturb split: task-relevant boxes 1.2x in width and height
+DISTRACTORS = (1, 2)  # objects a perturb_distractors episode adds (drawn uniformly)
+DISTRACTOR_POOL = 3  # candidates compiled (parked) into every scene of a suite, see Suite.distractor_pool
+LARGE_FOOTPRINT = 0.085  # m: objects wider than this (trays, baskets, pans) are never distractors
+SPLIT_SALT = {"standard": 0, "perturb": 1, "perturb_distractors": 3}
 PREDICATES = ("on", "in", "open", "close", "turnon", "turnoff", "up", "left_of", "right_of", "front_of",
               "behind_of")
 PRIMITIVES = ("pick_place", "open", "close", "turn_on", "turn_off")
@@ -66,8 +82,9 @@ class Place:
     hyaw: float = 0.0
     on: str = "table"
 
-    def widened(self, dxy: float, dyaw: float) -> "Place":
-        return Place(self.obj, self.x, self.y, self.hx + dxy, self.hy + dxy, self.yaw, self.hyaw + dyaw, self.on)
+    def scaled(self, k: float) -> "Place":
+        """The box `k` times as wide and as deep (same centre and yaw range)."""
+        return Place(self.obj, self.x, self.y, self.hx * k, self.hy * k, self.yaw, self.hyaw, self.on)
 
 
 @dataclass(frozen=True)
@@ -96,22 +113,36 @@ class TaskSpec:
         """Hash-free stable id (crc32 of the name) used to seed init states."""
         return zlib.crc32(self.name.encode())
 
+    def is_relevant(self, entity: str) -> bool:
+        """Whether the goal or the expert's program names `entity` or one of its parts (the
+        paper's "task-relevant objects"; a part is named `{entity}_...`)."""
+        named = {x for a in self.goal for x in a.args} | {x for p in self.program for x in (p.obj, p.target) if x}
+        return any(n == entity or n.startswith(entity + "_") for n in named)
+
     def regions(self, split: str) -> tuple[Place, ...]:
+        """Each placed object's init box in `split`: the task's own (standard), or 1.2x wider
+        and deeper for the task-relevant ones (perturb, perturb_distractors)."""
         check_split(split)
         if split == "standard":
             return self.init
-        return tuple(p.widened(PERTURB_XY, PERTURB_YAW) for p in self.init)
+        return tuple(p.scaled(PERTURB_SCALE) if self.is_relevant(p.obj) else p for p in self.init)
 
     def joint_ranges(self, split: str) -> tuple[tuple[str, float, float], ...]:
+        """Fixture joints' init ranges: the task's in every split (the paper perturbs positions)."""
         check_split(split)
-        if split == "standard":
-            return self.joints
-        return tuple((j, lo - PERTURB_JOINT, hi + PERTURB_JOINT) for j, lo, hi in self.joints)
+        return self.joints
+
+
+def uses_pool(split: str) -> bool:
+    """Whether `split` places objects of the suite's distractor pool (its env needs them compiled in)."""
+    return split == "perturb_distractors"
 
 
 def check_split(split: str) -> None:
     if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(SPLITS)}")
+        hint = "; `distractors` is now `perturb_distractors` (the paper's perturb + distractors)" \
+            if split == "distractors" else ""
+        raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(SPLITS)}{hint}")
 
 
 # --------------------------------------------------------------------------------------
@@ -221,6 +252,24 @@ class Suite:
         bad = [n for n in names if n not in known]
         if bad:
             raise ConfigError(f"unknown task(s) {bad} in the suite {self.name}; its tasks: {', '.join(known)}")
+
+    def distractor_pool(self, scene: str) -> tuple[Item, ...]:
+        """The `DISTRACTOR_POOL` objects compiled into `scene` for the perturb_distractors split:
+        drawn (seeded by the scene's name) from the suite's object set, less the kinds the scene
+        already holds (by display name) and the large ones (footprint over LARGE_FOOTPRINT).
+        Their bodies are renamed `distractor_{name}`; they stay parked outside the camera's view
+        in the other splits. Cost: each adds its table and finger contact pairs to every step."""
+        spec = get_scene(scene)
+        present = {it.display for it in spec.objects + spec.fixtures}
+        kinds: dict[str, Item] = {}
+        for s in self.scenes:
+            for it in get_scene(s).objects:
+                kinds.setdefault(it.display, it)
+        eligible = [it for d, it in sorted(kinds.items())
+                    if d not in present and it.build().footprint <= LARGE_FOOTPRINT]
+        rng = np.random.default_rng(zlib.crc32(f"{self.name}/{scene}".encode()))
+        pick = [eligible[i] for i in sorted(rng.permutation(len(eligible))[:DISTRACTOR_POOL])]
+        return tuple(dataclasses.replace(it, name=f"distractor_{it.name}") for it in pick)
 
     def tasks_in_scene(self, scene: str) -> tuple[TaskSpec, ...]:
         out = tuple(t for t in self.tasks if t.scene == scene)
