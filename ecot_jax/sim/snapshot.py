@@ -6,7 +6,8 @@
 Resets the task (index into the suite, or its name), settles it (sim.settle_steps no-op
 steps), runs the scripted expert for --steps control steps, then writes into --out:
 `scene.xml` (the scene's MJCF; `mujoco.MjModel.from_xml_path` loads it), `qpos.npy` (MuJoCo
-qpos now), `camera.txt` (the camera's name), `rgb.png`, `depth.npy` (float32 z-depth, m),
+qpos now; with `mocap_pos.npy`, MuJoCo's mocap_pos, where the scene's fixtures move per episode:
+set both, then `mj_kinematics`), `camera.txt` (the camera's name), `rgb.png`, `depth.npy` (float32 z-depth, m),
 `segmentation.npy` (int32 geom id, -1 background) and `geoms.json` (geom id -> body name
 and object name). With no stepping at all (--steps 0 and sim.settle_steps=0) the state is
 the host-side initial qpos and MJX is not compiled. Every file is written atomically.
@@ -44,11 +45,15 @@ def _png_bytes(rgb: np.ndarray) -> bytes:
 
 
 def write_snapshot(out_dir: str, xml: str, qpos: np.ndarray, camera: str, rgb: np.ndarray,
-                   depth: np.ndarray, seg: np.ndarray, geoms: list[dict]) -> None:
-    """Write the snapshot files into out_dir (created if missing), each atomically."""
+                   depth: np.ndarray, seg: np.ndarray, geoms: list[dict],
+                   mocap_pos: Optional[np.ndarray] = None) -> None:
+    """Write the snapshot files into out_dir (created if missing), each atomically;
+    `mocap_pos.npy` too where the scene's fixtures are mocap bodies (they move per episode)."""
     os.makedirs(out_dir, exist_ok=True)
     atomic_write_bytes(os.path.join(out_dir, "scene.xml"), xml.encode())
     atomic_write_bytes(os.path.join(out_dir, "qpos.npy"), _npy_bytes(np.asarray(qpos, np.float64)))
+    if mocap_pos is not None and len(mocap_pos):
+        atomic_write_bytes(os.path.join(out_dir, "mocap_pos.npy"), _npy_bytes(np.asarray(mocap_pos, np.float64)))
     atomic_write_bytes(os.path.join(out_dir, "camera.txt"), (camera + "\n").encode())
     atomic_write_bytes(os.path.join(out_dir, "rgb.png"), _png_bytes(np.asarray(rgb, np.uint8)))
     atomic_write_bytes(os.path.join(out_dir, "depth.npy"), _npy_bytes(np.asarray(depth, np.float32)))
@@ -96,6 +101,7 @@ def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_
         d = mujoco.MjData(m)
         env.set_init(d, task_idx, seed, split)
         mujoco.mj_kinematics(m, d)
+        qpos, mocap = np.array(d.qpos), np.array(d.mocap_pos)
         out = r.render(d.geom_xpos[None], d.geom_xmat[None])
     else:
         from ecot_jax.sim.expert import make_expert
@@ -111,13 +117,14 @@ def snapshot(suite_name: str, task: str, seed: int, split: str, steps: int, out_
             es, action, _ = expert.act(es, state, sub)
             state = env.step(state, action)
         qpos = np.asarray(jax.device_get(state.data.qpos[0]), np.float64)
+        mocap = np.asarray(jax.device_get(state.data.mocap_pos[0]), np.float64)
         out = r.render_data(state.data)
     out = jax.device_get(out)
     geoms = [{"id": i, "name": mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or "",
               "body": r.geom_names[i], "object": r.geom_objects[i], "visible": bool(r.visible[i])}
              for i in range(m.ngeom)]
     write_snapshot(out_dir, env.cs.xml, qpos, CAMERA, out["rgb"][0], out["depth"][0], out["seg"][0],
-                   geoms)
+                   geoms, mocap_pos=mocap)
     seg = out["seg"][0]
     visible = sorted({r.geom_objects[g] for g in np.unique(seg) if g >= 0})
     return {"task": spec.name, "scene": spec.scene, "task_idx": task_idx, "steps": steps,
