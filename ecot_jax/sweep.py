@@ -57,7 +57,7 @@ from ecot_jax.errors import UserError
 from ecot_jax.data.generate import generate_dataset
 from ecot_jax.eval.cost import estimate, print_cost
 from ecot_jax.eval.report import build_report
-from ecot_jax.eval.study import check_study, column_id, study_lines, update_results_file
+from ecot_jax.eval.study import check_study, column_id, plot_paired, study_lines, update_results_file
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
 from ecot_jax.rollout import add_batch1_timing, evaluate
 from ecot_jax.runs import ConfigMismatch, check_resume_config
@@ -615,7 +615,10 @@ def main(argv=None):
         raise UserError(f"--report-only: no run in {os.path.join(out, 'runs')} has finished its evaluations yet")
     refs = run_references(plan, out, evaluate_missing=not args.report_only and not args.train_only)
     if records:
-        rep = build_report(plan, records, out, extra_lines=study_lines(plan, records, refs))
+        lines = study_lines(plan, records, refs)
+        if plot_paired(plan, records, os.path.join(out, "report_paired.png")):
+            lines += ["", "![each column against the baseline](report_paired.png)"]
+        rep = build_report(plan, records, out, extra_lines=lines)
         print(f"report: {rep['report']}")
         if args.results_md:
             with open(rep["report"]) as f:

@@ -116,7 +116,7 @@ def test_study_lines_and_results_file(tmp_path):
                     "margin": 0.05}]}}
     md = "\n".join(study_lines(plan, recs, {"expert": _res({t: 1.0 for t in tasks})}))
     assert "perturb + distractors" in md and "| ecot/reason | +40.0 [+40.0, +40.0]" in md
-    assert "| ECoT beats VLA |" in md and "**holds**" in md and "**not measured**" in md
+    assert "- ECoT beats VLA: **holds**" in md and "**not measured** (dropout/direct not evaluated yet)" in md
     assert "expert (closed loop" in md and "100.0" in md
     f = tmp_path / "RESULTS.md"
     f.write_text("# Results\n\nearlier text\n")

@@ -31,7 +31,7 @@ from typing import Optional
 import numpy as np
 
 from ecot_jax.errors import UserError
-from ecot_jax.fsutil import atomic_write_text
+from ecot_jax.fsutil import atomic_file, atomic_write_text
 
 BOOTSTRAP_SAMPLES = 10_000
 LEVEL = 0.95
@@ -211,13 +211,16 @@ def study_lines(plan: dict, records: list[dict], references: dict[str, dict]) ->
     if claims:
         out += ["", "## The paper's claims",
                 "", "Each judged by the criterion the experiment file stated before the run, on each task's rate "
-                f"averaged over {', '.join(names)}, with the {100 * LEVEL:.0f}% interval above.", "",
-                "| claim | criterion | difference [interval] | tasks | verdict |", "|---|---|---:|---:|---|"]
+                f"averaged over {', '.join(names)}, paired by task, with the {100 * LEVEL:.0f}% interval above.", ""]
         for c in claims:
             d = paired_difference(cols[c["a"]], cols[c["b"]], splits) if c["a"] in cols and c["b"] in cols else None
-            est = "-" if d is None else f"{_pct(d['diff'])} [{_pct(d['lo'])}, {_pct(d['hi'])}]"
-            out.append(f"| {c['text']} | {_criterion(c)} | {est} | {d['tasks'] if d else '-'} | "
-                       f"**{verdict(c, d)}** |")
+            v = verdict(c, d)
+            if d is None:
+                why = f"{', '.join(x for x in (c['a'], c['b']) if x not in cols)} not evaluated yet"
+            else:
+                why = (f"{c['a']} - {c['b']} = {_pct(d['diff'])} points [{_pct(d['lo'])}, {_pct(d['hi'])}] "
+                       f"over {d['tasks']} tasks; the criterion: {_criterion(c)}")
+            out.append(f"- {c['text']}: **{v}** ({why}).")
     n_tasks = max((len((res.get("splits", {}).get(s) or {}).get("tasks", {})) for res in cols.values()
                    for s in splits), default=0)
     if n_tasks and n_tasks < 10:
@@ -246,3 +249,35 @@ def update_results_file(path: str, name: str, text: str) -> None:
     d = os.path.dirname(os.path.abspath(path))
     os.makedirs(d, exist_ok=True)
     atomic_write_text(path, new)
+
+
+def plot_paired(plan: dict, records: list[dict], path: str) -> Optional[str]:
+    """Each column's difference to the baseline (the splits averaged per task) with its
+    interval, as a horizontal forest plot; None without a baseline or other columns."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base = (plan.get("study") or {}).get("baseline")
+    cols = study_columns(records)
+    if not base or base not in cols:
+        return None
+    rows = [(c, paired_difference(res, cols[base], plan["splits"])) for c, res in cols.items() if c != base]
+    rows = [(c, d) for c, d in rows if d is not None]
+    if not rows:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 0.45 * len(rows) + 1.2))
+    y = np.arange(len(rows))[::-1]
+    diffs = np.array([100 * d["diff"] for _, d in rows])
+    err = np.array([[100 * (d["diff"] - d["lo"]), 100 * (d["hi"] - d["diff"])] for _, d in rows]).T
+    ax.errorbar(diffs, y, xerr=err, fmt="o", capsize=3)
+    ax.axvline(0, color="grey", lw=1)
+    ax.set_yticks(y)
+    ax.set_yticklabels([c for c, _ in rows], fontsize=8)
+    ax.set_xlabel(f"success points vs {base} (paired by task, {100 * LEVEL:.0f}% bootstrap interval)")
+    fig.tight_layout()
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+    return path
