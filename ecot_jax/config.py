@@ -29,6 +29,9 @@ DTYPE_NAMES = ("float32", "bfloat16", "float16")
 REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
 ATTENTION_IMPLS = ("auto", "xla", "cudnn")
 STEMS = ("patch", "conv")
+# model.vision: the ViT trained from scratch, or pretrained towers (model/towers.py): SigLIP, DINOv2
+# (with registers), or both with their features concatenated (Prismatic's "dinosiglip", MiniVLA's)
+VISION_BACKBONES = ("vit", "siglip", "dinov2", "dinosiglip")
 
 
 # --------------------------------------------------------------------------------------
@@ -133,10 +136,45 @@ class TokenizerConfig:
 
 
 @dataclass(frozen=True)
+class Dinov2Config:
+    """The DINOv2 tower's sizes (defaults: DINOv2-L/14 with 4 registers, MiniVLA's). With
+    `model.init_dinov2` (or a Prismatic `model.init_from`) the checkpoint's config.json gives
+    them, except `image_size`: the resolution this model runs the tower at."""
+
+    width: int = opt(1024, ge=1)
+    depth: int = opt(24, ge=2, why="the VLA takes the second-to-last block's output")
+    heads: int = opt(16, ge=1)
+    mlp: int = opt(4096, ge=1)
+    patch: int = opt(14, ge=1)
+    image_size: int = opt(224, ge=1)  # images are resized to this; position embeddings interpolated to it at import
+    registers: int = opt(4, ge=0)  # register tokens after the CLS token (0: plain DINOv2)
+    eps: float = opt(1e-6, gt=0)  # LayerNorm epsilon
+
+
+@dataclass(frozen=True)
+class SiglipConfig:
+    """The SigLIP tower's sizes (defaults: SigLIP so400m/14 at 224, MiniVLA's); see Dinov2Config."""
+
+    width: int = opt(1152, ge=1)
+    depth: int = opt(27, ge=2, why="the VLA takes the second-to-last block's output")
+    heads: int = opt(16, ge=1)
+    mlp: int = opt(4304, ge=1)
+    patch: int = opt(14, ge=1)
+    image_size: int = opt(224, ge=1)  # images are resized to this (the checkpoint's own size, for now)
+    eps: float = opt(1e-6, gt=0)  # LayerNorm epsilon
+
+
+@dataclass(frozen=True)
 class ModelConfig:
-    """VLA = ViT + projector + Qwen2-style decoder LM."""
+    """VLA = vision (a ViT, or pretrained DINOv2 / SigLIP towers) + projector + Qwen2-style decoder LM."""
 
     preset: str = "tiny"  # tiny | small | base | minivla (sets the sizes below)
+    # vit: the ViT below, from scratch (patch, stem, vit_*); siglip | dinov2 | dinosiglip: pretrained
+    # towers (model.siglip / model.dinov2 sizes, model.init_siglip / model.init_dinov2 weights) and
+    # Prismatic's 3-layer projector
+    vision: str = opt("vit", choices=VISION_BACKBONES)
+    dinov2: Dinov2Config = section(Dinov2Config)
+    siglip: SiglipConfig = section(SiglipConfig)
     patch: int = opt(16, ge=1)
     stem: str = opt("patch", choices=STEMS)  # patch (linear patch embedding) | conv (3x3 stride-2 convolutions; patch a power of 2)
     # random-crop augmentation: the crop's share of the image area in training (resized back;
@@ -158,7 +196,11 @@ class ModelConfig:
     remat: str = opt("none", choices=REMAT_POLICIES, resume="free")  # none | full | save_dots | save_dots_attn | save_attn_out
     scan_layers: bool = True
     attention: str = opt("auto", choices=ATTENTION_IMPLS, resume="free")  # auto (cudnn on GPU in bf16, else xla) | xla | cudnn: jax.nn.dot_product_attention's implementation
-    init_from: Optional[str] = opt(None, resume="free")  # local HF Qwen2 checkpoint dir to load the LM from
+    # local HF checkpoint dir to start from: a Qwen2 / Llama LM (the LM), or an OpenVLA / MiniVLA
+    # (Prismatic) checkpoint (towers, projector and LM)
+    init_from: Optional[str] = opt(None, resume="free")
+    init_dinov2: Optional[str] = opt(None, resume="free")  # local HF Dinov2WithRegistersModel (or Dinov2Model) dir
+    init_siglip: Optional[str] = opt(None, resume="free")  # local HF SiglipVisionModel (or SiglipModel) dir
     norm_eps: float = 1e-6  # RMSNorm epsilon (Qwen2's rms_norm_eps)
     decode_unroll: bool = opt(True, resume="free")  # unroll the layer scan inside the KV-cache decode step (speed)
 
@@ -311,14 +353,16 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     # tiny sees its 64 x 64 images in 8 x 8 patches: 16-pixel patches at 64 x 64 left the gripper's
     # position inside a patch to a linear map of 768 pixels, and one task was replayed 4 times in
     # 10 instead of 9 (experiments/RESULTS.md)
-    "tiny": dict(patch=8, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp=128, width=64, depth=2,
+    "tiny": dict(vision="vit", patch=8, vit_width=64, vit_depth=2, vit_heads=2, vit_mlp=128, width=64, depth=2,
                  heads=4, kv_heads=2, mlp=128, rope_theta=10000.0, tied_embeddings=True),
-    "small": dict(patch=16, vit_width=384, vit_depth=6, vit_heads=6, vit_mlp=1536, width=384, depth=8,
+    "small": dict(vision="vit", patch=16, vit_width=384, vit_depth=6, vit_heads=6, vit_mlp=1536, width=384, depth=8,
                   heads=6, kv_heads=2, mlp=1536, rope_theta=10000.0, tied_embeddings=True),
-    "base": dict(patch=16, vit_width=768, vit_depth=6, vit_heads=12, vit_mlp=3072, width=768, depth=12,
+    "base": dict(vision="vit", patch=16, vit_width=768, vit_depth=6, vit_heads=12, vit_mlp=3072, width=768, depth=12,
                  heads=12, kv_heads=4, mlp=3072, rope_theta=1e6, tied_embeddings=True),
-    # Qwen2.5-0.5B's LM shape plus a ViT-B/16-sized encoder.
-    "minivla": dict(patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072, width=896, depth=24,
+    # MiniVLA: DINOv2-L/14 (4 registers) + SigLIP so400m/14 at 224 (the model.dinov2 / model.siglip
+    # defaults), Prismatic's projector, Qwen2.5-0.5B's LM shape; the vit_* sizes (ViT-B/16) apply
+    # with model.vision=vit, the preset's shape before the pretrained towers
+    "minivla": dict(vision="dinosiglip", patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072, width=896, depth=24,
                     heads=14, kv_heads=2, mlp=4864, rope_theta=1e6, tied_embeddings=True),
 }
 
@@ -490,7 +534,7 @@ def check_values(cfg: Config) -> None:
     """
     check_fields(cfg)
     parse_splits(cfg.eval.split)
-    if cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
+    if cfg.model.vision == "vit" and cfg.model.patch >= 1 and cfg.sim.image_size % cfg.model.patch:
         raise ConfigError(f"sim.image_size={cfg.sim.image_size} must be a multiple of model.patch="
                           f"{cfg.model.patch} (the ViT's patches tile the image); e.g. 64, 128 or 224")
     control_substeps(cfg.sim)
@@ -561,6 +605,37 @@ def check_model_sizes(m: "ModelConfig") -> None:
                           f"power of 2 (2, 4, 8, 16, ...)")
     if m.attention == "cudnn" and m.dtype not in ("auto", "bfloat16", "float16"):
         raise ConfigError(f"model.attention=cudnn needs model.dtype=bfloat16 (or float16), got {m.dtype}")
+    check_towers(m)
+
+
+def vision_towers(m: "ModelConfig") -> tuple[str, ...]:
+    """The pretrained towers `model.vision` uses, in the order their features are concatenated
+    (Prismatic's: DINOv2 first); () for the ViT."""
+    return {"vit": (), "siglip": ("siglip",), "dinov2": ("dinov2",), "dinosiglip": ("dinov2", "siglip")}[m.vision]
+
+
+def check_towers(m: "ModelConfig") -> None:
+    """The pretrained towers' sizes (heads divide the width, patches tile the image, both towers of
+    `dinosiglip` give the same grid of tokens) and the `model.init_*` keys against `model.vision`."""
+    towers = vision_towers(m)
+    for name in towers:
+        t = getattr(m, name)
+        if t.width % t.heads:
+            raise ConfigError(f"model.{name}.width={t.width} is not divisible by model.{name}.heads={t.heads}")
+        if t.image_size % t.patch:
+            raise ConfigError(f"model.{name}.image_size={t.image_size} is not a multiple of model.{name}.patch="
+                              f"{t.patch} (the tower's patches tile its image); e.g. 224 for patch 14")
+    if len(towers) == 2:
+        d, s = m.dinov2, m.siglip
+        if d.image_size // d.patch != s.image_size // s.patch:
+            raise ConfigError(f"model.vision=dinosiglip concatenates the towers' patch features: their grids must "
+                              f"match, but model.dinov2 gives {d.image_size}/{d.patch} = {d.image_size // d.patch} and "
+                              f"model.siglip {s.image_size}/{s.patch} = {s.image_size // s.patch} patches a side")
+    for name in ("dinov2", "siglip"):
+        if getattr(m, f"init_{name}") and name not in towers:
+            uses = {"dinov2": "dinov2 or dinosiglip", "siglip": "siglip or dinosiglip"}[name]
+            raise ConfigError(f"model.init_{name} is set, but model.vision={m.vision} has no {name} tower; set "
+                              f"model.vision to {uses}, or unset model.init_{name}")
 
 
 MESH_AXES = ("data", "fsdp", "tensor")

@@ -56,6 +56,7 @@ from ecot_jax.config import Config, ConfigError, apply_override, check_values, l
 from ecot_jax.errors import UserError
 from ecot_jax.eval.report import build_report
 from ecot_jax.fsutil import atomic_write_json, atomic_write_text
+from ecot_jax.model.vision import num_patches
 from ecot_jax.model.vla import model_flops_per_token
 from ecot_jax.rollout import add_batch1_timing, evaluate
 from ecot_jax.runs import ConfigMismatch, check_resume_config
@@ -266,7 +267,7 @@ def estimate(plan: dict) -> list[dict]:
             reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
         if rec.mixes_layouts:  # about half of its samples carry reasoning
             reasoning //= 2
-        seq = (cfg.sim.image_size // cfg.model.patch) ** 2 + 24 + reasoning + 8
+        seq = num_patches(cfg.model, cfg.sim.image_size) + 24 + reasoning + 8
         flops = samples * seq * model_flops_per_token(cfg.model, seq, cfg.tokenizer.text_vocab + 300,
                                                       cfg.sim.image_size)  # forward + backward
         rows.append({"name": r["name"], "recipe": r["recipe"], "model": cfg.model.preset, "stages": stages,

@@ -24,7 +24,14 @@ from ecot_jax.model.layers import (
 
 
 def num_patches(cfg: ModelConfig, image_size: int) -> int:
-    """Image tokens per image (raises ConfigError when the size is not a multiple of the patch)."""
+    """Image tokens per image (raises ConfigError when the size is not a multiple of the ViT's
+    patch). Pretrained towers (`model.vision` other than vit) resize any image to their own
+    size: their grid's tokens."""
+    if cfg.vision != "vit":
+        tower = cfg.siglip if cfg.vision == "siglip" else cfg.dinov2
+        if image_size <= 0:
+            raise ConfigError(f"image size {image_size} must be positive")
+        return (tower.image_size // tower.patch) ** 2
     if image_size <= 0 or image_size % cfg.patch:
         raise ConfigError(f"image size {image_size} is not a positive multiple of model.patch={cfg.patch}")
     return (image_size // cfg.patch) ** 2

@@ -1,5 +1,6 @@
-"""The VLA: ViT image tokens, projected into the LM width, followed by text tokens, through a
-Qwen2-style decoder LM; plus the token loss, parameter counts and FLOP estimates.
+"""The VLA: image tokens (a ViT's, or pretrained DINOv2 / SigLIP towers': `model.vision`),
+projected into the LM width, followed by text tokens, through a Qwen2-style decoder LM; plus
+the token loss, parameter counts and FLOP estimates.
 
     model = VLA(cfg.model, vocab_size, image_size)
     params = init_params(rng, cfg.model, vocab_size, image_size)      # boxed (logical axes)
@@ -20,9 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 import flax.linen as nn
 
-from ecot_jax.config import MODEL_PRESETS, ModelConfig
+from ecot_jax.config import MODEL_PRESETS, ModelConfig, vision_towers
 from ecot_jax.model.layers import validate_model_config
 from ecot_jax.model.lm import LM
+from ecot_jax.model.towers import FusedProjector, PretrainedVision, prefix_tokens, vision_width
 from ecot_jax.model.vision import Projector, ViT, num_patches
 
 
@@ -35,8 +37,12 @@ class VLA(nn.Module):
 
     def setup(self):
         validate_model_config(self.cfg)
-        self.vision = ViT(self.cfg, self.image_size)
-        self.projector = Projector(self.cfg)
+        if self.cfg.vision == "vit":
+            self.vision = ViT(self.cfg, self.image_size)
+            self.projector = Projector(self.cfg)
+        else:  # pretrained towers (model/towers.py) and Prismatic's fused projector
+            self.vision = PretrainedVision(self.cfg)
+            self.projector = FusedProjector(self.cfg)
         self.lm = LM(self.cfg, self.vocab_size)
 
     @property
@@ -148,10 +154,19 @@ def model_flops_per_token(cfg: ModelConfig, seq_len: int, vocab_size: int = 0, i
     flops = 6.0 * n + 12.0 * cfg.depth * cfg.width * seq_len
     if image_size:
         p = num_patches(cfg, image_size)
-        vit_n = cfg.vit_depth * (4 * cfg.vit_width ** 2 + 2 * cfg.vit_width * cfg.vit_mlp)
-        vit_n += cfg.patch * cfg.patch * 3 * cfg.vit_width + cfg.vit_width * cfg.width + cfg.width ** 2
-        vit = 6.0 * vit_n * p + 12.0 * cfg.vit_depth * cfg.vit_width * p * p
-        flops += vit / seq_len
+        if cfg.vision == "vit":
+            towers = [(cfg.vit_depth, cfg.vit_width, cfg.vit_mlp, cfg.patch, p)]
+            proj = cfg.vit_width * cfg.width + cfg.width ** 2
+        else:  # each tower runs depth - 1 blocks over its prefix and patch tokens
+            towers = [(t.depth - 1, t.width, t.mlp, t.patch, p + prefix_tokens(n, t))
+                      for n, t in ((n, getattr(cfg, n)) for n in vision_towers(cfg))]
+            dv = vision_width(cfg)
+            proj = 4 * dv * dv + 4 * dv * cfg.width + cfg.width ** 2
+        vis = 6.0 * proj * p
+        for depth, width, mlp, patch, tokens in towers:
+            n = depth * (4 * width ** 2 + 2 * width * mlp) + patch * patch * 3 * width
+            vis += 6.0 * n * tokens + 12.0 * depth * width * tokens * tokens
+        flops += vis / seq_len
     return flops
 
 
