@@ -353,7 +353,7 @@ def check_run_assets(run_dir: str, what: Optional[str] = None) -> tuple[Config, 
             problem = f"text_vocab {spec.text_vocab}, but the run's text tokenizer has {text.vocab_size} ids"
         elif spec.vocab_size < spec.text_vocab:
             problem = f"vocab_size {spec.vocab_size} is smaller than text_vocab {spec.text_vocab}"
-        elif spec.image_size < 1 or spec.image_size % max(spec.model.patch, 1):
+        elif spec.image_size < 1 or (spec.model.vision == "vit" and spec.image_size % max(spec.model.patch, 1)):
             problem = f"image_size {spec.image_size} is not a positive multiple of model.patch {spec.model.patch}"
         if problem:
             raise RunError(f"{what}: {spec_path} does not describe the run's model ({problem}); the run's assets "

@@ -37,15 +37,17 @@ from tqdm import tqdm
 
 from ecot_jax import recipes
 from ecot_jax.cli import main_wrapper, make_parser, resolve_config
-from ecot_jax.config import Config, RunSpec, check_values
+from ecot_jax.config import Config, RunSpec, check_values, vision_towers
 from ecot_jax.data.default import ensure_default_dataset
 from ecot_jax.data.loader import Loader
 from ecot_jax.data.store import normalize, open_dataset
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_text
 from ecot_jax.model.layers import validate_model_config
+from ecot_jax.model.tower_weights import load_pretrained, resolve_pretrained
+from ecot_jax.model.vision import num_patches
 from ecot_jax.model.vla import VLA, model_flops_per_token, padded_vocab
-from ecot_jax.model.weights import apply_hf_config, load_hf_lm, merge_lm_params, read_hf_config
+from ecot_jax.model.weights import is_prismatic, merge_params, prismatic_text_config, read_hf_config
 from ecot_jax.parallel import (DEFAULT_INIT_TIMEOUT, batch_divisor, batch_sharding, bucket_sync,
                                check_same_config_everywhere, describe_mesh, host_local_to_global, make_mesh,
                                maybe_initialize_distributed, param_shardings, replicated)
@@ -213,27 +215,36 @@ class Trainer:
     # -- state -------------------------------------------------------------------------------
     def init_params(self, seed: int, keep_rows: Optional[int] = None):
         """Fresh parameters; with `model.init_from`, the LM's come from that Hugging Face
-        checkpoint (embedding rows [0, keep_rows) copied, the rest new; see model.weights)."""
+        checkpoint (embedding rows [0, keep_rows) copied, the rest new; see model.weights), and
+        the towers' and projector's too when it is an OpenVLA / MiniVLA one; with
+        `model.init_dinov2` / `model.init_siglip`, the towers' (model.tower_weights)."""
 
         def init(key):
             return nn.meta.unbox(self.model.init(key, *self._init_args))["params"]
 
         params = jax.jit(init, out_shardings=self.param_shardings)(jax.random.PRNGKey(seed))
-        src = self.spec.model.init_from
-        if not src:
+        m = self.spec.model
+        if not (m.init_from or m.init_dinov2 or m.init_siglip):
             return params
 
-        v_hf = int(read_hf_config(src).get("vocab_size") or self.vocab)
-        keep = min(keep_rows or self.vocab, self.vocab, v_hf)
-        lm = load_hf_lm(src, self.spec.model, self.vocab, keep_rows=keep, seed=seed)
-        merged = merge_lm_params({"params": params}, lm)["params"]  # LM leaves now host numpy (checked)
+        keep = None
+        if m.init_from:
+            hf = read_hf_config(m.init_from)
+            hf = prismatic_text_config(hf) if is_prismatic(hf) else hf
+            keep = min(keep_rows or self.vocab, self.vocab, int(hf.get("vocab_size") or self.vocab))
+        merged = {"params": params}
+        for path, tree in load_pretrained(m, self.vocab, keep_rows=keep, seed=seed).items():
+            merged = merge_params(merged, path, tree, what="/".join(path))  # now host numpy (checked)
+            log.info("pretrained parameters loaded: %s", "/".join(path))
+        merged = merged["params"]
 
         def place(value, sharding):  # every process holds the whole checkpoint: take its shards
             if isinstance(value, np.ndarray):
                 return jax.make_array_from_callback(value.shape, sharding, lambda idx: value[idx])
             return value
 
-        log.info("model.init_from: LM parameters loaded from %s (%d embedding rows kept)", src, keep)
+        if keep is not None:
+            log.info("model.init_from: %d of the LM's embedding rows kept", keep)
         return jax.tree_util.tree_map(place, merged, self.param_shardings)
 
     def init_state(self, params):
@@ -370,16 +381,17 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     img_h, img_w = ds.image_shape[:2]
     if img_h != img_w:
         raise UserError(f"dataset {data_dir} has {img_h}x{img_w} images; the model takes square images")
-    if img_h % cfg.model.patch:
+    if cfg.model.vision == "vit" and img_h % cfg.model.patch:
         raise UserError(f"dataset {data_dir} has {img_h}x{img_w} images, not a multiple of model.patch="
                         f"{cfg.model.patch}: the ViT's patches tile the image")
     if cfg.sim.image_size != img_h:
         log.info("dataset images are %dx%d: the model takes %d x %d images (sim.image_size=%d is the camera's "
                  "resolution when data is generated)", img_h, img_w, img_h, img_h, cfg.sim.image_size)
-    model_cfg = cfg.model  # the model's sizes, resolved: model.init_from's config.json gives the LM's
+    # the model's sizes, resolved: model.init_from's config.json gives the LM's (and a Prismatic one's
+    # the towers' too), model.init_dinov2 / model.init_siglip's the towers'
+    model_cfg = resolve_pretrained(cfg.model)
+    validate_model_config(model_cfg)
     if cfg.model.init_from:
-        model_cfg = apply_hf_config(cfg.model, cfg.model.init_from)
-        validate_model_config(model_cfg)
         log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
                  cfg.model.init_from, model_cfg.width, model_cfg.depth, model_cfg.heads, model_cfg.kv_heads,
                  model_cfg.mlp)
@@ -387,6 +399,11 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
             log.warning("model.init_from without tokenizer.text_path: the checkpoint's embedding rows are kept "
                         "for the ids of a BPE fitted on this dataset, which are not the checkpoint's tokens; set "
                         "tokenizer.text_path to the checkpoint's tokenizer.json to keep its vocabulary")
+    for kind in vision_towers(model_cfg):
+        t = getattr(model_cfg, kind)
+        log.info("model.vision=%s: %s tower width %d, depth %d (the VLA uses %d blocks), heads %d, mlp %d, patch %d, "
+                 "at %d x %d", model_cfg.vision, kind, t.width, t.depth, t.depth - 1, t.heads, t.mlp, t.patch,
+                 t.image_size, t.image_size)
 
     # Everything that can refuse the run is checked before OUT is written to: a refused or
     # mismatched resume leaves an existing run's assets and config as they were.
@@ -430,7 +447,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
 
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
-    n_img = (spec.image_size // spec.model.patch) ** 2
+    n_img = num_patches(spec.model, spec.image_size)
 
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0

@@ -59,9 +59,36 @@ def read_hf_config(path_or_dict: Union[str, dict]) -> dict:
     return hf
 
 
+def is_prismatic(hf: dict) -> bool:
+    """An OpenVLA / MiniVLA (Prismatic) config.json: its towers named by timm ids, its LM's
+    config under `text_config`."""
+    return "timm_model_ids" in hf or hf.get("model_type") in ("openvla", "prismatic")
+
+
+def prismatic_text_config(hf: dict) -> dict:
+    """The LM's config of a Prismatic config.json (`text_config`; its model_type, when missing,
+    from `llm_backbone_id`)."""
+    text = hf.get("text_config")
+    if not isinstance(text, dict):
+        raise ConfigError(f"Prismatic checkpoint config.json has no text_config object (the LM's config), got "
+                          f"{text!r}")
+    text = dict(text)
+    if "model_type" not in text:
+        backbone = str(hf.get("llm_backbone_id", ""))
+        guess = [t for key, t in (("qwen", "qwen2"), ("llama", "llama")) if key in backbone.lower()]
+        if not guess:
+            raise ConfigError(f"Prismatic checkpoint config.json: text_config has no model_type and "
+                              f"llm_backbone_id={backbone!r} names no supported LM ({', '.join(SUPPORTED_TYPES)})")
+        text["model_type"] = guess[0]
+    return text
+
+
 def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
-    """The ModelConfig LM fields of a Qwen2 (or Llama) config.json."""
+    """The ModelConfig LM fields of a Qwen2 (or Llama) config.json, or of the LM of an OpenVLA /
+    MiniVLA one."""
     hf = read_hf_config(config)
+    if is_prismatic(hf):
+        hf = prismatic_text_config(hf)
     mtype = hf.get("model_type")
     if mtype not in SUPPORTED_TYPES:
         raise ConfigError(f"checkpoint model_type {mtype!r} is not supported; supported: {', '.join(SUPPORTED_TYPES)}")
@@ -204,7 +231,11 @@ def _extend_rows(table: np.ndarray, vocab_size: int, keep_rows: int, rng: np.ran
 
 def hf_to_lm_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, vocab_size: int,
                     keep_rows: Optional[int] = None, seed: int = 0, noise_scale: float = 0.1) -> dict:
-    """Our LM parameter tree (plain numpy float32, the layout of `params['params']['lm']`)."""
+    """Our LM parameter tree (plain numpy float32, the layout of `params['params']['lm']`); of an
+    OpenVLA / MiniVLA checkpoint, its `language_model.*` tensors."""
+    lm_prefix = "language_model."
+    if any(k.startswith(lm_prefix) for k in tensors):
+        tensors = {k[len(lm_prefix):]: v for k, v in tensors.items() if k.startswith(lm_prefix)}
     t = {k[len("model."):] if k.startswith("model.") else k: v for k, v in tensors.items()}
     w, h, kh = cfg.width, cfg.heads, cfg.kv_heads
     hd = w // h
@@ -268,35 +299,51 @@ def hf_to_lm_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, vocab_size
 
 
 def load_hf_lm(ckpt_dir: str, cfg: ModelConfig, vocab_size: int, keep_rows: Optional[int] = None,
-               seed: int = 0, noise_scale: float = 0.1) -> dict:
-    """Check `cfg` against the checkpoint's config.json, then map its tensors (see module doc)."""
+               seed: int = 0, noise_scale: float = 0.1, tensors: Optional[dict[str, np.ndarray]] = None) -> dict:
+    """Check `cfg` against the checkpoint's config.json, then map its tensors (see module doc;
+    `tensors`: the directory's, when already read)."""
     check_lm_config(cfg, read_hf_config(ckpt_dir))
-    return hf_to_lm_params(load_checkpoint_tensors(ckpt_dir), cfg, vocab_size, keep_rows, seed, noise_scale)
+    if tensors is None:
+        tensors = load_checkpoint_tensors(ckpt_dir)
+    return hf_to_lm_params(tensors, cfg, vocab_size, keep_rows, seed, noise_scale)
+
+
+def merge_params(params, path: tuple[str, ...], new_tree: dict, what: str = "LM"):
+    """`params` (boxed or plain VLA tree) with the subtree at `['params'][path...]` replaced by
+    `new_tree`'s values, keeping the logical-axis boxes; the keys and shapes must match."""
+
+    is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)  # noqa: E731
+    old = params["params"]
+    for key in path:
+        old = old[key]
+    old_flat, treedef = jax.tree_util.tree_flatten_with_path(old, is_leaf=is_box)
+    new_flat = dict(jax.tree_util.tree_flatten_with_path(new_tree)[0])
+    if set(new_flat) != {p for p, _ in old_flat}:
+        have = {jax.tree_util.keystr(p) for p, _ in old_flat}
+        got = {jax.tree_util.keystr(p) for p in new_flat}
+        raise ConfigError(f"imported {what} parameters do not match the model: missing {sorted(have - got)[:5]}, "
+                          f"unexpected {sorted(got - have)[:5]}")
+    leaves = []
+    for p, leaf in old_flat:
+        new = new_flat[p]
+        value = leaf.unbox() if is_box(leaf) else leaf
+        if tuple(value.shape) != tuple(new.shape):
+            raise ConfigError(f"imported {what} {jax.tree_util.keystr(p)} has shape {tuple(new.shape)}, model "
+                              f"expects {tuple(value.shape)}")
+        new = np.asarray(new, value.dtype)
+        leaves.append(leaf.replace_boxed(new) if is_box(leaf) else new)
+
+    def put(tree, keys):
+        out = dict(tree)
+        out[keys[0]] = jax.tree_util.tree_unflatten(treedef, leaves) if len(keys) == 1 else put(tree[keys[0]], keys[1:])
+        return out
+
+    out = dict(params)
+    out["params"] = put(params["params"], tuple(path))
+    return out
 
 
 def merge_lm_params(params, lm_params: dict):
     """`params` (boxed or plain VLA tree) with its `['params']['lm']` values replaced by `lm_params`,
     keeping the logical-axis boxes; shapes must match."""
-
-    is_box = lambda x: isinstance(x, nn.meta.AxisMetadata)  # noqa: E731
-    old = params["params"]["lm"]
-    old_flat, treedef = jax.tree_util.tree_flatten_with_path(old, is_leaf=is_box)
-    new_flat = dict(jax.tree_util.tree_flatten_with_path(lm_params)[0])
-    if set(new_flat) != {p for p, _ in old_flat}:
-        have = {jax.tree_util.keystr(p) for p, _ in old_flat}
-        got = {jax.tree_util.keystr(p) for p in new_flat}
-        raise ConfigError(f"imported LM parameters do not match the model: missing {sorted(have - got)[:5]}, "
-                          f"unexpected {sorted(got - have)[:5]}")
-    leaves = []
-    for path, leaf in old_flat:
-        new = new_flat[path]
-        value = leaf.unbox() if is_box(leaf) else leaf
-        if tuple(value.shape) != tuple(new.shape):
-            raise ConfigError(f"imported {jax.tree_util.keystr(path)} has shape {new.shape}, model expects {value.shape}")
-        new = np.asarray(new, value.dtype)
-        leaves.append(leaf.replace_boxed(new) if is_box(leaf) else new)
-    lm = jax.tree_util.tree_unflatten(treedef, leaves)
-    out = dict(params)
-    out["params"] = dict(params["params"])
-    out["params"]["lm"] = lm
-    return out
+    return merge_params(params, ("lm",), lm_params)
