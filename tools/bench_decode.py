@@ -8,6 +8,11 @@ floor = (all parameter bytes once for the prefill + LM parameter bytes per decod
 bandwidth.
 
     python tools/bench_decode.py --presets minivla --bandwidth 3.35e12 --out bench.json
+    python tools/bench_decode.py --presets minivla --set model.vision=vit     # minivla's ViT-B/16 instead
+
+`minivla` is MiniVLA's fused backbone (DINOv2-L/14 reg4 + SigLIP so400m/14 at 224, Prismatic's
+projector, Qwen2.5-0.5B); `--set model.KEY=VALUE` changes any model key of the presets (e.g.
+model.dinov2.depth=3 for a reduced shape).
 """
 
 from __future__ import annotations
@@ -28,9 +33,10 @@ import numpy as np  # noqa: E402
 from bench_util import run_info  # noqa: E402
 from ecot_jax.errors import UserError  # noqa: E402
 from ecot_jax.cli import main_wrapper  # noqa: E402
-from ecot_jax.config import MODEL_PRESETS, PRESETS  # noqa: E402
+from ecot_jax.config import MODEL_PRESETS, PRESETS, load_config  # noqa: E402
 from ecot_jax.fsutil import atomic_write_json  # noqa: E402
-from ecot_jax.model import Decoder, init_params, param_breakdown, preset_model_config  # noqa: E402
+from ecot_jax.model import Decoder, init_params, param_breakdown  # noqa: E402
+from ecot_jax.model.layers import to_dtype  # noqa: E402
 
 
 def _ints(text: str, name: str, minimum: int = 1) -> list[int]:
@@ -57,11 +63,11 @@ def bench_preset(name: str, args) -> list[dict]:
     whole = PRESETS.get(name, {})
     vocab = args.vocab or whole.get("tokenizer", {}).get("text_vocab", 2048) + 5 + 256
     image = args.image_size or whole.get("sim", {}).get("image_size", 128)
-    cfg = preset_model_config(name, attention=args.attention)
+    cfg = load_config(preset=name, overrides=[f"model.attention={args.attention}"] + list(args.set)).model
     action_base, num_codes = vocab - 256, 256
     marker, eos, think = action_base - 2, action_base - 4, action_base - 1
     counts = param_breakdown(cfg, vocab, image)
-    bytes_per = jnp.dtype(cfg.dtype).itemsize
+    bytes_per = jnp.dtype(to_dtype(cfg.dtype)).itemsize  # model.dtype auto: float32 on a CPU
     all_bytes = sum(counts.values()) * bytes_per
     lm_bytes = (counts["lm"] + counts["embeddings"]) * bytes_per
     decs = {k: Decoder(cfg, vocab, image, action_base, num_codes, marker, eos, kv_segment=k)
@@ -97,7 +103,7 @@ def bench_preset(name: str, args) -> list[dict]:
                    prefix_len=int(prefix.shape[1]), generated=generated, latency_ms=sec * 1e3,
                    control_hz=1.0 / sec, decisions_per_s=batch / sec,
                    ms_per_token=(sec * 1e3 / generated), floor_ms=floor * 1e3, compile_s=first - sec,
-                   params=sum(counts.values()), kv_segment=dec.kv_segment)
+                   params=sum(counts.values()), kv_segment=dec.kv_segment, vision=cfg.vision, sets=list(args.set))
         rows.append(row)
         print(f"{name:<8} {row['mode']:<13} B={batch:<5} prefix={row['prefix_len']:<4} gen={generated:<4} "
               f"{row['latency_ms']:9.2f} ms ({row['control_hz']:8.1f} Hz, {row['decisions_per_s']:9.1f} dec/s, "
@@ -134,12 +140,17 @@ def main(argv: Optional[list[str]] = None) -> int:
                         "0 = one segment, the whole cache); the first also times batch 1")
     p.add_argument("--attention", default="xla", choices=["xla", "cudnn"], help="prefill attention kernel")
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
+                   help="a model key of every preset, e.g. model.vision=vit (repeatable)")
     p.add_argument("--out", default=None, help="JSON file for the rows")
     args = p.parse_args(argv)
     presets = [x for x in args.presets.split(",") if x]
     for name in presets:
         if name not in MODEL_PRESETS:
             raise UserError(f"unknown preset {name!r}; valid: {', '.join(MODEL_PRESETS)}")
+    bad = [s for s in args.set if not s.startswith("model.")]
+    if bad:
+        raise UserError(f"--set takes model keys only (model.KEY=VALUE), got {', '.join(bad)}")
     args.thinking = _ints(args.thinking, "thinking") if args.thinking else []
     args.batches = _ints(args.batches, "batches") if args.batches else []
     args.kv_segment = _ints(args.kv_segment, "kv-segment", minimum=0)

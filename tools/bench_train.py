@@ -4,6 +4,11 @@
     python tools/bench_train.py --presets minivla --batch 32 --seq 320 --mesh-fsdp -1   # FSDP over all GPUs
     python tools/bench_train.py --presets small --batch 64 --data DIR --recipe ecot     # real batches too
     python tools/bench_train.py --presets minivla --batch 32 --profile DIR              # + top kernels
+    python tools/bench_train.py --presets minivla --set model.vision=vit ...            # minivla's ViT-B/16 instead
+
+`minivla` is MiniVLA's fused backbone (DINOv2-L/14 reg4 + SigLIP so400m/14 at 224, Prismatic's
+projector, Qwen2.5-0.5B); `--set model.vision=vit` gives the preset's shape before the
+pretrained towers, and `--set model.dinov2.depth=3 ...` a reduced one (random weights either way).
 
 Synthetic batches are random tokens of a fixed length (the model's cost alone); with `--data`
 the same step also runs on batches from the loader (tokenizers fitted or cached as the
@@ -31,6 +36,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     import jax
 
     from ecot_jax.config import RunSpec, load_config
+    from ecot_jax.model.vision import num_patches
     from ecot_jax.model.vla import count_params, model_flops_per_token, padded_vocab
     from ecot_jax.parallel import host_local_to_global, make_mesh
     from ecot_jax.recipes import KIND
@@ -77,11 +83,11 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
                 state, m = step_fn(state, gb, key)
             jax.block_until_ready(m)
         summarize(d, 2)
-    n_img = (image_size // cfg.model.patch) ** 2
+    n_img = num_patches(cfg.model, image_size)
     tokens = batch * (seq + n_img)
     fpt = model_flops_per_token(cfg.model, seq + n_img, trainer.vocab, image_size)
     pf = peak_flops()
-    res = {"preset": preset, "sets": list(extra_sets), "attention": cfg.model.attention, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
+    res = {"preset": preset, "sets": list(extra_sets), "vision": cfg.model.vision, "attention": cfg.model.attention, "params": n_params, "batch": batch, "seq": seq, "image_tokens": n_img,
            "mesh": f"{mesh.shape['data']}x{mesh.shape['fsdp']}", **run_info(), "remat": cfg.model.remat, "step_time_s": dt,
            "tokens_per_s": tokens / dt, "tokens_per_s_per_device": tokens / dt / jax.device_count(),
            "mfu": (tokens / dt * fpt / (pf * jax.device_count())) if pf else None}
