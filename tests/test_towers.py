@@ -340,6 +340,25 @@ def test_real_timm_ids_give_minivla_sizes_and_unknown_ids_are_refused(tmp_path):
         prismatic_towers(dict(hf, timm_model_ids=["vit_so400m_patch14_siglip_224"]))
 
 
+def test_every_tower_parameter_has_logical_names():
+    """The towers' and the fused projector's parameters carry logical axes that parallel.py maps."""
+    import flax.linen as nn
+
+    from ecot_jax.parallel import LOGICAL_RULES
+
+    cfg = preset_model_config("tiny", vision="dinosiglip", dinov2=Dinov2Config(width=32, depth=3, heads=2, mlp=64,
+                                                                               image_size=28, registers=2),
+                              siglip=SiglipConfig(width=24, depth=3, heads=2, mlp=40, image_size=28))
+    tree = abstract_params(cfg, 64, 32)["params"]
+    known = {name for name, _ in LOGICAL_RULES}
+    for part in (tree["vision"], tree["projector"]):
+        boxes = jax.tree_util.tree_leaves(part, is_leaf=lambda x: isinstance(x, nn.Partitioned))
+        assert boxes and all(isinstance(b, nn.Partitioned) and len(b.names) == len(b.value.shape) for b in boxes)
+        assert {n for b in boxes for n in b.names if n is not None} <= known
+    assert tree["vision"]["dinov2"]["blocks"]["fc1"]["kernel"].names == ("layers", "embed", "mlp")
+    assert tree["projector"]["fc1"]["kernel"].value.shape == (56, 4 * 56)
+
+
 # ------------------------------------------------------------------------------------------
 # Config checks and errors
 # ------------------------------------------------------------------------------------------

@@ -142,6 +142,24 @@ def remat_policy(name: str) -> Optional[Callable]:
     raise ConfigError(f"model.remat={name!r} has no policy; valid: {', '.join(REMAT_POLICIES)}")
 
 
+def run_blocks(block_cls, cfg: ModelConfig, train: bool, length: int, x: jax.Array, *args):
+    """`length` encoder blocks `block_cls(cfg, *args)` of the form `(x, _) -> (x, y)` over `x`,
+    called from a compact module: scanned with `model.scan_layers` (parameters stacked on a
+    "layers" axis, as `blocks`), else unrolled (`blocks_0`, `blocks_1`, ...); rematerialised in
+    training per `model.remat`. Returns x and the blocks' `y` stacked (None when they give None)."""
+    block = block_cls
+    if cfg.remat != "none" and train:
+        block = nn.remat(block_cls, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
+    if cfg.scan_layers:
+        return nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=nn.broadcast,
+                       length=length, metadata_params={nn.PARTITION_NAME: "layers"})(cfg, *args, name="blocks")(x, None)
+    ys = []
+    for i in range(length):
+        x, y = block(cfg, *args, name=f"blocks_{i}")(x, None)
+        ys.append(y)
+    return x, (None if ys and ys[0] is None else jnp.stack(ys))
+
+
 def constrain(x: jax.Array, names: Sequence[Optional[str]]) -> jax.Array:
     """Logical sharding constraint (a no-op without a mesh / rules)."""
     return nn.with_logical_constraint(x, tuple(names))

@@ -38,8 +38,8 @@ import numpy as np
 
 from ecot_jax.config import ConfigError, ModelConfig, vision_towers
 from ecot_jax.model.layers import (
-    BATCH, EMBED, HEAD_DIM, HEADS, LENGTH, MLP, DenseGeneral, LayerNorm, constrain, full_attention,
-    remat_policy, tag, to_dtype)
+    BATCH, EMBED, HEAD_DIM, HEADS, LENGTH, MLP, DenseGeneral, LayerNorm, constrain, full_attention, run_blocks,
+    tag, to_dtype)
 from ecot_jax.model.vision import crop_resize, patchify
 
 TOWERS = ("dinov2", "siglip")
@@ -190,20 +190,7 @@ class Tower(nn.Module):
             x = jnp.concatenate(prefix + [x], axis=1)
         x = constrain(x.astype(dt), (BATCH, LENGTH, EMBED))
         embeddings = x
-        block = TowerBlock
-        if cfg.remat != "none" and train:
-            block = nn.remat(TowerBlock, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
-        if cfg.scan_layers:
-            x, states = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                                in_axes=nn.broadcast, length=self.blocks,
-                                metadata_params={nn.PARTITION_NAME: "layers"})(
-                cfg, self.kind, self.all_states, name="blocks")(x, None)
-        else:
-            outs = []
-            for i in range(self.blocks):
-                x, s = block(cfg, self.kind, self.all_states, name=f"blocks_{i}")(x, None)
-                outs.append(s)
-            states = jnp.stack(outs) if self.all_states else None
+        x, states = run_blocks(TowerBlock, cfg, train, self.blocks, x, self.kind, self.all_states)
         if self.all_states:
             return jnp.concatenate([embeddings[None], states], axis=0)
         return x

@@ -19,8 +19,8 @@ import flax.linen as nn
 
 from ecot_jax.config import ConfigError, ModelConfig
 from ecot_jax.model.layers import (
-    BATCH, EMBED, HEAD_DIM, HEADS, LENGTH, MLP, DenseGeneral, LayerNorm, constrain, full_attention,
-    remat_policy, tag, to_dtype)
+    BATCH, EMBED, HEAD_DIM, HEADS, LENGTH, MLP, DenseGeneral, LayerNorm, constrain, full_attention, run_blocks,
+    tag, to_dtype)
 
 
 def num_patches(cfg: ModelConfig, image_size: int) -> int:
@@ -153,16 +153,7 @@ class ViT(nn.Module):
                                                                    ("patches", EMBED)),
                          (n, cfg.vit_width), pdt)
         x = constrain((x + pos.astype(dt)[None]).astype(dt), (BATCH, LENGTH, EMBED))
-        block = ViTBlock
-        if cfg.remat != "none" and train:
-            block = nn.remat(ViTBlock, policy=remat_policy(cfg.remat), prevent_cse=not cfg.scan_layers)
-        if cfg.scan_layers:
-            x, _ = nn.scan(block, variable_axes={"params": 0}, split_rngs={"params": True},
-                           in_axes=nn.broadcast, length=cfg.vit_depth,
-                           metadata_params={nn.PARTITION_NAME: "layers"})(cfg, name="blocks")(x, None)
-        else:
-            for i in range(cfg.vit_depth):
-                x, _ = block(cfg, name=f"blocks_{i}")(x, None)
+        x, _ = run_blocks(ViTBlock, cfg, train, cfg.vit_depth, x)
         return LayerNorm(1e-6, dt, pdt, name="norm")(x)
 
 
