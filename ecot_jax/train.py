@@ -350,6 +350,10 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     check_values(cfg)
     recipes.validate_recipe_config(cfg.recipe)
     validate_model_config(cfg.model)
+    # the model's sizes, resolved: model.init_from's config.json gives the LM's (and a Prismatic one's
+    # the towers' too), model.init_dinov2 / model.init_siglip's the towers'; read and checked here
+    model_cfg = resolve_pretrained(cfg.model)
+    validate_model_config(model_cfg)
     mesh = make_mesh(cfg.train.mesh)
     mult = recipes.batch_multiplier(rname)
     global_batch = cfg.train.batch_size * mult
@@ -387,10 +391,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     if cfg.sim.image_size != img_h:
         log.info("dataset images are %dx%d: the model takes %d x %d images (sim.image_size=%d is the camera's "
                  "resolution when data is generated)", img_h, img_w, img_h, img_h, cfg.sim.image_size)
-    # the model's sizes, resolved: model.init_from's config.json gives the LM's (and a Prismatic one's
-    # the towers' too), model.init_dinov2 / model.init_siglip's the towers'
-    model_cfg = resolve_pretrained(cfg.model)
-    validate_model_config(model_cfg)
     if cfg.model.init_from:
         log.info("model.init_from=%s: LM sizes from its config.json (width %d, depth %d, heads %d/%d, mlp %d)",
                  cfg.model.init_from, model_cfg.width, model_cfg.depth, model_cfg.heads, model_cfg.kv_heads,

@@ -386,6 +386,17 @@ def test_config_checks_before_any_work(ckpts):
         dinov2_sizes_from_hf(dict(DINO, use_swiglu_ffn=True))
 
 
+def test_train_refuses_a_bad_tower_checkpoint_before_any_work(ckpts, tmp_path):
+    from ecot_jax.train import train
+
+    out = tmp_path / "run"
+    for src, msg in ((tmp_path / "nowhere", "no Hugging Face config.json"), (ckpts["siglip"], "not a DINOv2 one")):
+        cfg = load_config(overrides=["model.vision=dinov2", f"model.init_dinov2={src}", f"out={out}"])
+        with pytest.raises(ConfigError, match=msg):
+            train(cfg, data_dir=str(tmp_path / "no_data"))
+        assert not out.exists()  # refused before the run directory (or a dataset) was made
+
+
 def test_shape_mismatch_names_the_tensor_and_both_shapes(ckpts, tmp_path):
     sd = dict(ckpts["dino_sd"])
     sd["encoder.layer.1.mlp.fc1.weight"] = sd["encoder.layer.1.mlp.fc1.weight"][:50]
