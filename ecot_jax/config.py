@@ -362,8 +362,8 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     # MiniVLA: DINOv2-L/14 (4 registers) + SigLIP so400m/14 at 224 (the model.dinov2 / model.siglip
     # defaults), Prismatic's projector, Qwen2.5-0.5B's LM shape; the vit_* sizes (ViT-B/16) apply
     # with model.vision=vit, the preset's shape before the pretrained towers
-    "minivla": dict(vision="dinosiglip", patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072, width=896, depth=24,
-                    heads=14, kv_heads=2, mlp=4864, rope_theta=1e6, tied_embeddings=True),
+    "minivla": dict(vision="dinosiglip", patch=16, vit_width=768, vit_depth=12, vit_heads=12, vit_mlp=3072,
+                    width=896, depth=24, heads=14, kv_heads=2, mlp=4864, rope_theta=1e6, tied_embeddings=True),
 }
 
 # Whole-config presets: section -> field overrides applied to the defaults.

@@ -1,4 +1,5 @@
-"""The VLA model: ViT + projector + Qwen2-style decoder LM, KV-cache decoding, HF weight import.
+"""The VLA model: ViT or pretrained DINOv2 / SigLIP towers + projector + Qwen2-style decoder LM,
+KV-cache decoding, HF weight import (LM: weights.py; towers and Prismatic VLMs: tower_weights.py).
 
     from ecot_jax.model import VLA, init_params, token_loss, Decoder
 """

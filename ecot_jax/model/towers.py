@@ -24,7 +24,9 @@ Position embeddings are stored at the grid the model runs the tower at; a checkp
 stored at another grid is resampled once at import (`interpolate_pos_embed`), with the
 antialiased bicubic filter of `torch.nn.functional.interpolate(mode="bicubic",
 antialias=True, align_corners=False)`, which transformers' DINOv2 applies at every forward
-pass (and timm once at load).
+pass (and timm once at load). That is the output-size form of current transformers; versions
+that passed `scale_factor=(grid + 0.1) / old_grid` instead sample slightly other positions, so
+their hidden states differ from ours (and from newer transformers') at resampled grids only.
 """
 
 from __future__ import annotations
