@@ -56,7 +56,6 @@ def dinov2_state(hf, seed=0):
     w, p = hf["hidden_size"], hf["patch_size"]
     m, g = int(w * hf["mlp_ratio"]), hf["image_size"] // p
     sd = {"embeddings.cls_token": _r(rng, 1, 1, w), "embeddings.mask_token": np.zeros((1, w), np.float32),
-          "embeddings.register_tokens": _r(rng, 1, hf["num_register_tokens"], w),
           "embeddings.position_embeddings": _r(rng, 1, 1 + g * g, w),
           "embeddings.patch_embeddings.projection.weight": _r(rng, w, 3, p, p, scale=0.05),
           "embeddings.patch_embeddings.projection.bias": _r(rng, w),
@@ -67,6 +66,8 @@ def dinov2_state(hf, seed=0):
                                                   "attention.attention.value", "attention.output.dense", "norm1",
                                                   "norm2", "mlp.fc1", "mlp.fc2")))
         sd[pre + "layer_scale1.lambda1"], sd[pre + "layer_scale2.lambda1"] = 1 + _r(rng, w), 1 + _r(rng, w)
+    if hf["model_type"] == "dinov2_with_registers":
+        sd["embeddings.register_tokens"] = _r(rng, 1, hf["num_register_tokens"], w)
     return sd
 
 
@@ -122,18 +123,47 @@ def pil_resize_grid(pos, out):
     return np.stack(chans, -1).reshape(out * out, -1).astype(np.float64)
 
 
+def torch_bicubic_grid(pos, out):
+    """[g*g, D] resampled as torch's plain bicubic `interpolate(size, align_corners=False)` does it,
+    output pixel by output pixel: source coordinate scale * (o + 0.5) - 0.5, the 4 x 4 neighbours
+    (clamped to the border) weighted by Keys' kernel at a = -0.75."""
+    g = int(round(np.sqrt(pos.shape[0])))
+    grid, a, scale = pos.reshape(g, g, -1).astype(np.float64), -0.75, g / out
+
+    def coeffs(t):
+        near = lambda x: ((a + 2) * x - (a + 3)) * x * x + 1  # noqa: E731
+        far = lambda x: ((a * x - 5 * a) * x + 8 * a) * x - 4 * a  # noqa: E731
+        return [far(t + 1), near(t), near(1 - t), far(2 - t)]
+
+    res = np.zeros((out, out, grid.shape[-1]))
+    for oy in range(out):
+        ry = scale * (oy + 0.5) - 0.5
+        iy = int(np.floor(ry))
+        for ox in range(out):
+            rx = scale * (ox + 0.5) - 0.5
+            ix = int(np.floor(rx))
+            for i, cy in enumerate(coeffs(ry - iy)):
+                for j, cx in enumerate(coeffs(rx - ix)):
+                    res[oy, ox] += cy * cx * grid[min(max(iy - 1 + i, 0), g - 1), min(max(ix - 1 + j, 0), g - 1)]
+    return res.reshape(out * out, -1)
+
+
 def numpy_dinov2(sd, hf, pixels):
-    """transformers Dinov2WithRegistersModel hidden_states (embeddings + each layer's output)."""
+    """transformers Dinov2WithRegistersModel (or Dinov2Model) hidden_states (embeddings + each
+    layer's output); positions resampled antialiased (with registers) or plainly (without)."""
     g = {k: v.astype(np.float64) for k, v in sd.items()}
     eps, heads = hf["layer_norm_eps"], hf["num_attention_heads"]
     x = _patches(pixels.astype(np.float64), g["embeddings.patch_embeddings.projection.weight"],
                  g["embeddings.patch_embeddings.projection.bias"])
     b, n, w = x.shape
     pos = g["embeddings.position_embeddings"][0]
-    patch_pos = pos[1:] if n == pos.shape[0] - 1 else pil_resize_grid(pos[1:], int(round(np.sqrt(n))))
+    resample = pil_resize_grid if hf["model_type"] == "dinov2_with_registers" else torch_bicubic_grid
+    patch_pos = pos[1:] if n == pos.shape[0] - 1 else resample(pos[1:], int(round(np.sqrt(n))))
     cls = np.broadcast_to(g["embeddings.cls_token"][0] + pos[0], (b, 1, w))
-    reg = np.broadcast_to(g["embeddings.register_tokens"], (b,) + g["embeddings.register_tokens"].shape[1:])
-    x = np.concatenate([cls, reg, x + patch_pos], axis=1)
+    prefix = [cls]
+    if "embeddings.register_tokens" in g:
+        prefix.append(np.broadcast_to(g["embeddings.register_tokens"], (b,) + g["embeddings.register_tokens"].shape[1:]))
+    x = np.concatenate(prefix + [x + patch_pos], axis=1)
     states = [x]
     for i in range(hf["num_hidden_layers"]):
         p = f"encoder.layer.{i}."
@@ -186,28 +216,36 @@ def ckpts(tmp_path_factory):
 # ------------------------------------------------------------------------------------------
 
 
-def test_bicubic_resampling_matches_pil():
+def test_bicubic_resampling_matches_pil_and_torchs_plain_kernel():
     rng = np.random.default_rng(0)
     for a, b in ((37, 16), (3, 2), (2, 5), (4, 7)):
         pos = rng.standard_normal((a * a, 3))
         np.testing.assert_allclose(interpolate_pos_embed(pos, b), pil_resize_grid(pos, b), atol=1e-6)
+        np.testing.assert_allclose(interpolate_pos_embed(pos, b, antialias=False), torch_bicubic_grid(pos, b),
+                                   atol=1e-6)
     assert np.allclose(bicubic_aa_weights(37, 16).sum(1), 1.0)
     same = rng.standard_normal((9, 2)).astype(np.float32)
     assert interpolate_pos_embed(same, 3) is same
 
 
-@pytest.mark.parametrize("size", [42, 28])  # the checkpoint's 3 x 3 positions, and interpolated to 2 x 2
-def test_dinov2_states_match_numpy_through_the_cli(ckpts, tmp_path, size):
+# the checkpoint's 3 x 3 positions, and resampled to 2 x 2 (Dinov2Model: plain bicubic, no registers)
+@pytest.mark.parametrize("model_type,size", [("dinov2_with_registers", 42), ("dinov2_with_registers", 28),
+                                             ("dinov2", 28)])
+def test_dinov2_states_match_numpy_through_the_cli(ckpts, tmp_path, model_type, size):
     from ecot_jax.model.__main__ import main
 
+    hf, sd, d = DINO, ckpts["dino_sd"], ckpts["dino"]
+    if model_type == "dinov2":
+        hf = {k: v for k, v in DINO.items() if k != "num_register_tokens"} | {"model_type": "dinov2"}
+        sd = dinov2_state(hf, seed=4)
+        d = write_checkpoint(tmp_path / "plain", hf, sd)
     pixels = np.random.default_rng(size).standard_normal((2, 3, size, size)).astype(np.float32)
     np.save(tmp_path / "p.npy", pixels)
-    assert main(["--tower-states", ckpts["dino"], "--pixels", str(tmp_path / "p.npy"),
-                 "--out", str(tmp_path / "s.npy")]) == 0
+    assert main(["--tower-states", d, "--pixels", str(tmp_path / "p.npy"), "--out", str(tmp_path / "s.npy")]) == 0
     got = np.load(tmp_path / "s.npy")
-    ref = numpy_dinov2(ckpts["dino_sd"], DINO, pixels)
-    n = (size // 14) ** 2
-    assert got.shape == ref.shape == (4, 2, 1 + 2 + n, 32)
+    ref = numpy_dinov2(sd, hf, pixels)
+    n, prefix = (size // 14) ** 2, 1 + hf.get("num_register_tokens", 0)
+    assert got.shape == ref.shape == (4, 2, prefix + n, 32)
     np.testing.assert_allclose(got, ref, atol=2e-5, rtol=1e-4)
 
 

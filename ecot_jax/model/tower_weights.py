@@ -19,9 +19,10 @@ Three sources, all local directories of config.json + *.safetensors:
 
 The towers hold `depth - 1` blocks in the VLA (the second-to-last block's output is used) and
 every block for the tower-states check (`blocks=`). A checkpoint's position embeddings at
-another grid than the model's image size are resampled at import (towers.interpolate_pos_embed;
-transformers' DINOv2 does the same at every forward pass); SigLIP's are not (transformers
-refuses another size unless asked to interpolate), so its image size must be the checkpoint's.
+another grid than the model's image size are resampled at import (towers.interpolate_pos_embed,
+as transformers' DINOv2 models do at every forward pass: antialiased for Dinov2WithRegistersModel,
+plainly for Dinov2Model); SigLIP's are not (transformers refuses another size unless asked to
+interpolate), so its image size must be the checkpoint's.
 """
 
 from __future__ import annotations
@@ -270,9 +271,10 @@ def _patch_embed(src: _Source, name: str, t) -> dict:
 
 
 def _embeddings(t, kind: str, patch: dict, pos: np.ndarray, cls: Optional[np.ndarray], reg: Optional[np.ndarray],
-                what: str) -> dict:
-    """The tower's embedding parameters: patch positions resampled to the model's grid; DINOv2's
-    CLS position (row 0 of `pos` when it has one more row than patches) folded into its token."""
+                what: str, antialias: bool = True) -> dict:
+    """The tower's embedding parameters: patch positions resampled to the model's grid (bicubic,
+    `antialias` or not: see towers.interpolate_pos_embed); DINOv2's CLS position (row 0 of `pos`
+    when it has one more row than patches) folded into its token."""
     grid = tower_grid(t)
     n = pos.shape[0]
     if cls is not None and int(round(np.sqrt(n - 1))) ** 2 == n - 1:
@@ -281,7 +283,7 @@ def _embeddings(t, kind: str, patch: dict, pos: np.ndarray, cls: Optional[np.nda
         raise ConfigError(f"{what} checkpoint has {pos.shape[0]} positions, but model.siglip.image_size="
                           f"{t.image_size} / patch {t.patch} needs {grid * grid}; SigLIP's positions are not "
                           f"interpolated: use the checkpoint's image size")
-    out = {"patch_embed": patch, "pos_embed": interpolate_pos_embed(pos, grid)}
+    out = {"patch_embed": patch, "pos_embed": interpolate_pos_embed(pos, grid, antialias)}
     if kind == "dinov2":
         out["cls_token"] = cls
         if t.registers:
@@ -300,9 +302,12 @@ def _check_depth(src: _Source, probe: str, depth: int, kind: str) -> None:
         raise ConfigError(f"{src.what} checkpoint has more than model.{kind}.depth={depth} blocks")
 
 
-def hf_tower_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, kind: str, blocks: int) -> dict:
+def hf_tower_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, kind: str, blocks: int,
+                    model_type: str = "dinov2_with_registers") -> dict:
     """Our Tower parameters (plain numpy float32) from a transformers DINOv2 / SigLIP checkpoint's
-    tensors: the embeddings and the first `blocks` blocks."""
+    tensors: the embeddings and the first `blocks` blocks. `model_type` (config.json's) says how
+    transformers resamples DINOv2's positions: antialiased for dinov2_with_registers, plainly for
+    dinov2."""
     t = getattr(cfg, kind)
     w, m = t.width, t.mlp
     if kind == "dinov2":
@@ -311,7 +316,7 @@ def hf_tower_params(tensors: dict[str, np.ndarray], cfg: ModelConfig, kind: str,
         reg = src.get("embeddings.register_tokens")[0] if src.has("embeddings.register_tokens") else None
         pos = src.get("embeddings.position_embeddings")[0]
         emb = _embeddings(t, kind, _patch_embed(src, "embeddings.patch_embeddings.projection", t), pos, cls, reg,
-                          "DINOv2")
+                          "DINOv2", antialias=model_type != "dinov2")
         _check_depth(src, "encoder.layer.{}.norm1.weight", t.depth, kind)
 
         def block(i):
@@ -382,7 +387,8 @@ def load_tower(ckpt_dir: str, cfg: ModelConfig, kind: str, blocks: int,
     if bad:
         raise ConfigError(f"model config does not match the {kind} checkpoint {ckpt_dir}: " + "; ".join(bad)
                           + " (use tower_weights.resolve_pretrained)")
-    return hf_tower_params(load_checkpoint_tensors(ckpt_dir) if tensors is None else tensors, cfg, kind, blocks)
+    return hf_tower_params(load_checkpoint_tensors(ckpt_dir) if tensors is None else tensors, cfg, kind, blocks,
+                           read_hf_config(ckpt_dir).get("model_type"))
 
 
 def load_pretrained(cfg: ModelConfig, vocab_size: int, keep_rows: Optional[int] = None,
@@ -447,7 +453,8 @@ def tower_states(ckpt_dir: str, pixels: np.ndarray) -> np.ndarray:
                           f"{sizes['patch']}")
     section = SECTIONS[kind](**{**sizes, "image_size": size})
     cfg = dataclasses.replace(ModelConfig(), vision=kind, dtype="float32", attention="xla", **{kind: section})
-    params = hf_tower_params(load_checkpoint_tensors(ckpt_dir), cfg, kind, blocks=section.depth)
+    params = hf_tower_params(load_checkpoint_tensors(ckpt_dir), cfg, kind, blocks=section.depth,
+                             model_type=read_hf_config(ckpt_dir).get("model_type"))
     tower = Tower(cfg, kind, blocks=section.depth, all_states=True)
     fwd = jax.jit(lambda p, x: tower.apply({"params": p}, x))
     return np.asarray(fwd(params, np.ascontiguousarray(pixels.transpose(0, 2, 3, 1), np.float32)))

@@ -21,10 +21,10 @@ ImageNet mean and std; SigLIP: 0.5 and 0.5), and the towers' patch features are
 concatenated channel-wise; `FusedProjector` is Prismatic's fused GELU MLP into the LM width.
 
 Position embeddings are stored at the grid the model runs the tower at; a checkpoint's
-stored at another grid is resampled once at import (`interpolate_pos_embed`), with the
-antialiased bicubic filter of `torch.nn.functional.interpolate(mode="bicubic",
-antialias=True, align_corners=False)`, which transformers' DINOv2 applies at every forward
-pass (and timm once at load). That is the output-size form of current transformers; versions
+stored at another grid is resampled once at import (`interpolate_pos_embed`), with the filter
+of `torch.nn.functional.interpolate(size=..., mode="bicubic", align_corners=False)` that
+transformers applies at every forward pass: antialiased for `Dinov2WithRegistersModel` (and
+timm's resampling at load), plain for `Dinov2Model`. That is the output-size form of current transformers; versions
 that passed `scale_factor=(grid + 0.1) / old_grid` instead sample slightly other positions, so
 their hidden states differ from ours (and from newer transformers') at resampled grids only.
 """
@@ -99,16 +99,32 @@ def bicubic_aa_weights(in_size: int, out_size: int) -> np.ndarray:
     return w
 
 
-def interpolate_pos_embed(pos: np.ndarray, out_grid: int) -> np.ndarray:
-    """Patch position embeddings [g*g, D] (row-major grid) resampled to [out_grid**2, D]; the
-    same array when the grid is already `out_grid`."""
+def bicubic_weights(in_size: int, out_size: int) -> np.ndarray:
+    """[out_size, in_size] float64 weights of torch's plain `interpolate(size=out_size,
+    mode="bicubic", align_corners=False)` along one axis: output i samples source coordinate
+    scale * (i + 0.5) - 0.5 (scale = in/out) with Keys' kernel at a = -0.75 over its 4 nearest
+    pixels, indices clamped to the border (no widening when downsampling)."""
+    scale = in_size / out_size
+    w = np.zeros((out_size, in_size))
+    for i in range(out_size):
+        x = scale * (i + 0.5) - 0.5
+        x0 = math.floor(x)
+        for k in range(-1, 3):
+            w[i, min(max(x0 + k, 0), in_size - 1)] += _cubic(np.asarray(x - (x0 + k)), a=-0.75)
+    return w
+
+
+def interpolate_pos_embed(pos: np.ndarray, out_grid: int, antialias: bool = True) -> np.ndarray:
+    """Patch position embeddings [g*g, D] (row-major grid) resampled to [out_grid**2, D] with
+    torch's bicubic interpolation, antialiased (transformers' Dinov2WithRegistersModel, timm) or
+    not (transformers' Dinov2Model); the same array when the grid is already `out_grid`."""
     n, d = pos.shape
     g = int(round(math.sqrt(n)))
     if g * g != n:
         raise ConfigError(f"position embeddings of {n} patches do not form a square grid")
     if g == out_grid:
         return pos
-    w = bicubic_aa_weights(g, out_grid)
+    w = (bicubic_aa_weights if antialias else bicubic_weights)(g, out_grid)
     grid = pos.astype(np.float64).reshape(g, g, d)
     out = np.einsum("ih,jw,hwd->ijd", w, w, grid)
     return out.reshape(out_grid * out_grid, d).astype(np.float32)
