@@ -6,6 +6,7 @@ import dataclasses
 import json
 import os
 
+import flax.linen as nn
 import jax
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from ecot_jax.config import ConfigError, Dinov2Config, SiglipConfig, load_config
 from ecot_jax.model.towers import PIXEL_MEAN, PIXEL_STD, bicubic_aa_weights, interpolate_pos_embed
 from ecot_jax.model.tower_weights import (
     TIMM_TOWERS, load_pretrained, load_tower, prismatic_towers, resolve_pretrained, tower_states)
-from ecot_jax.model.vla import VLA, abstract_params, init_params, preset_model_config
+from ecot_jax.model.vla import VLA, abstract_params, preset_model_config
 from ecot_jax.model.weights import merge_params
 from test_weights import HF as QWEN, random_state as qwen_state
 
@@ -334,10 +335,11 @@ def test_prismatic_layout_imports_the_fused_backbone(ckpts):
     vocab = 64
     parts = load_pretrained(cfg, vocab)
     assert set(parts) == {("lm",), ("vision", "dinov2"), ("vision", "siglip"), ("projector",)}
-    params = init_params(jax.random.PRNGKey(0), cfg, vocab, 28)
+    params = abstract_params(cfg, vocab, 28)  # every part comes from the checkpoint: no initialisation
     for path, tree in parts.items():
         params = merge_params(params, path, tree, "/".join(path))
-    np.testing.assert_array_equal(np.asarray(params["params"]["lm"]["embed_tokens"].value[:50]),
+    params = nn.meta.unbox(params)
+    np.testing.assert_array_equal(params["params"]["lm"]["embed_tokens"][:50],
                                   sd["language_model.model.embed_tokens.weight"])
 
     images = np.random.default_rng(7).integers(0, 256, (2, 28, 28, 3), dtype=np.uint8)
@@ -380,8 +382,6 @@ def test_real_timm_ids_give_minivla_sizes_and_unknown_ids_are_refused(tmp_path):
 
 def test_every_tower_parameter_has_logical_names():
     """The towers' and the fused projector's parameters carry logical axes that parallel.py maps."""
-    import flax.linen as nn
-
     from ecot_jax.parallel import LOGICAL_RULES
 
     cfg = preset_model_config("tiny", vision="dinosiglip", dinov2=Dinov2Config(width=32, depth=3, heads=2, mlp=64,
@@ -453,32 +453,36 @@ def test_shape_mismatch_names_the_tensor_and_both_shapes(ckpts, tmp_path):
 # ------------------------------------------------------------------------------------------
 
 
-def test_one_train_step_from_local_towers(ckpts, tmp_path):
-    """model.vision=dinosiglip from two local transformers towers (resized from the dataset's 32 x 32
-    images to 28 x 28), with remat: a recipe trains, and the towers start from the checkpoints."""
-    from conftest import write_synthetic_dataset
-    from test_train import FAST
-
-    from ecot_jax.runs import load_run, restore_params
-    from ecot_jax.train import main
+def test_one_train_step_from_local_towers(ckpts):
+    """model.vision=dinosiglip from two local transformers towers (the 32 x 32 images resized to the
+    towers' 28 x 28), with remat: the trainer starts the towers from the checkpoints and a train
+    step runs (the recipes differ in their token layouts only, which the towers never see)."""
+    from ecot_jax.config import RunSpec
     from ecot_jax.model.tower_weights import hf_tower_params
+    from ecot_jax.parallel import host_local_to_global, make_mesh
+    from ecot_jax.recipes import KIND
+    from ecot_jax.train import Trainer
 
-    data = write_synthetic_dataset(str(tmp_path / "ds"), episodes_per_task=1, steps=20)
-    out = str(tmp_path / "run")
-    sets = FAST + ["train.steps=1", "train.batch_size=4", "model.vision=dinosiglip", "model.remat=full",
-                   "recipe.buckets=[128]", "model.dinov2.image_size=28", "model.siglip.image_size=28",
-                   f"model.init_dinov2={ckpts['dino']}", f"model.init_siglip={ckpts['siglip']}", "tokenizer.vq_steps=20",
-                   "train.learning_rate=1e-9", "train.weight_decay=0"]
-    args = ["--recipe", "ecot", "--data", data, "--out", out]
-    for s in sets:
-        args += ["--set", s]
-    assert main(args) == 0
-    with open(os.path.join(out, "metrics.jsonl")) as f:
-        losses = [r["loss"] for r in map(json.loads, f) if "loss" in r]
-    assert losses and all(np.isfinite(losses))
-    run = load_run(out)
-    assert run.spec.model.dinov2.width == 32 and run.spec.model.siglip.width == 24
-    towers = restore_params(run, 1)["vision"]
-    want = hf_tower_params(ckpts["siglip_sd"], run.spec.model, "siglip", blocks=2)
-    np.testing.assert_allclose(np.asarray(towers["siglip"]["blocks"]["fc1"]["kernel"]), want["blocks"]["fc1"]["kernel"],
-                               atol=1e-5)  # one step at a learning rate of 1e-9 from the checkpoint
+    cfg = load_config(overrides=["sim.image_size=32", "model.dtype=float32", "model.vision=dinosiglip",
+                                 "model.remat=full", "model.dinov2.image_size=28", "model.siglip.image_size=28",
+                                 f"model.init_dinov2={ckpts['dino']}", f"model.init_siglip={ckpts['siglip']}",
+                                 "train.batch_size=2"])
+    spec = RunSpec(image_size=32, text_vocab=100, vocab_size=128, model=resolve_pretrained(cfg.model))
+    mesh = make_mesh(cfg.train.mesh)
+    trainer = Trainer(cfg, spec, 4, mesh)
+    params = trainer.init_params(0)
+    want = hf_tower_params(ckpts["siglip_sd"], spec.model, "siglip", blocks=2)
+    np.testing.assert_array_equal(np.asarray(params["vision"]["siglip"]["blocks"]["fc1"]["kernel"]),
+                                  want["blocks"]["fc1"]["kernel"])
+    state = trainer.init_state(params)
+    step = trainer.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state))
+    rng = np.random.default_rng(0)
+    batch = {"images": rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8),
+             "tokens": rng.integers(0, 100, (2, 16), dtype=np.int32), "loss_mask": np.ones((2, 16), bool),
+             "kind": np.full((2, 16), KIND["action"], np.int8)}
+    for _ in range(2):  # the first step is the warmup's, at a learning rate of 0
+        state, metrics = step(state, host_local_to_global(batch, mesh), jax.random.PRNGKey(0))
+        assert np.isfinite(float(metrics["loss"]))
+    moved = np.asarray(state["params"]["vision"]["dinov2"]["blocks"]["fc1"]["kernel"]) - \
+        hf_tower_params(ckpts["dino_sd"], spec.model, "dinov2", blocks=2)["blocks"]["fc1"]["kernel"]
+    assert 0 < np.abs(moved).max() < 0.1  # trained from the checkpoint's values
