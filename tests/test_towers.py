@@ -419,9 +419,16 @@ def test_config_checks_before_any_work(ckpts):
         resolve_pretrained(dataclasses.replace(cfg, siglip=SiglipConfig()))
     with pytest.raises(ConfigError, match="not a SigLIP one"):
         resolve_pretrained(dataclasses.replace(cfg, init_siglip=ckpts["dino"]))
+    from ecot_jax.model.tower_weights import dinov2_sizes_from_hf, siglip_sizes_from_hf
+
     with pytest.raises(ConfigError, match="use_swiglu_ffn"):
-        from ecot_jax.model.tower_weights import dinov2_sizes_from_hf
         dinov2_sizes_from_hf(dict(DINO, use_swiglu_ffn=True))
+    # transformers leaves values equal to its defaults out of config.json
+    short = {"model_type": "siglip", "vision_config": {"model_type": "siglip_vision_model", "patch_size": 16}}
+    assert siglip_sizes_from_hf(short) == dict(width=768, depth=12, heads=12, mlp=3072, patch=16, image_size=224,
+                                               eps=1e-6)
+    assert dinov2_sizes_from_hf({"model_type": "dinov2_with_registers", "hidden_size": 1024, "num_hidden_layers": 24,
+                                 "num_attention_heads": 16})["registers"] == 4
 
 
 def test_train_refuses_a_bad_tower_checkpoint_before_any_work(ckpts, tmp_path):

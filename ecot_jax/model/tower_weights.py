@@ -56,6 +56,14 @@ TIMM_TOWERS: dict[str, tuple[str, dict[str, int]]] = {
     "vit_base_patch16_siglip_224": ("siglip", dict(width=768, depth=12, heads=12, mlp=3072, patch=16,
                                                    image_size=224)),
 }
+# transformers' config defaults: a config.json saved by transformers leaves out values equal to
+# them (a SiglipModel's vision_config often holds little more than its patch_size)
+DINOV2_DEFAULTS = dict(hidden_size=768, num_hidden_layers=12, num_attention_heads=12, mlp_ratio=4, hidden_act="gelu",
+                       layer_norm_eps=1e-6, image_size=224, patch_size=14, num_channels=3, qkv_bias=True,
+                       use_swiglu_ffn=False)
+SIGLIP_VISION_DEFAULTS = dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
+                              num_channels=3, image_size=224, patch_size=16, hidden_act="gelu_pytorch_tanh",
+                              layer_norm_eps=1e-6)
 PRISMATIC_PREFIX = {"featurizer": "vision_backbone.featurizer.", "fused_featurizer": "vision_backbone.fused_featurizer."}
 SECTIONS = {"dinov2": Dinov2Config, "siglip": SiglipConfig}
 
@@ -79,6 +87,7 @@ def dinov2_sizes_from_hf(config) -> dict[str, Any]:
     if mtype not in ("dinov2_with_registers", "dinov2"):
         raise ConfigError(f"model.init_dinov2: checkpoint model_type {mtype!r} is not a DINOv2 one; supported: "
                           f"dinov2_with_registers (Dinov2WithRegistersModel), dinov2 (Dinov2Model)")
+    hf = {"num_register_tokens": 4 if mtype == "dinov2_with_registers" else 0, **DINOV2_DEFAULTS, **hf}
     _positive_ints(hf, ("hidden_size", "num_hidden_layers", "num_attention_heads", "patch_size"), "DINOv2")
     if hf.get("use_swiglu_ffn"):
         raise ConfigError("DINOv2 checkpoint uses use_swiglu_ffn=true (the giant model), which is not supported: "
@@ -101,12 +110,14 @@ def siglip_vision_config(config) -> dict:
     SiglipModel's `vision_config`)."""
     hf = read_hf_config(config)
     mtype = hf.get("model_type")
-    if mtype == "siglip" and isinstance(hf.get("vision_config"), dict):
-        return hf["vision_config"]
-    if mtype != "siglip_vision_model":
+    if mtype == "siglip":
+        hf = hf.get("vision_config") or {}
+        if not isinstance(hf, dict):
+            raise ConfigError(f"SigLIP checkpoint config.json: vision_config must be an object, got {hf!r}")
+    elif mtype != "siglip_vision_model":
         raise ConfigError(f"model.init_siglip: checkpoint model_type {mtype!r} is not a SigLIP one; supported: "
                           f"siglip_vision_model (SiglipVisionModel), siglip (SiglipModel, its vision_config)")
-    return hf
+    return {**SIGLIP_VISION_DEFAULTS, **hf}
 
 
 def siglip_sizes_from_hf(config) -> dict[str, Any]:
@@ -114,7 +125,7 @@ def siglip_sizes_from_hf(config) -> dict[str, Any]:
     hf = siglip_vision_config(config)
     _positive_ints(hf, ("hidden_size", "num_hidden_layers", "num_attention_heads", "intermediate_size",
                         "patch_size", "image_size"), "SigLIP")
-    act = hf.get("hidden_act", "gelu_pytorch_tanh")
+    act = hf["hidden_act"]
     if act not in ("gelu_pytorch_tanh", "gelu_new"):
         raise ConfigError(f"SigLIP checkpoint hidden_act={act!r} is not supported (the tower's GELU is "
                           f"tanh-approximated: gelu_pytorch_tanh)")
