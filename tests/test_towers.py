@@ -374,6 +374,13 @@ def test_real_timm_ids_give_minivla_sizes_and_unknown_ids_are_refused(tmp_path):
     assert mini.vision == "dinosiglip"
     assert dataclasses.replace(mini.dinov2, **d) == mini.dinov2 and dataclasses.replace(mini.siglip, **s) == mini.siglip
     assert TIMM_TOWERS["vit_so400m_patch14_siglip_224"][1]["mlp"] == 4304
+    # a nested text_config is saved without transformers' defaults (Qwen2Config's here)
+    from ecot_jax.model.weights import lm_config_from_hf
+
+    text = dict(hidden_size=896, intermediate_size=4864, num_hidden_layers=24, num_attention_heads=14,
+                num_key_value_heads=2, rope_theta=1e6, tie_word_embeddings=True)
+    lm = lm_config_from_hf(dict(hf, llm_backbone_id="qwen25-0_5b-extra", text_config=text))
+    assert all(getattr(mini, k) == v for k, v in lm.items()), lm
     with pytest.raises(ConfigError, match="timm tower 'vit_huge_patch14_clip_224' is not known; known: vit_large"):
         prismatic_towers(dict(hf, timm_model_ids=["vit_large_patch14_reg4_dinov2.lvd142m", "vit_huge_patch14_clip_224"]))
     with pytest.raises(ConfigError, match="2-layer projector"):

@@ -65,9 +65,21 @@ def is_prismatic(hf: dict) -> bool:
     return "timm_model_ids" in hf or hf.get("model_type") in ("openvla", "prismatic")
 
 
+# transformers' Qwen2Config / LlamaConfig defaults: a nested config (a Prismatic checkpoint's
+# text_config) is saved without the values equal to them
+LM_DEFAULTS = {
+    "qwen2": dict(vocab_size=151936, hidden_size=4096, intermediate_size=22016, num_hidden_layers=32,
+                  num_attention_heads=32, num_key_value_heads=32, hidden_act="silu", rms_norm_eps=1e-6,
+                  tie_word_embeddings=False, rope_theta=10000.0, use_sliding_window=False),
+    "llama": dict(vocab_size=32000, hidden_size=4096, intermediate_size=11008, num_hidden_layers=32,
+                  num_attention_heads=32, hidden_act="silu", rms_norm_eps=1e-6, tie_word_embeddings=False,
+                  rope_theta=10000.0),
+}
+
+
 def prismatic_text_config(hf: dict) -> dict:
-    """The LM's config of a Prismatic config.json (`text_config`; its model_type, when missing,
-    from `llm_backbone_id`)."""
+    """The LM's config of a Prismatic config.json (`text_config`, over transformers' defaults for
+    its model_type, which when missing comes from `llm_backbone_id`)."""
     text = hf.get("text_config")
     if not isinstance(text, dict):
         raise ConfigError(f"Prismatic checkpoint config.json has no text_config object (the LM's config), got "
@@ -80,7 +92,7 @@ def prismatic_text_config(hf: dict) -> dict:
             raise ConfigError(f"Prismatic checkpoint config.json: text_config has no model_type and "
                               f"llm_backbone_id={backbone!r} names no supported LM ({', '.join(SUPPORTED_TYPES)})")
         text["model_type"] = guess[0]
-    return text
+    return {**LM_DEFAULTS.get(text["model_type"], {}), **text}
 
 
 def lm_config_from_hf(config: Union[str, dict]) -> dict[str, Any]:
