@@ -13,6 +13,10 @@ Gaussian noise. Safetensors are read with the `safetensors` library (float32, fl
 bfloat16 tensors all load as float32). The rotary base is config.json's `rope_theta`, or
 `rope_parameters.rope_theta` where transformers 5 keeps it; rotary scaling of any kind is
 refused rather than guessed.
+
+An OpenVLA / MiniVLA (Prismatic) checkpoint is read the same way: its LM's config is
+config.json's `text_config`, its LM's tensors the `language_model.*` ones (its towers and
+projector: tower_weights.py). `merge_params` puts any imported part into the parameter tree.
 """
 
 from __future__ import annotations
