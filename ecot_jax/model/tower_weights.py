@@ -181,12 +181,20 @@ def prismatic_towers(config) -> list[tuple[str, str, dict[str, Any]]]:
     return out
 
 
+def _named(key: str, path: str):
+    """Read `path`'s config.json; a ConfigError names the config key that gave the path."""
+    try:
+        return read_hf_config(path)
+    except ConfigError as e:
+        raise ConfigError(f"{key}={path}: {e}") from None
+
+
 def resolve_pretrained(m: ModelConfig) -> ModelConfig:
     """`m` with the sizes its checkpoints give (`model.init_from`'s LM, `model.init_dinov2` /
     `model.init_siglip`'s towers, or all of a Prismatic `model.init_from`'s, `model.vision` included),
     checked: every config.json is read and every size validated before any work starts."""
     if m.init_from:
-        hf = read_hf_config(m.init_from)
+        hf = _named("model.init_from", m.init_from)
         m = apply_hf_config(m, hf)
         if is_prismatic(hf):
             if m.init_dinov2 or m.init_siglip:
@@ -199,9 +207,10 @@ def resolve_pretrained(m: ModelConfig) -> ModelConfig:
             m = dataclasses.replace(m, vision="dinosiglip", **{k: dataclasses.replace(getattr(m, k), **v)
                                                                for k, v in towers.items()})
     if m.init_dinov2:
-        m = dataclasses.replace(m, dinov2=dataclasses.replace(m.dinov2, **dinov2_sizes_from_hf(m.init_dinov2)))
+        sizes = dinov2_sizes_from_hf(_named("model.init_dinov2", m.init_dinov2))
+        m = dataclasses.replace(m, dinov2=dataclasses.replace(m.dinov2, **sizes))
     if m.init_siglip:
-        sizes = siglip_sizes_from_hf(m.init_siglip)
+        sizes = siglip_sizes_from_hf(_named("model.init_siglip", m.init_siglip))
         if sizes["image_size"] != m.siglip.image_size:
             raise ConfigError(f"model.siglip.image_size={m.siglip.image_size}, but the SigLIP checkpoint "
                               f"{m.init_siglip} is for {sizes['image_size']} x {sizes['image_size']} images (its "
