@@ -24,9 +24,9 @@ Position embeddings are stored at the grid the model runs the tower at; a checkp
 stored at another grid is resampled once at import (`interpolate_pos_embed`), with the filter
 of `torch.nn.functional.interpolate(size=..., mode="bicubic", align_corners=False)` that
 transformers applies at every forward pass: antialiased for `Dinov2WithRegistersModel` (and
-timm's resampling at load), plain for `Dinov2Model`. That is the output-size form of current transformers; versions
-that passed `scale_factor=(grid + 0.1) / old_grid` instead sample slightly other positions, so
-their hidden states differ from ours (and from newer transformers') at resampled grids only.
+timm's resampling at load), plain for `Dinov2Model`. That is the output-size form of current
+transformers; older versions that passed `scale_factor=(grid + 0.1) / old_grid` instead sample
+slightly other positions, so their hidden states differ from ours at resampled grids only.
 """
 
 from __future__ import annotations
