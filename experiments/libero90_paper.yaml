@@ -1,7 +1,10 @@
-# The paper's full LIBERO-90 grid (ECoT-Lite, PAPER.md): a MiniVLA-sized model (Qwen2.5-0.5B
-# LM shape + ViT), 50 demonstrations per task, 200k steps at batch 128 (co-training 256),
-# reasoning pre-training 100k + 200k steps, 50 trials per task on all three variants.
-# For users with the compute (about 8 H100s for several days):
+# The paper's full LIBERO-90 grid (ECoT-Lite, PAPER.md): MiniVLA's shapes (the `minivla` preset:
+# DINOv2-L/14 with registers + SigLIP so400m at 224, a fused projector, Qwen2.5-0.5B), 50
+# demonstrations per task, 200k steps at batch 128 (co-training 256), reasoning pre-training
+# 100k + 200k steps, 50 trials per task on all three variants. The paper starts from a
+# pretrained VLM: point the model at local checkpoints (README, "Starting from a pretrained
+# VLM"), e.g. add `model.init_from: /path/to/minivla-hf` under `set:`; without, the towers and
+# the LM start from random weights. For users with the compute (about 8 H100s for several days):
 #   python -m ecot_jax.data.generate --suite libero90 --demos-per-task 50 --out data/libero90
 #   python -m ecot_jax.sweep experiments/libero90_paper.yaml
 name: libero90_paper

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from ecot_jax import recipes
 from ecot_jax.config import Config
+from ecot_jax.model.vision import num_patches
 from ecot_jax.model.vla import model_flops_per_token
 from ecot_jax.sim.tasks import get_suite
 
@@ -51,7 +52,7 @@ def estimate(plan: dict) -> list[dict]:
             reasoning = (cfg.recipe.think_min + cfg.recipe.think_max) // 2
         if rec.mixes_layouts:  # about half of its samples carry reasoning
             reasoning //= 2
-        seq = (cfg.sim.image_size // cfg.model.patch) ** 2 + 24 + reasoning + 8
+        seq = num_patches(cfg.model, cfg.sim.image_size) + 24 + reasoning + 8
         flops = samples * seq * model_flops_per_token(cfg.model, seq, cfg.tokenizer.text_vocab + 300,
                                                       cfg.sim.image_size)  # forward + backward
         kinds = ["reason" if recipes.parse_mode(m)[0] == "reason" else "direct" for m in r["modes"]]
