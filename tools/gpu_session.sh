@@ -11,6 +11,7 @@
 #   render  tools/bench_render.py, 1024 envs at 64x64 and 128x128
 #   decode  tools/bench_decode.py --presets minivla
 #   decodecb  full reasoning at batch 1 (minivla), default flags against XLA command buffers
+#   pack    tools/bench_packing.py: packed against unpacked rows (small at batch 64, minivla at 32)
 #   train   tools/bench_train.py --presets minivla (MFU)
 #   simx    the sim benchmark at 5 substeps (physics_dt 0.01)
 #   simstove the sim benchmark on the smallest core scene (kitchen_stove) at batch 8192
@@ -119,6 +120,13 @@ stage_decodecb() {
   local b="python3 tools/bench_decode.py --presets minivla --thinking '' --batches 1 --reasoning-tokens 300 --repeats 3"
   run decodecb "$T_DECODE" bash -c "echo '## default'; $b --out $OUT/decodecb/default.json; \
     echo '## cb'; XLA_FLAGS='$CB' $b --out $OUT/decodecb/cb.json"
+}
+# sequence packing (issue 34) on the card: packed against unpacked rows, `small` at batch 64 (the
+# study's shape) and `minivla` at batch 32, padding, samples/s and tokens/s per recipe
+stage_pack() {
+  run pack "${T_PACK:-420}" bash -c "python3 tools/bench_packing.py --preset small --batch 64 --steps 10 --rounds 2 \
+      --json $OUT/pack/small.json; python3 tools/bench_packing.py --preset minivla --batch 32 --recipes dropout ecot \
+      --steps 6 --rounds 2 --json $OUT/pack/minivla.json"
 }
 # reasoning-mode decoding of the `small` policy at rollout batches, whole cache vs growing segments
 stage_decseg() {
@@ -248,7 +256,7 @@ stage_checkgen() {
 
 for s in "$@"; do
   case "$s" in
-    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen|pgen|pceil|ptrain|peval|pcurve|study|decodecb) "stage_$s" ;;
+    env|embed|check|sim|simcb|simcomp|simx|simstove|simprof|render|decode|decseg|train|trainx|trainrec|gen|sweep|rollout|rolld|rolldw|rolld20|rollr|rolln|checkgen|pgen|pceil|ptrain|peval|pcurve|study|decodecb|pack) "stage_$s" ;;
     *) echo "unknown stage $s" ;;
   esac
 done
