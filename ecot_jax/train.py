@@ -157,12 +157,20 @@ def make_optimizer(cfg: Config, steps: int):
     return tx, sched
 
 
-def loss_and_metrics(logits, tokens, loss_mask, kind):
-    """Next-token cross-entropy over loss tokens, plus per-kind losses and teacher-forced accuracies."""
+def loss_and_metrics(logits, tokens, loss_mask, kind, segment_ids=None):
+    """Next-token cross-entropy over loss tokens, plus per-kind losses and teacher-forced accuracies.
+
+    The loss is the mean over the batch's target tokens, whatever their arrangement in rows:
+    with `segment_ids` (packed rows, data/packing.py) a position predicts the next only inside
+    its own segment, and the action levels count from each segment's own marker, so a packed
+    batch gives the metrics of the same samples unpacked."""
 
     logits = logits[:, :-1].astype(jnp.float32)
     targets = tokens[:, 1:]
-    mask = loss_mask[:, 1:].astype(jnp.float32)
+    mask = loss_mask[:, 1:]
+    if segment_ids is not None:
+        mask = mask & (segment_ids[:, 1:] == segment_ids[:, :-1])
+    mask = mask.astype(jnp.float32)
     kind = kind[:, 1:]
     logz = jax.nn.logsumexp(logits, axis=-1)
     tgt_logit = jnp.take_along_axis(logits, targets[..., None], axis=-1)[..., 0]
@@ -182,7 +190,12 @@ def loss_and_metrics(logits, tokens, loss_mask, kind):
     # the action dimension.
 
     is_act = kind == KIND["action"]
-    level = jnp.cumsum(is_act.astype(jnp.int32), axis=1) - 1
+    count = jnp.cumsum(is_act.astype(jnp.int32), axis=1)
+    if segment_ids is not None:  # the action tokens before each segment's start do not count
+        seg = segment_ids[:, 1:]
+        start = jnp.concatenate([jnp.ones_like(seg[:, :1], bool), seg[:, 1:] != seg[:, :-1]], axis=1)
+        count = count - jax.lax.cummax(jnp.where(start, count - is_act, 0), axis=1)
+    level = count - 1
     for k in range(NUM_ACTION_TOKENS):
         m = mask * (is_act & (level == k)).astype(jnp.float32)
         metrics[f"action_acc_l{k}"] = (correct * m).sum() / jnp.maximum(m.sum(), 1.0)
@@ -263,24 +276,36 @@ class Trainer:
                                       shapes, shardings)
 
     # -- step --------------------------------------------------------------------------------
-    def step_fn(self, state_shardings):
+    def step_fn(self, state_shardings, packed: bool = False):
         """The jitted train step (module-level `train_step` bound to this stage's model and
-        optimiser), with explicit in/out shardings and the state donated; compiled once."""
-        if "step" not in self._step_fns:
+        optimiser), with explicit in/out shardings and the state donated; compiled once (per
+        batch length). `packed`: for packed batches (data.packing), sharded along their group
+        axis."""
+        name = "packed" if packed else "step"
+        if name not in self._step_fns:
             step = functools.partial(train_step, self.model, self.tx, self.schedule, self.cfg.train.grad_accum,
                                      self.stage_start)
-            bs = {k: batch_sharding(self.mesh, nd) for k, nd in BATCH_NDIM.items()}
-            self._step_fns["step"] = jax.jit(step, in_shardings=(state_shardings, bs, replicated(self.mesh)),
-                                             out_shardings=(state_shardings, replicated(self.mesh)),
-                                             donate_argnums=(0,))
-        return self._step_fns["step"]
+            bs = {k: batch_sharding(self.mesh, nd) for k, nd in (PACKED_NDIM if packed else BATCH_NDIM).items()}
+            self._step_fns[name] = jax.jit(step, in_shardings=(state_shardings, bs, replicated(self.mesh)),
+                                           out_shardings=(state_shardings, replicated(self.mesh)),
+                                           donate_argnums=(0,))
+        return self._step_fns[name]
 
 
 BATCH_NDIM = {"images": 4, "tokens": 2, "loss_mask": 2, "kind": 2}
+# packed batches (data/packing.py): a leading group axis, sharded and split like the batch axis
+PACKED_NDIM = {"images": 5, "tokens": 3, "loss_mask": 3, "kind": 3, "segment_ids": 3, "positions": 3,
+               "image_slots": 3}
 
 
 def batch_loss(model: VLA, params, batch: dict, rng=None):
-    """(loss, metrics) of a batch; `rng` draws the training augmentation (None: as at inference)."""
+    """(loss, metrics) of a batch, unpacked or packed (it has `segment_ids`); `rng` draws the
+    training augmentation (None: as at inference)."""
+    if "segment_ids" in batch:
+        logits = model.apply({"params": params}, batch["images"], batch["tokens"], batch["segment_ids"],
+                             batch["positions"], batch["image_slots"], crop_rng=rng, method=VLA.packed)
+        flat = {k: batch[k].reshape(-1, batch[k].shape[-1]) for k in ("tokens", "loss_mask", "kind", "segment_ids")}
+        return loss_and_metrics(logits, flat["tokens"], flat["loss_mask"], flat["kind"], flat["segment_ids"])
     logits = model.apply({"params": params}, batch["images"], batch["tokens"], batch["kind"] != 0, crop_rng=rng)
     return loss_and_metrics(logits, batch["tokens"], batch["loss_mask"], batch["kind"])
 
@@ -448,6 +473,13 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
     n_img = num_patches(spec.model, spec.image_size)
+    # packing groups: one per data*fsdp shard and micro-batch, so rows gather only their own
+    # device's (and micro-batch's) images (data/packing.py)
+    groups = batch_divisor(mesh) * cfg.train.grad_accum
+    if groups % jax.process_count():
+        raise UserError(f"data.packing: the {groups} packing groups (data*fsdp={batch_divisor(mesh)} x "
+                        f"train.grad_accum={cfg.train.grad_accum}) must divide among {jax.process_count()} processes")
+    pack_groups = groups // jax.process_count()
 
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0
@@ -470,7 +502,8 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 fresh = trainer.init_state(state["params"])
                 state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
             state = jax.device_put(state, state_sh)
-            step_fn = trainer.step_fn(state_sh)
+            pack = recipes.packing(rname, cfg.data.packing)
+            step_fn = trainer.step_fn(state_sh, packed=pack > 1)
             layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
             local_start = int(state["step"]) - stage_start
             loader = Loader(ds, layout_fn, batch_size=global_batch, seed=cfg.train.seed * 1000 + stage_idx,
@@ -479,7 +512,11 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             prefetch=cfg.data.prefetch, start_step=local_start,
                             drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname, stage_name), pad_id=toks.text.pad_id,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
-                            bucket_sync=bucket_sync if jax.process_count() > 1 else None)
+                            bucket_sync=bucket_sync if jax.process_count() > 1 else None,
+                            pack=pack, pack_groups=pack_groups, image_tokens=n_img)
+            if pack > 1 and is_main:
+                log.info("packing about %d samples per row (data.packing=%d), %d group(s) of rows", pack,
+                         cfg.data.packing, pack_groups * jax.process_count())
             heldout = None
             if cfg.data.heldout_path and remaining_steps(stage_steps, local_start, stop_after, stage_start) > 0:
                 heldout = HeldoutEval(cfg.data.heldout_path, cfg, toks, ds.stats, layout_fn, trainer.model, mesh,
@@ -491,7 +528,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
             bar = tqdm(total=stage_steps, initial=local_start, desc=f"{rname}:{stage_name}", disable=not is_main,
                        dynamic_ncols=True, mininterval=2.0)
             it = iter(loader)
-            t_last, n_last, tok_last = time.perf_counter(), 0, 0
+            t_last, n_last, tok_last, real_last = time.perf_counter(), 0, 0, 0
             for _ in range(remaining):
                 lstep, batch = next(it)  # a sample too long for recipe.max_len: errors.LayoutError
                 gstep = stage_start + lstep
@@ -499,17 +536,22 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 rng = jax.random.fold_in(jax.random.PRNGKey(cfg.train.seed), gstep)
                 state, metrics = step_fn(state, gbatch, rng)
                 n_last += 1
-                tok_last += global_batch * (n_img + batch["tokens"].shape[1])
+                packed = "segment_ids" in batch
+                seq = batch["tokens"].shape[-1] if packed else n_img + batch["tokens"].shape[1]  # per row
+                tok_last += (batch["tokens"].size * jax.process_count() if packed else global_batch * seq)
+                real_last += (loader.last_info["real_tokens"] + (0 if packed else loader.local_batch_size * n_img)
+                              ) * jax.process_count()
                 done = gstep + 1
                 logs = done % cfg.train.log_every == 0 or lstep + 1 == stage_steps
                 rec = {"step": done, "stage": stage_name}
                 if logs:
                     m = {k: float(v) for k, v in jax.device_get(metrics).items()}
                     dt = (time.perf_counter() - t_last) / max(n_last, 1)
+                    # tokens_per_s: the positions computed (pad too: MFU's); real_tokens_per_s: the
+                    # samples' own image and text tokens
                     rec.update(**m, step_time=dt, samples_per_s=global_batch / dt, tokens_per_s=tok_last / n_last / dt,
-                               padding_fraction=loader.padding_fraction)
-                    fpt = model_flops_per_token(spec.model, n_img + batch["tokens"].shape[1], trainer.vocab,
-                                                spec.image_size)
+                               real_tokens_per_s=real_last / n_last / dt, padding_fraction=loader.padding_fraction)
+                    fpt = model_flops_per_token(spec.model, seq, trainer.vocab, spec.image_size)
                     if pf:
                         rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
                 if heldout is not None and (done % eval_every == 0 or lstep + 1 == stage_steps):
@@ -536,7 +578,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                         log.info("step %d %s loss %.4f (reasoning %.4f, action %.4f) %s reasoning acc %.3f | %.1f "
                                  "samples/s", done, stage_name, m["loss"], m["reasoning_loss"], m["action_loss"],
                                  action_summary(m), m["reasoning_acc"], rec["samples_per_s"])
-                    t_last, n_last, tok_last = time.perf_counter(), 0, 0
+                    t_last, n_last, tok_last, real_last = time.perf_counter(), 0, 0, 0
                 if done % cfg.train.ckpt_every == 0 or lstep + 1 == stage_steps:
                     mngr.save(done, args=ocp.args.StandardSave(state))
                 bar.update(1)

@@ -8,6 +8,7 @@ maps them to mesh axes. Parameters are stored in `param_dtype` and cast to the c
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any, Callable, Optional, Sequence
 
@@ -264,11 +265,23 @@ def _cudnn_ok(q: jax.Array, k: jax.Array) -> bool:
 
 
 def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optional[jax.Array],
-                   causal: bool, implementation: str) -> jax.Array:
+                   causal: bool, implementation: str, segment_ids: Optional[jax.Array] = None) -> jax.Array:
     """Attention over a whole sequence: q[B,T,N,D], k/v[B,T,K,D] (GQA when K < N).
 
     `kv_lengths[B]` marks keys at index >= length as padding (padding only at the right end).
+    `segment_ids[B,T]` (packed rows, data/packing.py): a query attends only to keys of its own
+    segment (block-diagonal, causal within each block); pad positions (0) attend among
+    themselves, so no row of the softmax is empty. jax.nn.dot_product_attention's cuDNN path
+    takes no segment ids (jax 0.9.2; its private cuDNN call has packed offsets, not used here),
+    so packed rows always take the XLA path with a dense [T, T] mask: its cost grows with the
+    whole row, not with each segment.
     """
+    if segment_ids is not None:
+        same = segment_ids[:, None, :, None] == segment_ids[:, None, None, :]  # [B,1,T,T]
+        if implementation == "cudnn":
+            _warn_once("model.attention=cudnn takes no segment ids: packed rows (data.packing) use XLA's "
+                       "attention with a segment mask instead")
+        return jax.nn.dot_product_attention(q, k, v, mask=same, is_causal=causal, implementation="xla")
     impl = None if implementation == "xla" else implementation
     if impl == "auto":
         impl = "cudnn" if _cudnn_ok(q, k) else None
@@ -279,6 +292,15 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optiona
         key_value_seq_lengths=None if kv_lengths is None else kv_lengths.astype(jnp.int32),
         implementation=impl)
     return out
+
+
+_WARNED: set = set()
+
+
+def _warn_once(msg: str) -> None:
+    if msg not in _WARNED:
+        _WARNED.add(msg)
+        logging.getLogger(__name__).warning(msg)
 
 
 def cached_attention(q: jax.Array, k_new: jax.Array, v_new: jax.Array, k_cache: jax.Array,

@@ -37,7 +37,7 @@ class Attention(nn.Module):
     mode: str = "train"
 
     @nn.compact
-    def __call__(self, x, cos, sin, kv_lengths, valid_len, cache):
+    def __call__(self, x, cos, sin, kv_lengths, valid_len, cache, segment_ids=None):
         cfg = self.cfg
         dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
         hd = cfg.width // cfg.heads
@@ -54,7 +54,8 @@ class Attention(nn.Module):
             out = cached_attention(q[:, 0], k[:, 0], v[:, 0], k_cache, v_cache, valid_len)[:, None]
             new_kv = (k[:, 0], v[:, 0])
         else:
-            out = full_attention(q, k, v, kv_lengths, causal=True, implementation=cfg.attention)
+            out = full_attention(q, k, v, kv_lengths, causal=True, implementation=cfg.attention,
+                                 segment_ids=segment_ids)
             new_kv = (k, v) if self.mode == "prefill" else None
         out = tag(out.astype(dt), "attn_out")
         y = DenseGeneral((cfg.width,), (HEADS, HEAD_DIM, EMBED), in_ndim=2, dtype=dt, param_dtype=pdt,
@@ -85,11 +86,12 @@ class DecoderLayer(nn.Module):
     mode: str = "train"
 
     @nn.compact
-    def __call__(self, x, cos, sin, kv_lengths, valid_len, cache):
+    def __call__(self, x, cos, sin, kv_lengths, valid_len, cache, segment_ids=None):
         cfg = self.cfg
         dt, pdt = to_dtype(cfg.dtype), to_dtype(cfg.param_dtype)
         h = RMSNorm(cfg.norm_eps, dt, pdt, name="input_layernorm")(x)
-        a, kv = Attention(cfg, self.mode, name="self_attn")(h, cos, sin, kv_lengths, valid_len, cache)
+        a, kv = Attention(cfg, self.mode, name="self_attn")(h, cos, sin, kv_lengths, valid_len, cache,
+                                                            segment_ids)
         x = x + a
         h = RMSNorm(cfg.norm_eps, dt, pdt, name="post_attention_layernorm")(x)
         x = x + SwiGLU(cfg, name="mlp")(h)
@@ -112,10 +114,17 @@ class LM(nn.Module):
     @nn.compact
     def __call__(self, tokens: jax.Array, prefix_embeds: Optional[jax.Array] = None,
                  lengths: Optional[jax.Array] = None, mode: str = "train",
-                 positions: Optional[jax.Array] = None, cache: Any = None):
+                 positions: Optional[jax.Array] = None, cache: Any = None,
+                 segment_ids: Optional[jax.Array] = None, inline: Optional[tuple] = None):
         """See the module docstring. `lengths[B]` = valid text tokens per row (right padding);
         in decode mode `tokens` is [B,1], `positions[B]` the token's absolute position (also
-        the number of valid cache slots) and `cache` = (k, v), each [layers, B, S, K, D]."""
+        the number of valid cache slots) and `cache` = (k, v), each [layers, B, S, K, D].
+
+        Packed rows (train mode, data/packing.py): `segment_ids[B,T]` keeps attention inside
+        each segment, `positions[B,T]` are the rotary positions (restarting per segment) and
+        `inline = (embeds [B,T,W], where [B,T] bool)` puts embeddings (the segments' image
+        tokens) in place of the token embeddings at those positions; logits come at every
+        position [B, T, V]."""
         if mode not in MODES:
             raise ValueError(f"LM mode {mode!r}; valid: {MODES}")
         cfg = self.cfg
@@ -125,6 +134,8 @@ class LM(nn.Module):
                                                                             (VOCAB, EMBED)),
                                (self.vocab_size, cfg.width), pdt)
         x = embed_lookup(embedding, tokens.astype(jnp.int32)).astype(dt)
+        if inline is not None:
+            x = jnp.where(inline[1][..., None], inline[0].astype(dt), x)
         n_prefix = 0
         if prefix_embeds is not None:
             n_prefix = prefix_embeds.shape[1]
@@ -136,7 +147,7 @@ class LM(nn.Module):
             pos = positions.astype(jnp.int32)[:, None]  # [B,1]
             valid_len, kv_lengths = positions.astype(jnp.int32), None
         else:
-            pos = jnp.arange(t, dtype=jnp.int32)[None, :]
+            pos = jnp.arange(t, dtype=jnp.int32)[None, :] if positions is None else positions.astype(jnp.int32)
             valid_len = None
             kv_lengths = None if lengths is None else (n_prefix + lengths).astype(jnp.int32)
         cos, sin = rope_cos_sin(pos, hd, cfg.rope_theta)
@@ -145,16 +156,16 @@ class LM(nn.Module):
         if cfg.scan_layers:
             unroll = cfg.depth if (mode == "decode" and cfg.decode_unroll) else 1
             stack = nn.scan(layer_cls, variable_axes={"params": 0}, split_rngs={"params": True},
-                            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 0),
+                            in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 0, nn.broadcast),
                             length=cfg.depth, unroll=unroll,
                             metadata_params={nn.PARTITION_NAME: "layers"})(cfg, mode, name="layers")
-            x, kv = stack(x, cos, sin, kv_lengths, valid_len, cache)
+            x, kv = stack(x, cos, sin, kv_lengths, valid_len, cache, segment_ids)
         else:
             kvs = []
             for i in range(cfg.depth):
                 layer_cache = None if cache is None else jax.tree_util.tree_map(lambda c: c[i], cache)
                 x, kv_i = layer_cls(cfg, mode, name=f"layers_{i}")(x, cos, sin, kv_lengths, valid_len,
-                                                                     layer_cache)
+                                                                     layer_cache, segment_ids)
                 kvs.append(kv_i)
             kv = None if mode == "train" else jax.tree_util.tree_map(lambda *a: jnp.stack(a), *kvs)
 

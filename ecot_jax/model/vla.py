@@ -63,6 +63,26 @@ class VLA(nn.Module):
         return self.lm(tokens, prefix_embeds=self.encode_images(images, train=True, crop_rng=crop_rng),
                        lengths=lengths, mode="train")
 
+    def packed(self, images: jax.Array, tokens: jax.Array, segment_ids: jax.Array, positions: jax.Array,
+               image_slots: jax.Array, crop_rng=None) -> jax.Array:
+        """Float32 logits at every position of packed rows [G*R, T, V] (data/packing.py): images
+        u8[G, S, H, W, 3] (group g's S samples), tokens/segment_ids/positions/image_slots
+        [G, R, T]. The images go through the ViT as one batch [G*S] (the unpacked batch, in its
+        order: the same random crops); each row then gathers its segments' image tokens from its
+        own group (`image_slots`: index s * P + p, -1 for text and pad)."""
+        if images.ndim != 5 or tokens.ndim != 3 or tokens.shape[0] != images.shape[0]:
+            raise ValueError(f"packed batches need images [G,S,H,W,3] and tokens [G,R,T] with the same G, got "
+                             f"{images.shape} and {tokens.shape}")
+        g, s = images.shape[:2]
+        emb = self.encode_images(images.reshape((g * s,) + images.shape[2:]), train=True, crop_rng=crop_rng)
+        emb = emb.reshape(g, s * emb.shape[1], emb.shape[2])  # [G, S*P, W]
+        r, t = tokens.shape[1:]
+        slots = image_slots.reshape(g, r * t)
+        inline = jnp.take_along_axis(emb, jnp.maximum(slots, 0)[..., None], axis=1).reshape(g * r, t, -1)
+        flat = lambda a: a.reshape(g * r, t)  # noqa: E731
+        return self.lm(flat(tokens), mode="train", positions=flat(positions), segment_ids=flat(segment_ids),
+                       inline=(inline, flat(image_slots) >= 0))
+
     def prefill(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array):
         """Logits of each row's last valid text token [B, V] and keys/values [layers, B, P+L, K, D]."""
         return self.lm(tokens, prefix_embeds=self.encode_images(images), lengths=lengths, mode="prefill")
