@@ -103,10 +103,10 @@ class DataConfig:
     # pool this many steps' batches, sort the pool by layout length and batch neighbours
     # together (1: off). Less padding for mixed-length recipes; see ecot_jax/data/loader.py
     group_by_length: int = opt(1, ge=1, resume="warn")
-    # sequence packing (ecot_jax/data/packing.py): about N samples per row, each its own segment
-    # (its own image tokens, attention and positions), the same samples, draws and loss as
-    # unpacked. 0: the recipe's default (recipes.Recipe.packing), 1: off, N >= 2: N per row
-    packing: int = opt(0, ge=0, le=64, why="samples per packed row", resume="free")
+    # sequence packing (ecot_jax/data/packing.py): several samples per row, each its own segment
+    # (its own image tokens, attention and positions); the same samples, draws and loss as
+    # unpacked. auto: the recipe's default (recipes.Recipe.packing) | on | off
+    packing: str = opt("auto", choices=("auto", "on", "off"), resume="free")
     # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
     reasoning_generator: Optional[str] = opt(None, resume="free")
 

@@ -119,12 +119,12 @@ def drops_unannotated(drop_no_reasoning: bool, recipe_name: str, stage: str) -> 
     return bool(drop_no_reasoning) and stage not in get_recipe(recipe_name).all_data_stages
 
 
-def packing(recipe_name: str, value: int) -> int:
-    """Samples per packed row for `data.packing=value`: 0 picks the recipe's default
-    (`Recipe.packing`, measured: tools/BENCHMARKS.md), 1 is off, N >= 2 is N."""
-    if int(value) < 0:
-        raise ConfigError(f"data.packing={value} must be >= 0 (0: the recipe's default, 1: off, N: N samples per row)")
-    return get_recipe(recipe_name).packing if int(value) == 0 else int(value)
+def packing(recipe_name: str, value: str) -> bool:
+    """Whether `data.packing=value` packs this recipe's batches: on, off, or auto (the recipe's
+    default, `Recipe.packing`, from the measurements in tools/BENCHMARKS.md)."""
+    if value not in ("auto", "on", "off"):
+        raise ConfigError(f"data.packing={value!r} is not valid; valid: auto, on, off")
+    return get_recipe(recipe_name).packing if value == "auto" else value == "on"
 
 
 def batch_multiplier(recipe_name: str) -> int:
@@ -327,7 +327,7 @@ class Recipe:
     mixes_layouts: bool = False  # samples of very different lengths in one batch (reasoning or not)
     all_data_stages: tuple[str, ...] = ()  # stages that keep steps without reasoning (drop_no_reasoning)
     thinking: bool = False  # filler tokens between the prompt and the actions (recipe.think_min/max)
-    packing: int = 1  # data.packing=0's samples per packed row (1: unpacked; tools/BENCHMARKS.md says why)
+    packing: bool = False  # data.packing=auto packs this recipe's batches (tools/BENCHMARKS.md says why)
     column: str = ""  # the paper's name for it (the sweep's report)
 
     def stage_steps(self, train_cfg, recipe_cfg: RecipeConfig) -> list[tuple[str, int]]:

@@ -503,7 +503,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
             state = jax.device_put(state, state_sh)
             pack = recipes.packing(rname, cfg.data.packing)
-            step_fn = trainer.step_fn(state_sh, packed=pack > 1)
+            step_fn = trainer.step_fn(state_sh, packed=pack)
             layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
             local_start = int(state["step"]) - stage_start
             loader = Loader(ds, layout_fn, batch_size=global_batch, seed=cfg.train.seed * 1000 + stage_idx,
@@ -514,9 +514,9 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                             bucket_sync=bucket_sync if jax.process_count() > 1 else None,
                             pack=pack, pack_groups=pack_groups, image_tokens=n_img)
-            if pack > 1 and is_main:
-                log.info("packing about %d samples per row (data.packing=%d), %d group(s) of rows", pack,
-                         cfg.data.packing, pack_groups * jax.process_count())
+            if pack and is_main:
+                log.info("packing several samples per row (data.packing=%s), %d group(s) of rows", cfg.data.packing,
+                         pack_groups * jax.process_count())
             heldout = None
             if cfg.data.heldout_path and remaining_steps(stage_steps, local_start, stop_after, stage_start) > 0:
                 heldout = HeldoutEval(cfg.data.heldout_path, cfg, toks, ds.stats, layout_fn, trainer.model, mesh,

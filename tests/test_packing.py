@@ -73,17 +73,18 @@ def _segments(batch, info, p):
 
 
 def test_placement_accounting():
-    """Every sample exactly once, contiguous, positions restarting, its own image slots."""
-    from ecot_jax.data.packing import pack_layouts, place, rows_per_group
+    """Every sample exactly once, contiguous, in its own group, positions restarting, its own
+    image slots; rows no longer than asked, first-fit rows rounded up."""
+    from ecot_jax.data.packing import pack_layouts, pad_packed, place, round_rows
 
     rng = np.random.default_rng(0)
     lens = rng.integers(3, 40, 12)
     lays = [(np.arange(1, n + 1, dtype=np.int32), np.ones(n, bool), np.full(n, 5, np.int8)) for n in lens]
-    p = 4
-    arrays, info = pack_layouts(lays, p, samples_per_row=3, groups=2, granule=16)
+    p, length = 4, 48
+    arrays, info = pack_layouts(lays, p, length, groups=2)
     g, r, t = arrays["tokens"].shape
-    assert (g, r) == (2, rows_per_group(12, 2, 3)) == (2, 2) and t % 16 == 0 and t >= max(
-        sum(p + lens[6 * k + i] for i in row) for k in range(2) for row in place(list(p + lens[6 * k:6 * k + 6]), 2))
+    need = max(len(place(list(p + lens[6 * k:6 * k + 6]), length)) for k in range(2))
+    assert (g, t) == (2, length) and r == round_rows(need, 6) == need < 6  # 6 // 8 -> steps of 1 row
     assert info["real_tokens"] == int((arrays["segment_ids"] > 0).sum()) == sum(p + n for n in lens)
     seen = set()
     for i, ((gi, ri, at), n) in enumerate(zip(info["placement"], lens)):
@@ -96,10 +97,16 @@ def test_placement_accounting():
         np.testing.assert_array_equal(arrays["image_slots"][gi, ri, at:at + p], (i % 6) * p + np.arange(p))
         np.testing.assert_array_equal(arrays["tokens"][gi, ri, at + p:at + p + n], lays[i][0])
     assert (arrays["image_slots"] >= 0).sum() == 12 * p and (arrays["loss_mask"].sum() == lens.sum())
+    assert round_rows(3, 64) == 8 and round_rows(9, 64) == 16 and round_rows(7, 7) == 7
+    padded = pad_packed(arrays, length + 16, r + 2)  # multi-process sync: more rows and positions
+    assert padded["tokens"].shape == (2, r + 2, length + 16)
+    assert (padded["segment_ids"][:, r:] == 0).all() and (padded["image_slots"][..., length:] == -1).all()
+    for k in arrays:
+        np.testing.assert_array_equal(padded[k][:, :r, :length], arrays[k])
     with pytest.raises(ValueError, match="must divide into 5 packing groups"):
-        pack_layouts(lays, p, samples_per_row=3, groups=5)
-    with pytest.raises(ValueError, match="samples_per_row must be >= 2"):
-        rows_per_group(12, 1, 1)
+        pack_layouts(lays, p, length, groups=5)
+    with pytest.raises(ValueError, match="does not fit a packed row of 20"):
+        pack_layouts(lays, p, 20)
 
 
 @pytest.mark.parametrize("recipe", ["dropout", "cotrain"])
@@ -111,15 +118,16 @@ def test_packed_loader_has_the_same_samples_and_draws(ds, tok, recipe):
     lf = _layout_fn(recipe, tok)
     p = (IMAGE // 8) ** 2
     plain = _loader(ds, lf)
-    packed = _loader(ds, lf, pack=3, pack_groups=2, image_tokens=p)
-    resumed = _loader(ds, lf, pack=3, pack_groups=2, image_tokens=p, start_step=2)
+    packed = _loader(ds, lf, pack=True, pack_groups=2, image_tokens=p)
+    resumed = _loader(ds, lf, pack=True, pack_groups=2, image_tokens=p, start_step=2)
     seen_plain, seen_packed = [], []
     for step in range(4):
         b0, i0 = plain.make_batch(step)
         b1, i1 = packed.make_batch(step)
         np.testing.assert_array_equal(i0["indices"], i1["indices"])
         np.testing.assert_array_equal(b1["images"].reshape(b0["images"].shape), b0["images"])
-        assert b1["tokens"].shape[:2] == (2, 2)  # 2 groups of 4 samples, 2 rows each
+        g, r, t = b1["tokens"].shape
+        assert g == 2 and r <= 4 and t == p + b0["tokens"].shape[1]  # 2 groups of 4 samples; unpacked length
         for j, (t, lm, kd, slots) in enumerate(_segments(b1, i1, p)):
             n = int((b0["kind"][j] != 0).sum())
             np.testing.assert_array_equal(t, b0["tokens"][j, :n])
@@ -136,16 +144,17 @@ def test_packed_loader_has_the_same_samples_and_draws(ds, tok, recipe):
                 np.testing.assert_array_equal(b1[k], b2[k])
     assert sorted(seen_plain) == sorted(seen_packed)
     assert plain.make_batch(0)[1]["real_tokens"] + 8 * p == packed.make_batch(0)[1]["real_tokens"]
-    synced = _loader(ds, lf, pack=3, pack_groups=2, image_tokens=p, bucket_sync=lambda n: n + 64)
-    step, b = next(synced)
+    synced = _loader(ds, lf, pack=True, pack_groups=2, image_tokens=p, bucket_sync=lambda n: n + 1)
+    step, b = next(synced)  # another process's longer rows, and more of them
     ref, _ = packed.make_batch(0)
-    assert b["tokens"].shape[-1] == ref["tokens"].shape[-1] + 64
-    np.testing.assert_array_equal(b["image_slots"][..., -64:], -1)
-    np.testing.assert_array_equal(b["segment_ids"][..., -64:], 0)
+    assert b["tokens"].shape == (2, ref["tokens"].shape[1] + 1, ref["tokens"].shape[2] + 1)
+    np.testing.assert_array_equal(b["image_slots"][..., -1], -1)
+    np.testing.assert_array_equal(b["segment_ids"][:, -1], 0)
+    assert synced.last_info["rows"] == 2 * b["tokens"].shape[1]
     assert 0 < synced.padding_fraction < 1
     np.testing.assert_array_equal(pad_packed(ref, ref["tokens"].shape[-1])["tokens"], ref["tokens"])
     with pytest.raises(ValueError, match="pack_groups=3 must be >= 1 and divide the local batch 8"):
-        _loader(ds, lf, pack=3, pack_groups=3, image_tokens=p)
+        _loader(ds, lf, pack=True, pack_groups=3, image_tokens=p)
 
 
 def _per_sample(logits_rows, tokens_rows, loss_rows):
@@ -171,7 +180,9 @@ def test_per_sample_losses_and_logits_equal_unpacked(ds, tok, model, recipe):
     p = vla.num_image_tokens
     lf = _layout_fn(recipe, tok)
     b0, i0 = _loader(ds, lf).make_batch(1)
-    b1, i1 = _loader(ds, lf, pack=4, pack_groups=2, image_tokens=p).make_batch(1)
+    # rows of P + 320 positions: several samples of every recipe per row
+    b1, i1 = _loader(ds, lf, pack=True, pack_groups=2, image_tokens=p, buckets=(), max_len=320).make_batch(1)
+    assert b1["tokens"].shape[1] < 4 and b1["segment_ids"].max() >= 2
     l0 = np.asarray(f_plain(params, b0))
     l1 = np.asarray(f_packed(params, b1))
     g, r, t = b1["tokens"].shape
@@ -195,14 +206,16 @@ def test_segments_never_attend_across(ds, tok, model):
     """Changing one segment's text and image changes its logits only."""
     vla, params, _, f_packed = model
     p = vla.num_image_tokens
-    b, info = _loader(ds, _layout_fn("ecot", tok), pack=4, pack_groups=1, image_tokens=p).make_batch(0)
+    b, info = _loader(ds, _layout_fn("dropout", tok), pack=True, pack_groups=1, image_tokens=p).make_batch(0)
     g, r, t = b["tokens"].shape
     base = np.asarray(f_packed(params, b)).reshape(g, r, t, -1)
-    g0, r0, at = info["placement"][1]  # perturb sample 1: its tokens and its image
-    n = info["text_lengths"][1]
+    j = max(range(8), key=lambda j: (b["segment_ids"][tuple(info["placement"][j][:2])] > 0).sum()
+            - info["text_lengths"][j])  # a sample sharing its row with others
+    g0, r0, at = info["placement"][j]  # perturb it: its tokens and its image
+    n = info["text_lengths"][j]
     bad = {k: v.copy() for k, v in b.items()}
     bad["tokens"][g0, r0, at + p:at + p + n] = (bad["tokens"][g0, r0, at + p:at + p + n] + 7) % 300
-    bad["images"][g0, 1] = 255 - bad["images"][g0, 1]
+    bad["images"][g0, j] = 255 - bad["images"][g0, j]
     out = np.asarray(f_packed(params, bad)).reshape(g, r, t, -1)
     inside = np.zeros((g, r, t), bool)
     inside[g0, r0, at:at + p + n] = True
@@ -213,18 +226,14 @@ def test_segments_never_attend_across(ds, tok, model):
 
 def test_packing_config():
     from ecot_jax import recipes
-    from ecot_jax.config import load_config
+    from ecot_jax.config import load_config, resume_policy
     from ecot_jax.errors import ConfigError
 
-    assert recipes.packing("vla", 3) == 3 and recipes.packing("vla", 1) == 1
-    assert recipes.packing("dropout", 0) == recipes.get_recipe("dropout").packing
-    with pytest.raises(ConfigError, match=r"data.packing=-1 must be >= 0"):
-        load_config(overrides=["data.packing=-1"])
-    with pytest.raises(ConfigError, match=r"data.packing=65 must be <= 64"):
-        load_config(overrides=["data.packing=65"])
-    from ecot_jax.config import resume_policy
-
-    assert resume_policy("data.packing") == "free"
+    assert recipes.packing("vla", "on") and not recipes.packing("dropout", "off")
+    assert recipes.packing("dropout", "auto") == recipes.get_recipe("dropout").packing
+    with pytest.raises(ConfigError, match=r"data.packing='yes' is not valid; valid: auto, on, off"):
+        load_config(overrides=["data.packing=yes"])
+    assert resume_policy("data.packing") == "free"  # the same batches either way: resume is exact
 
 
 def test_packed_training_matches_unpacked(tmp_path):
@@ -247,9 +256,9 @@ def test_packed_training_matches_unpacked(tmp_path):
         with open(os.path.join(out, "metrics.jsonl")) as f:
             return {r["step"]: (r["loss"], r["padding_fraction"]) for r in map(json.loads, f) if "loss" in r}
 
-    a = run(str(tmp_path / "a"), ["data.packing=1"])
-    run(str(tmp_path / "b"), ["data.packing=3"], stop=1)
-    b = run(str(tmp_path / "b"), ["data.packing=3"], resume=True)
+    a = run(str(tmp_path / "a"), ["data.packing=off"])
+    run(str(tmp_path / "b"), ["data.packing=on"], stop=1)
+    b = run(str(tmp_path / "b"), ["data.packing=on"], resume=True)
     assert sorted(a) == sorted(b) == [1, 2]
     for s in a:
         assert b[s][0] == pytest.approx(a[s][0], rel=1e-4), s

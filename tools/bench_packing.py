@@ -1,10 +1,10 @@
 """Sequence packing: padding, samples/s and tokens/s of the train step, packed against unpacked.
 
     python tools/bench_packing.py                                   # tiny, vla ecot dropout cotrain thinking
-    python tools/bench_packing.py --recipes dropout --packing 1 2 4 --steps 20
+    python tools/bench_packing.py --recipes dropout --packing off on --steps 20
     python tools/bench_packing.py --preset small --batch 64 --steps 20 --json out.json   # a GPU
 
-For each recipe and each `data.packing` value (1: unpacked), the same `--steps` batches of a
+For each recipe and each `data.packing` value (off: unpacked), the same `--steps` batches of a
 synthetic dataset (tools/bench_loader.py's: templated reasoning on about 80% of the steps,
 random images and action codes) go through the preset's train step. Every program the batches
 need (one per padded length) is compiled first, outside the timed region. Reported per row:
@@ -32,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
-def bench(recipe: str, packing: int, ds, tok, preset: str, batch: int | None, steps: int, sets: tuple) -> dict:
+def bench(recipe: str, packing: str, ds, tok, preset: str, batch: int | None, steps: int, sets: tuple) -> dict:
     import jax
 
     from bench_util import Compiles, run_info
@@ -55,7 +55,7 @@ def bench(recipe: str, packing: int, ds, tok, preset: str, batch: int | None, st
     trainer = Trainer(cfg, RunSpec.of_config(cfg, v, padded_vocab(v)), steps + 10, mesh)
     state = trainer.init_state(trainer.init_params(0))
     pack = recipes.packing(recipe, cfg.data.packing)
-    step_fn = trainer.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state), packed=pack > 1)
+    step_fn = trainer.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state), packed=pack)
     p = num_patches(cfg.model, size)
     stage = "action" if recipe == "pretrain" else None
     layout = recipes.make_layout_fn(recipe, tok, cfg.recipe, stage=stage)
@@ -69,7 +69,7 @@ def bench(recipe: str, packing: int, ds, tok, preset: str, batch: int | None, st
         _, b = next(loader)
         info = loader.last_info
         batches.append(host_local_to_global(b, mesh))
-        if pack > 1:
+        if pack:
             real += info["real_tokens"]
             positions += b["tokens"].size
         else:
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="tiny")
     p.add_argument("--recipes", nargs="+", default=["vla", "ecot", "dropout", "cotrain", "thinking"])
-    p.add_argument("--packing", nargs="+", type=int, default=[1, 4], help="data.packing values (1: unpacked)")
+    p.add_argument("--packing", nargs="+", default=["off", "on"], help="data.packing values (auto, on, off)")
     p.add_argument("--batch", type=int, default=None, help="train.batch_size (default: the preset's)")
     p.add_argument("--steps", type=int, default=12, help="timed steps (the same batches for every setting)")
     p.add_argument("--data", default=None, help="dataset dir (default: a synthetic one of the preset's image size)")
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     print(f"\n{'recipe':9s} {'pack':>4s} {'pad':>6s} {'samples/s':>10s} {'tokens/s':>10s} {'positions/s':>11s} "
           f"{'step ms':>8s} {'programs':>8s}")
     for r in rows:
-        print(f"{r['recipe']:9s} {r['packing']:4d} {r['pad']:6.3f} {r['samples_per_s']:10.1f} {r['tokens_per_s']:10.0f} "
+        print(f"{r['recipe']:9s} {'on' if r['packing'] else 'off':>4s} {r['pad']:6.3f} {r['samples_per_s']:10.1f} {r['tokens_per_s']:10.0f} "
               f"{r['positions_per_s']:11.0f} {r['step_ms']:8.1f} {r['programs']:8d}")
     if tmp is not None:
         tmp.cleanup()

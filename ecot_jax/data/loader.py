@@ -32,12 +32,13 @@ background thread. Two hooks run on the consumer's thread, in `__next__`:
 `bucket_sync(local_len) -> len` (multi-process: agree on one padded length, e.g. the max over
 processes) and `device_put(batch) -> batch` (e.g. `parallel.host_local_to_global`).
 
-With `pack=N >= 2` (`data.packing`), the same batch (the same samples, images in the same order,
-the same layout draws) comes packed about N samples per row (`data/packing.py`): images
+With `pack=True` (`data.packing`), the same batch (the same samples, images in the same order,
+the same layout draws) comes packed, several samples per row (`data/packing.py`): images
 u8[G, B/G, H, W, 3] and tokens, loss_mask, kind, segment_ids, positions, image_slots [G, R, T]
-with G = `pack_groups` and T a multiple of 64 that counts each sample's `image_tokens` image
-tokens too. `padding_fraction` then counts pad positions over all LM positions (image tokens
-are real ones); unpacked it counts text positions only, as before.
+with G = `pack_groups`, T = `image_tokens` + the unpacked batch's length (its bucket) and R the
+rows the samples need. `bucket_sync` then agrees on T and on R. `padding_fraction` counts pad
+positions over all LM positions (image tokens are real ones); unpacked it counts text
+positions only, as before.
 """
 
 from __future__ import annotations
@@ -112,14 +113,12 @@ class Loader:
                  drop_no_reasoning: bool = False, chunk: int = 10, pad_id: int = 0,
                  bucket_sync: Optional[Callable[[int], int]] = None,
                  device_put: Optional[Callable[[dict], dict]] = None, stop_step: Optional[int] = None,
-                 group_steps: int = 1, pack: int = 1, pack_groups: int = 1, image_tokens: int = 0):
+                 group_steps: int = 1, pack: bool = False, pack_groups: int = 1, image_tokens: int = 0):
         n = len(dataset)
-        if int(pack) < 1:
-            raise ValueError(f"pack (data.packing) must be >= 1 (1: one sample per row), got {pack}")
-        if int(pack) > 1 and (int(pack_groups) < 1 or (batch_size // max(process_count, 1)) % int(pack_groups)):
+        if pack and (int(pack_groups) < 1 or (batch_size // max(process_count, 1)) % int(pack_groups)):
             raise ValueError(f"pack_groups={pack_groups} must be >= 1 and divide the local batch "
                              f"{batch_size // max(process_count, 1)} (data*fsdp shards per process x train.grad_accum)")
-        if int(pack) > 1 and int(image_tokens) < 0:
+        if pack and int(image_tokens) < 0:
             raise ValueError(f"image_tokens must be >= 0, got {image_tokens}")
         if int(group_steps) < 1:
             raise ValueError(f"group_steps (data.group_by_length) must be >= 1 (1: no grouping), got {group_steps}")
@@ -165,7 +164,7 @@ class Loader:
         self.stop_step = stop_step
         self.prefetch = max(0, int(prefetch))
         self.group_steps = int(group_steps)
-        self.pack, self.pack_groups, self.image_tokens = int(pack), int(pack_groups), int(image_tokens)
+        self.pack, self.pack_groups, self.image_tokens = bool(pack), int(pack_groups), int(image_tokens)
         self._pool_cache: tuple[int, list] = (-1, [])
         # padding accounting over the batches handed out so far
         self._pad_tokens = 0
@@ -255,17 +254,18 @@ class Loader:
                     for r, i in enumerate(local.tolist())]
         truncated = sum(cut for *_, cut in laid)
         layouts = [(tok, lm, kd) for tok, lm, kd, _ in laid]
-        if self.pack > 1:
-            arrays, pinfo = pack_layouts(layouts, self.image_tokens, self.pack, self.pack_groups, self.pad_id)
-            g = self.pack_groups
-            batch = {"images": images.reshape((g, b // g) + images.shape[1:]), **arrays}
-            info = {"step": int(step), "length": pinfo["length"], "longest": int(max(len(t) for t, _, _ in layouts)),
-                    "real_tokens": pinfo["real_tokens"], "truncated": int(truncated), "indices": local,
-                    "rows": g * pinfo["rows"], "placement": pinfo["placement"],
-                    "text_lengths": [len(t) for t, _, _ in layouts]}
-            return batch, info
         longest = max(len(t) for t, _, _ in layouts)
         length = pick_bucket(longest, self.buckets)
+        if self.pack:
+            arrays, pinfo = pack_layouts(layouts, self.image_tokens, self.image_tokens + length, self.pack_groups,
+                                         self.pad_id)
+            g = self.pack_groups
+            batch = {"images": images.reshape((g, b // g) + images.shape[1:]), **arrays}
+            info = {"step": int(step), "length": pinfo["length"], "longest": int(longest),
+                    "real_tokens": pinfo["real_tokens"], "truncated": int(truncated), "indices": local,
+                    "rows": g * pinfo["rows"], "group_rows": pinfo["rows"], "placement": pinfo["placement"],
+                    "text_lengths": [len(t) for t, _, _ in layouts]}
+            return batch, info
         tokens = np.full((b, length), self.pad_id, np.int32)
         loss_mask = np.zeros((b, length), bool)
         kind = np.zeros((b, length), np.int8)
@@ -328,7 +328,12 @@ class Loader:
         self._next_step = step + 1
         if self.bucket_sync is not None:
             length = int(self.bucket_sync(info["length"]))
-            batch = pad_packed(batch, length) if self.pack > 1 else pad_to(batch, length)
+            if self.pack:
+                rows = int(self.bucket_sync(info["group_rows"]))
+                batch = pad_packed(batch, length, rows)
+                info = dict(info, group_rows=rows, rows=rows * self.pack_groups)
+            else:
+                batch = pad_to(batch, length)
             info = dict(info, length=length)
         total = info["length"] * info.get("rows", self.local_batch_size)
         self._pad_tokens += total - info["real_tokens"]

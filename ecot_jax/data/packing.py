@@ -14,19 +14,23 @@ restart at 0 (`positions`), and its image tokens are the sample's own ViT tokens
 the row (`image_slots`: index `j * P + p` of patch p of the group's sample j, -1 at text and
 pad positions). So each sample's logits are those of the unpacked model, to float tolerance.
 
-Groups. The local batch of B samples is cut into `groups` consecutive groups of B/groups
-samples, each packed into its own R = ceil(B / groups / samples_per_row) rows, and every array
-gets a leading group axis: images u8[G, B/G, H, W, 3], the token arrays [G, R, T]. A row
-references only its own group's images, so the trainer shards and splits (gradient
-accumulation) along the group axis as it does along the batch axis: with G = (data*fsdp
-shards) x grad_accum, every device's rows gather from its own images, and each micro-batch
-holds the samples (and the same images, in the same order) it holds unpacked.
+Row length and rows. A packed row is as long as the batch's unpacked rows: T = P + the
+bucket of its longest layout (so no row attends over more positions than unpacked; the dense
+segment mask costs T^2 per row, and longer rows would cost more attention per token than they
+save in padding). Segments are placed first-fit in decreasing length (ties: sample order), each
+into the first row with room; within a row they keep sample order. The row count is rounded up
+to a multiple of ceil(S / ROW_STEPS) for a group of S samples, so at most ROW_STEPS row counts
+(compiled programs) per length occur; the extra rows are padding. Every sample of the batch is
+placed exactly once.
 
-Placement. Rows are balanced by longest-processing-time: segments in decreasing length (ties:
-sample order) each go to the row with the least tokens so far (ties: the first); within a row
-segments keep sample order. The row length T is the longest row rounded up to a multiple of
-`granule` (one compiled program per length that occurs; the row loads concentrate near the
-mean, so few do). Every sample of the batch is placed exactly once.
+Groups. The local batch of B samples is cut into `groups` consecutive groups of S = B/groups
+samples, each packed into the same number of rows R, and every array gets a leading group
+axis: images u8[G, S, H, W, 3], the token arrays [G, R, T]. A row references only its own
+group's images, so the trainer shards and splits (gradient accumulation) along the group axis
+as it does along the batch axis: with G = (data*fsdp shards) x grad_accum, every device's rows
+gather from its own images, and each micro-batch holds the samples (and the same images, in
+the same order) it holds unpacked. Several processes agree on R and T as they agree on the
+unpacked length (`bucket_sync`: the largest), padding rows and positions.
 
 Loss. The trainer's loss is the mean over the batch's target tokens (sum of per-token
 cross-entropies / number of targets), which does not depend on how the targets are arranged in
@@ -36,54 +40,64 @@ rows: packed and unpacked batches give the same loss and the same gradient (floa
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 # The packed token arrays and their pad values (image_slots: -1, no image token).
-PACKED_KEYS = {"tokens": None, "loss_mask": False, "kind": 0, "segment_ids": 0, "positions": 0, "image_slots": -1}
-GRANULE = 64  # packed row lengths are multiples of this many tokens (image and text)
+PACKED_KEYS = {"tokens": 0, "loss_mask": False, "kind": 0, "segment_ids": 0, "positions": 0, "image_slots": -1}
+ROW_STEPS = 8  # row counts are multiples of ceil(group samples / ROW_STEPS)
 
 
-def rows_per_group(batch: int, groups: int, samples_per_row: int) -> int:
-    """Rows of each group: ceil(samples of a group / samples_per_row)."""
-    if samples_per_row < 2:
-        raise ValueError(f"samples_per_row must be >= 2 to pack (1: no packing), got {samples_per_row}")
+def group_size(batch: int, groups: int) -> int:
+    """Samples per packing group; ValueError unless `groups` divides the local batch."""
     if groups < 1 or batch % groups:
         raise ValueError(f"the local batch of {batch} samples must divide into {groups} packing groups (data*fsdp "
                          f"shards per process x train.grad_accum); choose train.batch_size as a multiple of it")
-    return max(1, math.ceil(batch // groups / samples_per_row))
+    return batch // groups
 
 
-def place(sizes: Sequence[int], rows: int) -> list[list[int]]:
-    """Longest-first balanced placement of items of `sizes` into `rows` rows: per row, the
-    indices of its items in increasing order."""
-    load = [0] * rows
-    members: list[list[int]] = [[] for _ in range(rows)]
+def place(sizes: Sequence[int], capacity: int) -> list[list[int]]:
+    """First-fit-decreasing placement of items of `sizes` (each <= capacity) into rows of
+    `capacity`: per row, the indices of its items in increasing order."""
+    load: list[int] = []
+    members: list[list[int]] = []
     for i in sorted(range(len(sizes)), key=lambda i: (-int(sizes[i]), i)):
-        r = min(range(rows), key=lambda r: (load[r], r))
-        load[r] += int(sizes[i])
+        n = int(sizes[i])
+        if n > capacity:
+            raise ValueError(f"a segment of {n} tokens does not fit a packed row of {capacity}")
+        r = next((r for r, used in enumerate(load) if used + n <= capacity), None)
+        if r is None:
+            load.append(0)
+            members.append([])
+            r = len(load) - 1
+        load[r] += n
         members[r].append(i)
     return [sorted(m) for m in members]
 
 
-def pack_layouts(layouts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], image_tokens: int,
-                 samples_per_row: int, groups: int = 1, pad_id: int = 0, granule: int = GRANULE) -> tuple[dict, dict]:
-    """Pack the layouts (tokens, loss_mask, kind) of a local batch, in batch order; see the
-    module docstring. Returns (arrays, info): arrays tokens/loss_mask/kind/segment_ids/
-    positions/image_slots of shape [G, R, T]; info: `length` T, `rows` R, `real_tokens` (image
-    and text tokens of all samples) and `placement` int[B, 3] (group, row, offset of the
-    sample's first image token)."""
+def round_rows(rows: int, group: int) -> int:
+    """`rows` rounded up to a multiple of ceil(group / ROW_STEPS), at most `group`."""
+    step = max(1, math.ceil(group / ROW_STEPS))
+    return min(group, int(math.ceil(rows / step) * step))
+
+
+def pack_layouts(layouts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], image_tokens: int, length: int,
+                 groups: int = 1, pad_id: int = 0, rows: int = 0) -> tuple[dict, dict]:
+    """Pack the layouts (tokens, loss_mask, kind) of a local batch, in batch order, into rows of
+    `length` positions (at least image_tokens + the longest layout); see the module docstring.
+    `rows` > 0 asks for at least that many rows per group. Returns (arrays, info): arrays
+    tokens/loss_mask/kind/segment_ids/positions/image_slots of shape [G, R, T]; info: `length`
+    T, `rows` R, `real_tokens` (image and text tokens of all samples) and `placement` int[B, 3]
+    (group, row, offset of the sample's first image token)."""
     b = len(layouts)
     if image_tokens < 0:
         raise ValueError(f"image_tokens must be >= 0, got {image_tokens}")
-    rows = rows_per_group(b, groups, samples_per_row)
-    per = b // groups
+    per = group_size(b, groups)
     sizes = [image_tokens + len(tok) for tok, _, _ in layouts]
-    plans = [place(sizes[g * per:(g + 1) * per], rows) for g in range(groups)]
-    longest = max(sum(sizes[g * per + i] for i in row) for g, plan in enumerate(plans) for row in plan)
-    length = int(math.ceil(longest / granule) * granule)
-    shape = (groups, rows, length)
+    plans = [place(sizes[g * per:(g + 1) * per], length) for g in range(groups)]
+    n_rows = max(round_rows(max(len(plan) for plan in plans), per), int(rows))
+    shape = (groups, n_rows, int(length))
     out = {"tokens": np.full(shape, pad_id, np.int32), "loss_mask": np.zeros(shape, bool),
            "kind": np.zeros(shape, np.int8), "segment_ids": np.zeros(shape, np.int32),
            "positions": np.zeros(shape, np.int32), "image_slots": np.full(shape, -1, np.int32)}
@@ -103,23 +117,24 @@ def pack_layouts(layouts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]], i
                 out["loss_mask"][g, r, at + p:at + p + n] = lm
                 out["kind"][g, r, at + p:at + p + n] = kd
                 at += p + n
-    info = {"length": length, "rows": rows, "real_tokens": int(sum(sizes)), "placement": placement}
+    info = {"length": int(length), "rows": n_rows, "real_tokens": int(sum(sizes)), "placement": placement}
     return out, info
 
 
-def pad_packed(batch: dict, length: int) -> dict:
-    """Pad a packed host batch's token arrays on the right to `length` (multi-process bucket
-    sync); pad positions belong to no segment (0) and hold no image token (-1)."""
-    cur = batch["tokens"].shape[-1]
-    if length == cur:
+def pad_packed(batch: dict, length: int, rows: Optional[int] = None) -> dict:
+    """Pad a packed host batch's token arrays to `length` positions and `rows` rows per group
+    (multi-process sync); pad positions belong to no segment (0) and hold no image token (-1)."""
+    g, cur_rows, cur = batch["tokens"].shape
+    rows = cur_rows if rows is None else int(rows)
+    if (length, rows) == (cur, cur_rows):
         return batch
-    if length < cur:
-        raise ValueError(f"cannot pad a packed batch of length {cur} down to {length}")
+    if length < cur or rows < cur_rows:
+        raise ValueError(f"cannot pad a packed batch of {cur_rows} rows x {cur} down to {rows} x {length}")
     out = dict(batch)
     for k, fill in PACKED_KEYS.items():
-        a = batch[k]
-        pad = np.full(a.shape[:-1] + (length - cur,), 0 if fill is None else fill, a.dtype)
-        out[k] = np.concatenate([a, pad], axis=-1)
+        a = np.full((g, rows, length), fill, batch[k].dtype)
+        a[:, :cur_rows, :cur] = batch[k]
+        out[k] = a
     return out
 
 
