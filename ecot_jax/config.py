@@ -107,6 +107,10 @@ class DataConfig:
     # (its own image tokens, attention and positions); the same samples, draws and loss as
     # unpacked. auto: the recipe's default (recipes.Recipe.packing) | on | off
     packing: str = opt("auto", choices=("auto", "on", "off"), resume="free")
+    # packed rows' length in positions (image and text tokens); 0: the batch's unpacked length
+    # (image tokens + its bucket), the most attention per token a packed row costs unpacked.
+    # Longer rows pack long layouts (ecot) tighter at more attention per token
+    pack_length: int = opt(0, ge=0, resume="free")
     # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
     reasoning_generator: Optional[str] = opt(None, resume="free")
 

@@ -356,12 +356,18 @@ RECIPE_TABLE: dict[str, Recipe] = {r.name: r for r in (
     Recipe("ecot", (("main", layout_ecot),), default_mode="reason", trains_reasoning=True, column="full ECoT"),
     Recipe("pretrain", (("reasoning", layout_reasoning), ("action", layout_vla)), trains_reasoning=True,
            all_data_stages=("action",), column="pre-train"),
+    # packing=True where it measured faster (tools/BENCHMARKS.md, "Sequence packing"): the recipes
+    # that mix long and short layouts; vla's equal short layouts and ecot's long ones leave
+    # rows of the unpacked length no room for a second sample
     Recipe("cotrain", (("main", layout_cotrain),), batch_multiplier=2, trains_reasoning=True, mixes_layouts=True,
-           column="co-train"),
-    Recipe("dropout", (("main", layout_dropout),), trains_reasoning=True, mixes_layouts=True, column="dropout"),
-    Recipe("scaffold", (("main", layout_scaffold),), trains_reasoning=True, mixes_layouts=True, column="scaffold"),
+           packing=True, column="co-train"),
+    Recipe("dropout", (("main", layout_dropout),), trains_reasoning=True, mixes_layouts=True, packing=True,
+           column="dropout"),
+    Recipe("scaffold", (("main", layout_scaffold),), trains_reasoning=True, mixes_layouts=True, packing=True,
+           column="scaffold"),
     # thinking:200: the middle of the paper's 100/200/300 settings
-    Recipe("thinking", (("main", layout_thinking),), default_mode="thinking:200", thinking=True, column="thinking"),
+    Recipe("thinking", (("main", layout_thinking),), default_mode="thinking:200", thinking=True, packing=True,
+           column="thinking"),
 )}
 RECIPES: tuple[str, ...] = tuple(RECIPE_TABLE)  # the names, defined once: by the records
 # Recipes whose training signal is the reasoning annotations (vla and thinking use none).

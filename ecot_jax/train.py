@@ -513,7 +513,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                             drop_no_reasoning=recipes.drops_unannotated(cfg.data.drop_no_reasoning, rname, stage_name), pad_id=toks.text.pad_id,
                             chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length,
                             bucket_sync=bucket_sync if jax.process_count() > 1 else None,
-                            pack=pack, pack_groups=pack_groups, image_tokens=n_img)
+                            pack=pack, pack_groups=pack_groups, image_tokens=n_img, pack_length=cfg.data.pack_length)
             if pack and is_main:
                 log.info("packing several samples per row (data.packing=%s), %d group(s) of rows", cfg.data.packing,
                          pack_groups * jax.process_count())

@@ -179,7 +179,7 @@ def test_per_sample_losses_and_logits_equal_unpacked(ds, tok, model, recipe):
     vla, params, f_plain, f_packed = model
     p = vla.num_image_tokens
     lf = _layout_fn(recipe, tok)
-    b0, i0 = _loader(ds, lf).make_batch(1)
+    b0, _ = _loader(ds, lf).make_batch(1)
     # rows of P + 320 positions: several samples of every recipe per row
     b1, i1 = _loader(ds, lf, pack=True, pack_groups=2, image_tokens=p, buckets=(), max_len=320).make_batch(1)
     assert b1["tokens"].shape[1] < 4 and b1["segment_ids"].max() >= 2

@@ -9,10 +9,16 @@ bandwidth.
 
     python tools/bench_decode.py --presets minivla --bandwidth 3.35e12 --out bench.json
     python tools/bench_decode.py --presets minivla --set model.vision=vit     # minivla's ViT-B/16 instead
+    python tools/bench_decode.py --presets minivla --command-buffers --out cb.json   # XLA command buffers
 
 `minivla` is MiniVLA's fused backbone (DINOv2-L/14 reg4 + SigLIP so400m/14 at 224, Prismatic's
 projector, Qwen2.5-0.5B); `--set model.KEY=VALUE` changes any model key of the presets (e.g.
 model.dinov2.depth=3 for a reduced shape).
+
+`--command-buffers` (off by default) appends COMMAND_BUFFER_FLAGS to XLA_FLAGS before the
+backend starts, so XLA:GPU records each program's kernels, the decode step's loop included
+(WHILE, CONDITIONAL), as CUDA graphs: one launch per step instead of one per kernel. The flags
+are process-wide (the prefill is captured too); the JSON's xla_flags records them.
 """
 
 from __future__ import annotations
@@ -37,6 +43,10 @@ from ecot_jax.config import MODEL_PRESETS, PRESETS, load_config  # noqa: E402
 from ecot_jax.fsutil import atomic_write_json  # noqa: E402
 from ecot_jax.model import Decoder, init_params, param_breakdown  # noqa: E402
 from ecot_jax.model.layers import to_dtype  # noqa: E402
+
+
+COMMAND_BUFFER_FLAGS = ("--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL "
+                        "--xla_gpu_graph_min_graph_size=1")
 
 
 def _ints(text: str, name: str, minimum: int = 1) -> list[int]:
@@ -143,7 +153,17 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
                    help="a model key of every preset, e.g. model.vision=vit (repeatable)")
     p.add_argument("--out", default=None, help="JSON file for the rows")
+    p.add_argument("--command-buffers", action="store_true",
+                   help="run with XLA command buffers (CUDA graphs) for whole programs, the decode loop included")
+    p.add_argument("--xla-flags", default=None, help="appended to XLA_FLAGS before the backend starts")
     args = p.parse_args(argv)
+    extra = " ".join(f for f in (COMMAND_BUFFER_FLAGS if args.command_buffers else "", args.xla_flags or "") if f)
+    if extra:
+        from jax._src import xla_bridge
+        if xla_bridge.backends_are_initialized():
+            raise UserError("--command-buffers / --xla-flags: the backend already started, so XLA_FLAGS would not "
+                            "apply; pass them to a fresh process")
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + extra).strip()
     presets = [x for x in args.presets.split(",") if x]
     for name in presets:
         if name not in MODEL_PRESETS:

@@ -2,6 +2,7 @@
 
     python tools/bench_packing.py                                   # tiny, vla ecot dropout cotrain thinking
     python tools/bench_packing.py --recipes dropout --packing off on --steps 20
+    python tools/bench_packing.py --recipes ecot --set data.pack_length=640            # longer packed rows
     python tools/bench_packing.py --preset small --batch 64 --steps 20 --json out.json   # a GPU
 
 For each recipe and each `data.packing` value (off: unpacked), the same `--steps` batches of a
@@ -20,7 +21,6 @@ need (one per padded length) is compiled first, outside the timed region. Report
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -63,7 +63,8 @@ def bench(recipe: str, packing: str, ds, tok, preset: str, batch: int | None, st
     loader = Loader(ds, layout, batch_size=gb, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
                     action_codes=codes, prefetch=0, pad_id=tok.pad_id, chunk=cfg.data.chunk,
                     group_steps=cfg.data.group_by_length, pack=pack,
-                    pack_groups=batch_divisor(mesh) * cfg.train.grad_accum, image_tokens=p)
+                    pack_groups=batch_divisor(mesh) * cfg.train.grad_accum, image_tokens=p,
+                    pack_length=cfg.data.pack_length)
     batches, real, positions = [], 0, 0
     for _ in range(steps):
         _, b = next(loader)
@@ -127,15 +128,9 @@ def main(argv=None) -> int:
         synthetic_dataset(args.data, args.n, cfg.sim.image_size, 100, 0)
     ds = open_dataset(args.data)
     tok = TextTokenizer.train(ds.texts(), cfg.tokenizer.text_vocab, num_action_codes=cfg.tokenizer.vq_codes)
-    rows = []
-    for r in args.recipes:
-        for k in args.packing:
-            res = bench(r, k, ds, tok, args.preset, args.batch, args.steps, tuple(args.set))
-            rows.append(res)
-            print(json.dumps(res), flush=True)
-    if args.json:
-        from ecot_jax.fsutil import atomic_write_json
-        atomic_write_json(args.json, rows, indent=1)
+    from bench_util import collect
+    rows = collect((bench(r, k, ds, tok, args.preset, args.batch, args.steps, tuple(args.set))
+                    for r in args.recipes for k in args.packing), args.json)
     print(f"\n{'recipe':9s} {'pack':>4s} {'pad':>6s} {'samples/s':>10s} {'tokens/s':>10s} {'positions/s':>11s} "
           f"{'step ms':>8s} {'programs':>8s}")
     for r in rows:

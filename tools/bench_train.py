@@ -20,7 +20,6 @@ bf16 peak.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -149,16 +148,10 @@ def main(argv=None) -> int:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
     if args.mesh_data == -1 and args.mesh_fsdp == -1:
         p.error("at most one of --mesh-data/--mesh-fsdp may be -1")
-    rows = []
-    for preset in args.presets:
-        for b in args.batch:
-            r = bench(preset, b, args.seq, args.steps, args.mesh_data, args.mesh_fsdp, args.remat, args.image_size,
-                      args.attention, args.data, args.recipe, args.profile, tuple(args.set))
-            rows.append(r)
-            print(json.dumps(r), flush=True)
-    if args.json:
-        from ecot_jax.fsutil import atomic_write_json
-        atomic_write_json(args.json, rows, indent=1)
+    from bench_util import collect
+    rows = collect((bench(preset, b, args.seq, args.steps, args.mesh_data, args.mesh_fsdp, args.remat, args.image_size,
+                          args.attention, args.data, args.recipe, args.profile, tuple(args.set))
+                    for preset in args.presets for b in args.batch), args.json)
     print(f"\n{'preset':8s} {'params':>10s} {'batch':>5s} {'mesh':>5s} {'step ms':>8s} {'tok/s':>10s} {'MFU':>6s} "
           f"{'real ms':>8s}")
     for r in rows:

@@ -35,6 +35,19 @@ def run_info() -> dict:
             "xla_flags": os.environ.get("XLA_FLAGS", "")}
 
 
+def collect(results, json_path: str | None = None) -> list[dict]:
+    """Print each result of the iterable as a JSON line as it comes, then write them all to
+    `json_path` (atomically) if given; returns the list."""
+    rows = []
+    for r in results:
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+    if json_path:
+        from ecot_jax.fsutil import atomic_write_json
+        atomic_write_json(json_path, rows, indent=1)
+    return rows
+
+
 class Compiles:
     """Counts backend compilations (jax.monitoring) while the block runs."""
 

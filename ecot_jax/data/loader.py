@@ -35,10 +35,10 @@ processes) and `device_put(batch) -> batch` (e.g. `parallel.host_local_to_global
 With `pack=True` (`data.packing`), the same batch (the same samples, images in the same order,
 the same layout draws) comes packed, several samples per row (`data/packing.py`): images
 u8[G, B/G, H, W, 3] and tokens, loss_mask, kind, segment_ids, positions, image_slots [G, R, T]
-with G = `pack_groups`, T = `image_tokens` + the unpacked batch's length (its bucket) and R the
-rows the samples need. `bucket_sync` then agrees on T and on R. `padding_fraction` counts pad
-positions over all LM positions (image tokens are real ones); unpacked it counts text
-positions only, as before.
+with G = `pack_groups`, T = `image_tokens` + the unpacked batch's length (its bucket), or
+`pack_length` if longer, and R the rows the samples need. `bucket_sync` then agrees on T and
+on R. `padding_fraction` counts pad positions over all LM positions (image tokens are real
+ones); unpacked it counts text positions only, as before.
 """
 
 from __future__ import annotations
@@ -113,7 +113,8 @@ class Loader:
                  drop_no_reasoning: bool = False, chunk: int = 10, pad_id: int = 0,
                  bucket_sync: Optional[Callable[[int], int]] = None,
                  device_put: Optional[Callable[[dict], dict]] = None, stop_step: Optional[int] = None,
-                 group_steps: int = 1, pack: bool = False, pack_groups: int = 1, image_tokens: int = 0):
+                 group_steps: int = 1, pack: bool = False, pack_groups: int = 1, image_tokens: int = 0,
+                 pack_length: int = 0):
         n = len(dataset)
         if pack and (int(pack_groups) < 1 or (batch_size // max(process_count, 1)) % int(pack_groups)):
             raise ValueError(f"pack_groups={pack_groups} must be >= 1 and divide the local batch "
@@ -165,6 +166,7 @@ class Loader:
         self.prefetch = max(0, int(prefetch))
         self.group_steps = int(group_steps)
         self.pack, self.pack_groups, self.image_tokens = bool(pack), int(pack_groups), int(image_tokens)
+        self.pack_length = int(pack_length)
         self._pool_cache: tuple[int, list] = (-1, [])
         # padding accounting over the batches handed out so far
         self._pad_tokens = 0
@@ -257,8 +259,8 @@ class Loader:
         longest = max(len(t) for t, _, _ in layouts)
         length = pick_bucket(longest, self.buckets)
         if self.pack:
-            arrays, pinfo = pack_layouts(layouts, self.image_tokens, self.image_tokens + length, self.pack_groups,
-                                         self.pad_id)
+            row = max(self.image_tokens + length, self.pack_length)
+            arrays, pinfo = pack_layouts(layouts, self.image_tokens, row, self.pack_groups, self.pad_id)
             g = self.pack_groups
             batch = {"images": images.reshape((g, b // g) + images.shape[1:]), **arrays}
             info = {"step": int(step), "length": pinfo["length"], "longest": int(longest),
