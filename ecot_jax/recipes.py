@@ -119,12 +119,19 @@ def drops_unannotated(drop_no_reasoning: bool, recipe_name: str, stage: str) -> 
     return bool(drop_no_reasoning) and stage not in get_recipe(recipe_name).all_data_stages
 
 
-def packing(recipe_name: str, value: str) -> bool:
-    """Whether `data.packing=value` packs this recipe's batches: on, off, or auto (the recipe's
-    default, `Recipe.packing`, from the measurements in tools/BENCHMARKS.md)."""
+def packing(recipe_name: str, value: str, cudnn: bool = False, stage: Optional[str] = None) -> bool:
+    """Whether `data.packing=value` packs this recipe's batches (of `stage`; None: its only
+    one): on, off, or auto: the recipe's default (`Recipe.packing`: the stages it packs, from the
+    measurements in tools/BENCHMARKS.md) unless the unpacked
+    attention would be cuDNN's fused kernel (`cudnn`: model.layers.uses_cudnn_attention), which
+    packed rows give up for XLA's (about 1.8x slower train steps at minivla on an H100 without
+    it, more than packing saves at ~50% padding; not yet measured packed on a GPU)."""
     if value not in ("auto", "on", "off"):
         raise ConfigError(f"data.packing={value!r} is not valid; valid: auto, on, off")
-    return get_recipe(recipe_name).packing if value == "auto" else value == "on"
+    if value == "auto":
+        recipe = get_recipe(recipe_name)
+        return (stage or recipe.layouts[0][0]) in recipe.packing and not cudnn
+    return value == "on"
 
 
 def batch_multiplier(recipe_name: str) -> int:
@@ -327,7 +334,7 @@ class Recipe:
     mixes_layouts: bool = False  # samples of very different lengths in one batch (reasoning or not)
     all_data_stages: tuple[str, ...] = ()  # stages that keep steps without reasoning (drop_no_reasoning)
     thinking: bool = False  # filler tokens between the prompt and the actions (recipe.think_min/max)
-    packing: bool = False  # data.packing=auto packs this recipe's batches (tools/BENCHMARKS.md says why)
+    packing: tuple[str, ...] = ()  # the stages data.packing=auto packs (tools/BENCHMARKS.md says why)
     column: str = ""  # the paper's name for it (the sweep's report)
 
     def stage_steps(self, train_cfg, recipe_cfg: RecipeConfig) -> list[tuple[str, int]]:
@@ -352,22 +359,23 @@ class Recipe:
 
 
 RECIPE_TABLE: dict[str, Recipe] = {r.name: r for r in (
+    # packing: the stages where it measured faster (tools/BENCHMARKS.md, "Sequence packing"):
+    # the layouts that vary in length; not vla's (equal and short: rows of the unpacked length
+    # hold one each, and packed rows cost a little more)
     Recipe("vla", (("main", layout_vla),), column="standard VLA"),
-    Recipe("ecot", (("main", layout_ecot),), default_mode="reason", trains_reasoning=True, column="full ECoT"),
+    Recipe("ecot", (("main", layout_ecot),), default_mode="reason", trains_reasoning=True, packing=("main",),
+           column="full ECoT"),
     Recipe("pretrain", (("reasoning", layout_reasoning), ("action", layout_vla)), trains_reasoning=True,
-           all_data_stages=("action",), column="pre-train"),
-    # packing=True where it measured faster (tools/BENCHMARKS.md, "Sequence packing"): the recipes
-    # that mix long and short layouts; vla's equal short layouts and ecot's long ones leave
-    # rows of the unpacked length no room for a second sample
+           all_data_stages=("action",), packing=("reasoning",), column="pre-train"),
     Recipe("cotrain", (("main", layout_cotrain),), batch_multiplier=2, trains_reasoning=True, mixes_layouts=True,
-           packing=True, column="co-train"),
-    Recipe("dropout", (("main", layout_dropout),), trains_reasoning=True, mixes_layouts=True, packing=True,
+           packing=("main",), column="co-train"),
+    Recipe("dropout", (("main", layout_dropout),), trains_reasoning=True, mixes_layouts=True, packing=("main",),
            column="dropout"),
-    Recipe("scaffold", (("main", layout_scaffold),), trains_reasoning=True, mixes_layouts=True, packing=True,
+    Recipe("scaffold", (("main", layout_scaffold),), trains_reasoning=True, mixes_layouts=True, packing=("main",),
            column="scaffold"),
     # thinking:200: the middle of the paper's 100/200/300 settings
-    Recipe("thinking", (("main", layout_thinking),), default_mode="thinking:200", thinking=True, packing=True,
-           column="thinking"),
+    Recipe("thinking", (("main", layout_thinking),), default_mode="thinking:200", thinking=True,
+           packing=("main",), column="thinking"),
 )}
 RECIPES: tuple[str, ...] = tuple(RECIPE_TABLE)  # the names, defined once: by the records
 # Recipes whose training signal is the reasoning annotations (vla and thinking use none).

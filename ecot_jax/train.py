@@ -43,7 +43,7 @@ from ecot_jax.data.loader import Loader
 from ecot_jax.data.store import normalize, open_dataset
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_write_text
-from ecot_jax.model.layers import validate_model_config
+from ecot_jax.model.layers import uses_cudnn_attention, validate_model_config
 from ecot_jax.model.tower_weights import load_pretrained, resolve_pretrained
 from ecot_jax.model.vision import num_patches
 from ecot_jax.model.vla import VLA, model_flops_per_token, padded_vocab
@@ -502,7 +502,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 fresh = trainer.init_state(state["params"])
                 state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
             state = jax.device_put(state, state_sh)
-            pack = recipes.packing(rname, cfg.data.packing)
+            pack = recipes.packing(rname, cfg.data.packing, cudnn=uses_cudnn_attention(spec.model), stage=stage_name)
             step_fn = trainer.step_fn(state_sh, packed=pack)
             layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
             local_start = int(state["step"]) - stage_start

@@ -230,7 +230,10 @@ def test_packing_config():
     from ecot_jax.errors import ConfigError
 
     assert recipes.packing("vla", "on") and not recipes.packing("dropout", "off")
-    assert recipes.packing("dropout", "auto") == recipes.get_recipe("dropout").packing
+    assert recipes.packing("dropout", "auto") and not recipes.packing("vla", "auto")
+    assert recipes.packing("pretrain", "auto", stage="reasoning") and not recipes.packing("pretrain", "auto",
+                                                                                            stage="action")
+    assert not recipes.packing("dropout", "auto", cudnn=True) and recipes.packing("dropout", "on", cudnn=True)
     with pytest.raises(ConfigError, match=r"data.packing='yes' is not valid; valid: auto, on, off"):
         load_config(overrides=["data.packing=yes"])
     assert resume_policy("data.packing") == "free"  # the same batches either way: resume is exact

@@ -37,7 +37,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     from ecot_jax.config import RunSpec, load_config
     from ecot_jax.model.vision import num_patches
     from ecot_jax.model.vla import count_params, model_flops_per_token, padded_vocab
-    from ecot_jax.parallel import host_local_to_global, make_mesh
+    from ecot_jax.parallel import batch_divisor, host_local_to_global, make_mesh
     from ecot_jax.recipes import KIND
     from ecot_jax.train import Trainer, peak_flops
 
@@ -101,11 +101,16 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         v = toks.text.vocab_size
         trainer2 = Trainer(cfg, RunSpec.of_config(cfg, v, padded_vocab(v)), steps + 10, mesh)
         state2 = trainer2.init_state(trainer2.init_params(0))
-        fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2))
+        from ecot_jax.model.layers import uses_cudnn_attention
+        pack = recipes.packing(recipe, cfg.data.packing, cudnn=uses_cudnn_attention(cfg.model),
+                           stage="action" if recipe == "pretrain" else None)  # data.packing
+        fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2), packed=pack)
         layout = recipes.make_layout_fn(recipe, toks.text, cfg.recipe, stage="action" if recipe == "pretrain" else None)
         loader = Loader(ds, layout, batch_size=batch, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
                         action_codes=toks.action_codes, prefetch=4, pad_id=toks.text.pad_id,
-                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length)
+                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length, pack=pack,
+                        pack_groups=batch_divisor(mesh) * cfg.train.grad_accum, image_tokens=n_img,
+                        pack_length=cfg.data.pack_length)
         it = iter(loader)
         for _ in range(3):
             _, b = next(it)
@@ -115,12 +120,12 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         ntok = 0
         for _ in range(steps):
             _, b = next(it)
-            ntok += b["tokens"].size + batch * n_img
+            ntok += b["tokens"].size + (0 if pack else batch * n_img)  # positions (packed: images in the rows)
             state2, m = fn2(state2, host_local_to_global(b, mesh), key)
         jax.block_until_ready(m)
         dt2 = (time.perf_counter() - t0) / steps
         loader.close()
-        res.update({"real_step_time_s": dt2, "real_tokens_per_s": ntok / steps / dt2,
+        res.update({"real_step_time_s": dt2, "real_tokens_per_s": ntok / steps / dt2, "real_packed": pack,
                     "real_padding_fraction": loader.padding_fraction})
     return res
 

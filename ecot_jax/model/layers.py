@@ -264,6 +264,17 @@ def _cudnn_ok(q: jax.Array, k: jax.Array) -> bool:
             and k.dtype == q.dtype and d % 8 == 0 and d <= 128)
 
 
+def uses_cudnn_attention(cfg: ModelConfig) -> bool:
+    """Whether the LM's unpacked attention runs cuDNN's fused kernel (model.attention=cudnn, or
+    auto on an NVIDIA GPU in half precision with a head size it takes): packed rows cannot
+    (`full_attention`), which `data.packing=auto` weighs (recipes.packing)."""
+    if cfg.attention == "cudnn":
+        return True
+    d = cfg.width // cfg.heads
+    return (cfg.attention == "auto" and jax.default_backend() == "gpu"
+            and to_dtype(cfg.dtype) in (jnp.bfloat16, jnp.float16) and d % 8 == 0 and d <= 128)
+
+
 def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, kv_lengths: Optional[jax.Array],
                    causal: bool, implementation: str, segment_ids: Optional[jax.Array] = None) -> jax.Array:
     """Attention over a whole sequence: q[B,T,N,D], k/v[B,T,K,D] (GQA when K < N).
