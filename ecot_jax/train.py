@@ -351,6 +351,17 @@ def train_step(model: VLA, tx, schedule, accum: int, stage_start: int, state: di
 # ----------------------------------------------------------------------------------------
 
 
+def packing_groups(mesh, grad_accum: int) -> int:
+    """This process's packing groups (data/packing.py): one per data*fsdp shard and micro-batch
+    in all, so that a row gathers only its own device's (and micro-batch's) images."""
+    groups = batch_divisor(mesh) * grad_accum
+    if groups % jax.process_count():
+        raise UserError(f"data.packing: the {groups} packing groups (data*fsdp={batch_divisor(mesh)} x "
+                        f"train.grad_accum={grad_accum}) must divide among {jax.process_count()} processes; "
+                        f"set data.packing=off")
+    return groups // jax.process_count()
+
+
 def peak_flops() -> Optional[float]:
     kind = jax.devices()[0].device_kind
     for k, v in PEAK_FLOPS.items():
@@ -473,13 +484,6 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
     mlog = MetricsLog(out, cfg, start_step, enabled=is_main, t_start=t_start)
     pf = peak_flops()
     n_img = num_patches(spec.model, spec.image_size)
-    # packing groups: one per data*fsdp shard and micro-batch, so rows gather only their own
-    # device's (and micro-batch's) images (data/packing.py)
-    groups = batch_divisor(mesh) * cfg.train.grad_accum
-    if groups % jax.process_count():
-        raise UserError(f"data.packing: the {groups} packing groups (data*fsdp={batch_divisor(mesh)} x "
-                        f"train.grad_accum={cfg.train.grad_accum}) must divide among {jax.process_count()} processes")
-    pack_groups = groups // jax.process_count()
 
     summary: dict = {"out": out, "recipe": rname, "stages": stages}
     stage_start = 0
@@ -503,6 +507,7 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                 state = {"params": state["params"], "opt_state": fresh["opt_state"], "step": state["step"]}
             state = jax.device_put(state, state_sh)
             pack = recipes.packing(rname, cfg.data.packing, cudnn=uses_cudnn_attention(spec.model), stage=stage_name)
+            pack_groups = packing_groups(mesh, cfg.train.grad_accum) if pack else 1
             step_fn = trainer.step_fn(state_sh, packed=pack)
             layout_fn = recipes.make_layout_fn(rname, toks.text, cfg.recipe, stage=stage_name)
             local_start = int(state["step"]) - stage_start
@@ -552,6 +557,9 @@ def train(cfg: Config, data_dir: Optional[str] = None, resume: bool = False,
                     rec.update(**m, step_time=dt, samples_per_s=global_batch / dt, tokens_per_s=tok_last / n_last / dt,
                                real_tokens_per_s=real_last / n_last / dt, padding_fraction=loader.padding_fraction)
                     fpt = model_flops_per_token(spec.model, seq, trainer.vocab, spec.image_size)
+                    if packed:  # a packed row holds several images: their ViT cost on its tokens
+                        lm_fpt = model_flops_per_token(spec.model, seq, trainer.vocab)
+                        fpt = lm_fpt + (fpt - lm_fpt) * loader.local_batch_size / loader.last_info["rows"]
                     if pf:
                         rec["mfu"] = rec["tokens_per_s"] * fpt / (pf * jax.device_count())
                 if heldout is not None and (done % eval_every == 0 or lstep + 1 == stage_steps):

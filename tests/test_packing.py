@@ -236,7 +236,9 @@ def test_packing_config():
     assert not recipes.packing("dropout", "auto", cudnn=True) and recipes.packing("dropout", "on", cudnn=True)
     with pytest.raises(ConfigError, match=r"data.packing='yes' is not valid; valid: auto, on, off"):
         load_config(overrides=["data.packing=yes"])
-    assert resume_policy("data.packing") == "free"  # the same batches either way: resume is exact
+    with pytest.raises(ConfigError, match=r"data.pack_length=-1 must be >= 0"):
+        load_config(overrides=["data.pack_length=-1"])
+    assert resume_policy("data.packing") == resume_policy("data.pack_length") == "free"  # same samples: exact
 
 
 def test_packed_training_matches_unpacked(tmp_path):

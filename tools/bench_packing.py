@@ -45,8 +45,8 @@ def setup(recipe: str, packing: str, ds, tok, preset: str, batch: int | None, st
     from ecot_jax.model.layers import uses_cudnn_attention
     from ecot_jax.model.vision import num_patches
     from ecot_jax.model.vla import padded_vocab
-    from ecot_jax.parallel import batch_divisor, host_local_to_global, make_mesh
-    from ecot_jax.train import Trainer
+    from ecot_jax.parallel import host_local_to_global, make_mesh
+    from ecot_jax.train import Trainer, packing_groups
 
     size = int(ds.image_shape[0])
     over = [f"recipe.name={recipe}", f"sim.image_size={size}", f"data.packing={packing}"] + list(sets)
@@ -68,7 +68,7 @@ def setup(recipe: str, packing: str, ds, tok, preset: str, batch: int | None, st
     loader = Loader(ds, layout, batch_size=gb, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
                     action_codes=codes, prefetch=0, pad_id=tok.pad_id, chunk=cfg.data.chunk,
                     group_steps=cfg.data.group_by_length, pack=pack,
-                    pack_groups=batch_divisor(mesh) * cfg.train.grad_accum, image_tokens=p,
+                    pack_groups=packing_groups(mesh, cfg.train.grad_accum) if pack else 1, image_tokens=p,
                     pack_length=cfg.data.pack_length)
     batches, real, positions = [], 0, 0
     for _ in range(steps):

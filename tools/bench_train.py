@@ -37,9 +37,9 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     from ecot_jax.config import RunSpec, load_config
     from ecot_jax.model.vision import num_patches
     from ecot_jax.model.vla import count_params, model_flops_per_token, padded_vocab
-    from ecot_jax.parallel import batch_divisor, host_local_to_global, make_mesh
+    from ecot_jax.parallel import host_local_to_global, make_mesh
     from ecot_jax.recipes import KIND
-    from ecot_jax.train import Trainer, peak_flops
+    from ecot_jax.train import Trainer, packing_groups, peak_flops
 
     sets = [f"train.batch_size={batch}", f"sim.image_size={image_size}",
             f"train.mesh.data={mesh_data}", f"train.mesh.fsdp={mesh_fsdp}", f"recipe.name={recipe}"]
@@ -109,7 +109,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         loader = Loader(ds, layout, batch_size=batch, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
                         action_codes=toks.action_codes, prefetch=4, pad_id=toks.text.pad_id,
                         chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length, pack=pack,
-                        pack_groups=batch_divisor(mesh) * cfg.train.grad_accum, image_tokens=n_img,
+                        pack_groups=packing_groups(mesh, cfg.train.grad_accum) if pack else 1, image_tokens=n_img,
                         pack_length=cfg.data.pack_length)
         it = iter(loader)
         for _ in range(3):
