@@ -268,3 +268,4 @@ def test_packed_training_matches_unpacked(tmp_path):
     for s in a:
         assert b[s][0] == pytest.approx(a[s][0], rel=1e-4), s
         assert b[s][1] != a[s][1]  # packed rows: other padding
+
