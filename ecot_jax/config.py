@@ -103,6 +103,14 @@ class DataConfig:
     # pool this many steps' batches, sort the pool by layout length and batch neighbours
     # together (1: off). Less padding for mixed-length recipes; see ecot_jax/data/loader.py
     group_by_length: int = opt(1, ge=1, resume="warn")
+    # sequence packing (ecot_jax/data/packing.py): several samples per row, each its own segment
+    # (its own image tokens, attention and positions); the same samples, draws and loss as
+    # unpacked. auto: the recipe's default (recipes.Recipe.packing) | on | off
+    packing: str = opt("auto", choices=("auto", "on", "off"), resume="free")
+    # packed rows' length in positions (image and text tokens); 0: the batch's unpacked length
+    # (image tokens + its bucket), the most attention per token a packed row costs unpacked.
+    # Longer rows pack long layouts (ecot) tighter at more attention per token
+    pack_length: int = opt(0, ge=0, resume="free")
     # "module:function" of a user reasoning generator (LLM/VLM); None -> built-in templates
     reasoning_generator: Optional[str] = opt(None, resume="free")
 

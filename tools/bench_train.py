@@ -20,7 +20,6 @@ bf16 peak.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -40,7 +39,7 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
     from ecot_jax.model.vla import count_params, model_flops_per_token, padded_vocab
     from ecot_jax.parallel import host_local_to_global, make_mesh
     from ecot_jax.recipes import KIND
-    from ecot_jax.train import Trainer, peak_flops
+    from ecot_jax.train import Trainer, packing_groups, peak_flops
 
     sets = [f"train.batch_size={batch}", f"sim.image_size={image_size}",
             f"train.mesh.data={mesh_data}", f"train.mesh.fsdp={mesh_fsdp}", f"recipe.name={recipe}"]
@@ -102,11 +101,16 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         v = toks.text.vocab_size
         trainer2 = Trainer(cfg, RunSpec.of_config(cfg, v, padded_vocab(v)), steps + 10, mesh)
         state2 = trainer2.init_state(trainer2.init_params(0))
-        fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2))
+        from ecot_jax.model.layers import uses_cudnn_attention
+        pack = recipes.packing(recipe, cfg.data.packing, cudnn=uses_cudnn_attention(cfg.model),
+                           stage="action" if recipe == "pretrain" else None)  # data.packing
+        fn2 = trainer2.step_fn(jax.tree_util.tree_map(lambda a: a.sharding, state2), packed=pack)
         layout = recipes.make_layout_fn(recipe, toks.text, cfg.recipe, stage="action" if recipe == "pretrain" else None)
         loader = Loader(ds, layout, batch_size=batch, seed=0, buckets=cfg.recipe.buckets, max_len=cfg.recipe.max_len,
                         action_codes=toks.action_codes, prefetch=4, pad_id=toks.text.pad_id,
-                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length)
+                        chunk=cfg.data.chunk, group_steps=cfg.data.group_by_length, pack=pack,
+                        pack_groups=packing_groups(mesh, cfg.train.grad_accum) if pack else 1, image_tokens=n_img,
+                        pack_length=cfg.data.pack_length)
         it = iter(loader)
         for _ in range(3):
             _, b = next(it)
@@ -116,12 +120,12 @@ def bench(preset: str, batch: int, seq: int, steps: int, mesh_data: int, mesh_fs
         ntok = 0
         for _ in range(steps):
             _, b = next(it)
-            ntok += b["tokens"].size + batch * n_img
+            ntok += b["tokens"].size + (0 if pack else batch * n_img)  # positions (packed: images in the rows)
             state2, m = fn2(state2, host_local_to_global(b, mesh), key)
         jax.block_until_ready(m)
         dt2 = (time.perf_counter() - t0) / steps
         loader.close()
-        res.update({"real_step_time_s": dt2, "real_tokens_per_s": ntok / steps / dt2,
+        res.update({"real_step_time_s": dt2, "real_tokens_per_s": ntok / steps / dt2, "real_packed": pack,
                     "real_padding_fraction": loader.padding_fraction})
     return res
 
@@ -149,16 +153,10 @@ def main(argv=None) -> int:
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + args.xla_flags).strip()
     if args.mesh_data == -1 and args.mesh_fsdp == -1:
         p.error("at most one of --mesh-data/--mesh-fsdp may be -1")
-    rows = []
-    for preset in args.presets:
-        for b in args.batch:
-            r = bench(preset, b, args.seq, args.steps, args.mesh_data, args.mesh_fsdp, args.remat, args.image_size,
-                      args.attention, args.data, args.recipe, args.profile, tuple(args.set))
-            rows.append(r)
-            print(json.dumps(r), flush=True)
-    if args.json:
-        from ecot_jax.fsutil import atomic_write_json
-        atomic_write_json(args.json, rows, indent=1)
+    from bench_util import collect
+    rows = collect((bench(preset, b, args.seq, args.steps, args.mesh_data, args.mesh_fsdp, args.remat, args.image_size,
+                          args.attention, args.data, args.recipe, args.profile, tuple(args.set))
+                    for preset in args.presets for b in args.batch), args.json)
     print(f"\n{'preset':8s} {'params':>10s} {'batch':>5s} {'mesh':>5s} {'step ms':>8s} {'tok/s':>10s} {'MFU':>6s} "
           f"{'real ms':>8s}")
     for r in rows:
