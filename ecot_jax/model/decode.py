@@ -84,6 +84,14 @@ class Decoder:
 
     def __call__(self, params, images, prefix_tokens, prefix_lengths, rng, max_new_tokens: int,
                  temperature: float = 0.0, min_new_tokens: int = 0) -> Decoded:
+        images, prefix_tokens, prefix_lengths = self._checked(images, prefix_tokens, prefix_lengths, max_new_tokens,
+                                                              temperature, min_new_tokens)
+        return self._generate_jit(params, images, prefix_tokens, prefix_lengths, rng,
+                                  jnp.float32(temperature), max_new_tokens=int(max_new_tokens),
+                                  min_new_tokens=int(min_new_tokens))
+
+    def _checked(self, images, prefix_tokens, prefix_lengths, max_new_tokens, temperature, min_new_tokens):
+        """The call's arrays as jnp arrays, after checking shapes and limits (ValueError)."""
         images = jnp.asarray(images)
         prefix_tokens = jnp.asarray(prefix_tokens, jnp.int32)
         prefix_lengths = jnp.asarray(prefix_lengths, jnp.int32)
@@ -103,9 +111,7 @@ class Decoder:
                              f"{max_new_tokens - self.num_actions - 1}] for max_new_tokens={max_new_tokens}")
         if temperature < 0:
             raise ValueError(f"temperature={temperature} must be >= 0")
-        return self._generate_jit(params, images, prefix_tokens, prefix_lengths, rng,
-                                  jnp.float32(temperature), max_new_tokens=int(max_new_tokens),
-                                  min_new_tokens=int(min_new_tokens))
+        return images, prefix_tokens, prefix_lengths
 
     def compiled_count(self) -> int:
         """How many shapes have been compiled so far."""
@@ -127,19 +133,29 @@ class Decoder:
 
     def _select(self, logits, st, i, temperature, rng, max_new, min_new):
         """Choose token i for every row from logits [B, V] under the decoding rules."""
+        masked = self._masked(logits, st, i, min_new)
+        greedy = jnp.argmax(masked, axis=-1).astype(jnp.int32)
+        sampled = jax.random.categorical(jax.random.fold_in(rng, i), masked / jnp.maximum(temperature, 1e-6),
+                                         axis=-1).astype(jnp.int32)
+        return self._commit(st, jnp.where(temperature > 0, sampled, greedy), i, max_new)
+
+    def _masked(self, logits, st, i, min_new):
+        """Logits [B, V] with the ids that token i may not be set to -inf: before the marker,
+        action ids, eos, `banned_ids` (and the marker itself while i < min_new); after it,
+        every id but the action ids. `i` is a scalar or per row [B] (speculative decoding)."""
         v = jnp.arange(self.vocab_size)
         is_action = (v >= self.action_base) & (v < self.action_base + self.num_codes)
         not_before = is_action | (v == self.eos_id)
         for t in self.banned_ids:
             not_before = not_before | (v == t)
-        marker_off = (v == self.marker_id) & (i < min_new)
+        marker_off = (v == self.marker_id) & (jnp.reshape(i, (-1, 1)) < min_new)
         before = jnp.where(not_before | marker_off, -jnp.inf, logits)
         after = jnp.where(is_action, logits, -jnp.inf)
-        masked = jnp.where(st["marker"][:, None], after, before)
-        greedy = jnp.argmax(masked, axis=-1).astype(jnp.int32)
-        sampled = jax.random.categorical(jax.random.fold_in(rng, i), masked / jnp.maximum(temperature, 1e-6),
-                                         axis=-1).astype(jnp.int32)
-        token = jnp.where(temperature > 0, sampled, greedy)
+        return jnp.where(st["marker"][:, None], after, before)
+
+    def _commit(self, st, token, i, max_new):
+        """Record `token` [B] as token i of every row (scalar or per-row i): the marker forced
+        once only `num_actions + 1` slots remain, eos for finished rows, action codes counted."""
         force = ~st["marker"] & (i >= max_new - self.num_actions - 1)
         token = jnp.where(force, self.marker_id, token)
         done = st["done"]
@@ -151,7 +167,7 @@ class Decoder:
             jnp.where(is_act_tok, token - self.action_base, st["codes"][rows, slot]))
         n_act = st["n_act"] + is_act_tok.astype(jnp.int32)
         return dict(
-            out=st["out"].at[:, i].set(token),
+            out=st["out"].at[rows, i].set(token, mode="drop"),
             n_gen=st["n_gen"] + (~done).astype(jnp.int32),
             marker=st["marker"] | ((token == self.marker_id) & ~done),
             n_act=n_act,
@@ -160,25 +176,27 @@ class Decoder:
             token=token,
         )
 
-    def _generate(self, params, images, prefix, lengths, rng, temperature, *, max_new_tokens, min_new_tokens):
-        params = self._cast(params)
-        b, lp = prefix.shape
-        p = self.num_image_tokens
-        ends = self.segments(max_new_tokens)
-        logits, (k, v) = self.model.apply(params, images, prefix, lengths, method=VLA.prefill)
-
-        def grow(cache, size):  # pad the cache's slot axis to `size`
-            pad = ((0, 0), (0, 0), (0, size - cache[0].shape[2]), (0, 0), (0, 0))
-            return jnp.pad(cache[0], pad), jnp.pad(cache[1], pad)
-
+    def _prefill(self, params, images, prefix, lengths, temperature, rng, max_new, min_new):
+        """Encode the images and prefixes, choose token 0 of every row from the prefill's
+        logits; returns the rows' state and the KV cache (image + prefix slots)."""
+        b = prefix.shape[0]
+        logits, cache = self.model.apply(params, images, prefix, lengths, method=VLA.prefill)
         last = jnp.take_along_axis(prefix, jnp.maximum(lengths - 1, 0)[:, None], axis=1)[:, 0]
-        st = dict(out=jnp.full((b, max_new_tokens), self.eos_id, jnp.int32),
+        st = dict(out=jnp.full((b, max_new), self.eos_id, jnp.int32),
                   n_gen=jnp.zeros((b,), jnp.int32),
                   marker=(lengths > 0) & (last == self.marker_id),
                   n_act=jnp.zeros((b,), jnp.int32),
                   done=jnp.zeros((b,), bool),
                   codes=jnp.zeros((b, self.num_actions), jnp.int32))
-        st = self._select(logits, st, 0, temperature, rng, max_new_tokens, min_new_tokens)
+        return self._select(logits, st, 0, temperature, rng, max_new, min_new), cache
+
+    def _generate(self, params, images, prefix, lengths, rng, temperature, *, max_new_tokens, min_new_tokens):
+        params = self._cast(params)
+        b, lp = prefix.shape
+        p = self.num_image_tokens
+        ends = self.segments(max_new_tokens)
+        st, (k, v) = self._prefill(params, images, prefix, lengths, temperature, rng, max_new_tokens,
+                                   min_new_tokens)
         rows = jnp.arange(b)
 
         def body(carry):
@@ -194,7 +212,7 @@ class Decoder:
         # ends once `end` tokens exist fits in p + lp + end slots
         i, cache = jnp.int32(1), (k, v)
         for end in ends:
-            cache = grow(cache, p + lp + end)
+            cache = _grow(cache, p + lp + end)
 
             def cond(carry, end=end):
                 i, st, _ = carry
@@ -202,3 +220,9 @@ class Decoder:
 
             i, st, cache = jax.lax.while_loop(cond, body, (i, st, cache))
         return Decoded(tokens=st["out"], num_tokens=st["n_gen"], codes=st["codes"], steps=i - 1)
+
+
+def _grow(cache, size: int):
+    """Pad a KV cache's slot axis ([layers, B, S, K, D]) to `size`."""
+    pad = ((0, 0), (0, 0), (0, size - cache[0].shape[2]), (0, 0), (0, 0))
+    return jnp.pad(cache[0], pad), jnp.pad(cache[1], pad)

@@ -309,6 +309,35 @@ def cached_attention(q: jax.Array, k_new: jax.Array, v_new: jax.Array, k_cache: 
     return out.reshape(b, n, d).astype(q.dtype)
 
 
+def cached_attention_block(q: jax.Array, k_new: jax.Array, v_new: jax.Array, k_cache: jax.Array,
+                           v_cache: jax.Array, valid_len: jax.Array) -> jax.Array:
+    """`cached_attention` for T new tokens per row (speculative decoding's verify pass): the
+    T queries attend the cache slots s < valid_len[B] and, causally, the new tokens' own keys.
+
+    q[B,T,N,D], k_new/v_new[B,T,K,D], caches [B,S,K,D]. Softmax in float32. Returns [B,T,N,D].
+    """
+    b, t, n, d = q.shape
+    kh = k_new.shape[2]
+    g = n // kh
+    scale = 1.0 / math.sqrt(d)
+    qg = q.reshape(b, t, kh, g, d)
+    s_cache = jnp.einsum("btkgd,bskd->bkgts", qg, k_cache, preferred_element_type=jnp.float32) * scale
+    valid = jnp.arange(k_cache.shape[1])[None, :] < valid_len[:, None]  # [B,S]
+    s_cache = jnp.where(valid[:, None, None, None, :], s_cache, -jnp.inf)
+    s_new = jnp.einsum("btkgd,bukd->bkgtu", qg, k_new, preferred_element_type=jnp.float32) * scale
+    causal = jnp.arange(t)[:, None] >= jnp.arange(t)[None, :]  # [T,U]
+    s_new = jnp.where(causal, s_new, -jnp.inf)
+    m = jnp.maximum(jnp.max(s_cache, axis=-1), jnp.max(s_new, axis=-1))  # the diagonal keeps it finite
+    p_cache = jnp.exp(s_cache - m[..., None])
+    p_new = jnp.exp(s_new - m[..., None])
+    denom = jnp.sum(p_cache, axis=-1) + jnp.sum(p_new, axis=-1)
+    out = jnp.einsum("bkgts,bskd->bkgtd", p_cache.astype(v_cache.dtype), v_cache,
+                     preferred_element_type=jnp.float32)
+    out = out + jnp.einsum("bkgtu,bukd->bkgtd", p_new, v_new.astype(jnp.float32))
+    out = out / denom[..., None]
+    return jnp.transpose(out, (0, 3, 1, 2, 4)).reshape(b, t, n, d).astype(q.dtype)
+
+
 def tag(x: jax.Array, name: str) -> jax.Array:
     """Name an activation for the rematerialisation policies."""
     return checkpoint_name(x, name)

@@ -1,14 +1,17 @@
 """Decoder-only language model in the Qwen2 style: RMSNorm, rotary positions, grouped-query
 attention with q/k/v biases, SwiGLU MLP, optional tied embeddings; layers scanned.
 
-One entry point, `LM.__call__`, serves three modes that share the same parameters:
+One entry point, `LM.__call__`, serves four modes that share the same parameters:
 
 - ``train``: the whole sequence (optional prefix embeddings, e.g. image tokens, then text
   tokens) -> float32 logits at the text positions [B, L, V];
 - ``prefill``: the same forward pass, returning the logits of each row's last valid token
   [B, V] and every layer's keys/values [layers, B, T, K, D] for a KV cache;
 - ``decode``: one new token per row at per-row positions against a KV cache, returning
-  logits [B, V] and the new keys/values [layers, B, K, D] (the caller writes them).
+  logits [B, V] and the new keys/values [layers, B, K, D] (the caller writes them);
+- ``verify``: T new tokens per row at consecutive positions from a per-row start against a KV
+  cache (speculative decoding's check of drafted tokens), returning logits [B, T, V] and the
+  new keys/values [layers, B, T, K, D].
 
 Parameter names follow the Hugging Face Qwen2 layout (`self_attn.q_proj`, `mlp.gate_proj`,
 `input_layernorm`, ...) so `weights.py` maps a checkpoint onto them one to one.
@@ -25,9 +28,9 @@ import flax.linen as nn
 from ecot_jax.config import ModelConfig
 from ecot_jax.model.layers import (
     BATCH, EMBED, HEAD_DIM, HEADS, KV_HEADS, LENGTH, MLP, VOCAB, DenseGeneral, RMSNorm, apply_rope, embed_lookup,
-    cached_attention, constrain, full_attention, remat_policy, rope_cos_sin, tag, to_dtype)
+    cached_attention, cached_attention_block, constrain, full_attention, remat_policy, rope_cos_sin, tag, to_dtype)
 
-MODES = ("train", "prefill", "decode")
+MODES = ("train", "prefill", "decode", "verify")
 
 
 class Attention(nn.Module):
@@ -53,6 +56,10 @@ class Attention(nn.Module):
             k_cache, v_cache = cache
             out = cached_attention(q[:, 0], k[:, 0], v[:, 0], k_cache, v_cache, valid_len)[:, None]
             new_kv = (k[:, 0], v[:, 0])
+        elif self.mode == "verify":
+            k_cache, v_cache = cache
+            out = cached_attention_block(q, k, v, k_cache, v_cache, valid_len)
+            new_kv = (k, v)
         else:
             out = full_attention(q, k, v, kv_lengths, causal=True, implementation=cfg.attention)
             new_kv = (k, v) if self.mode == "prefill" else None
@@ -115,7 +122,8 @@ class LM(nn.Module):
                  positions: Optional[jax.Array] = None, cache: Any = None):
         """See the module docstring. `lengths[B]` = valid text tokens per row (right padding);
         in decode mode `tokens` is [B,1], `positions[B]` the token's absolute position (also
-        the number of valid cache slots) and `cache` = (k, v), each [layers, B, S, K, D]."""
+        the number of valid cache slots) and `cache` = (k, v), each [layers, B, S, K, D]; in
+        verify mode `tokens` is [B,T] and `positions[B]` the first one's position."""
         if mode not in MODES:
             raise ValueError(f"LM mode {mode!r}; valid: {MODES}")
         cfg = self.cfg
@@ -135,6 +143,9 @@ class LM(nn.Module):
         if mode == "decode":
             pos = positions.astype(jnp.int32)[:, None]  # [B,1]
             valid_len, kv_lengths = positions.astype(jnp.int32), None
+        elif mode == "verify":
+            pos = positions.astype(jnp.int32)[:, None] + jnp.arange(t, dtype=jnp.int32)[None, :]  # [B,T]
+            valid_len, kv_lengths = positions.astype(jnp.int32), None
         else:
             pos = jnp.arange(t, dtype=jnp.int32)[None, :]
             valid_len = None
@@ -143,7 +154,7 @@ class LM(nn.Module):
 
         layer_cls = _layer_class(cfg, mode)
         if cfg.scan_layers:
-            unroll = cfg.depth if (mode == "decode" and cfg.decode_unroll) else 1
+            unroll = cfg.depth if (mode in ("decode", "verify") and cfg.decode_unroll) else 1
             stack = nn.scan(layer_cls, variable_axes={"params": 0}, split_rngs={"params": True},
                             in_axes=(nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, 0),
                             length=cfg.depth, unroll=unroll,
@@ -159,7 +170,7 @@ class LM(nn.Module):
             kv = None if mode == "train" else jax.tree_util.tree_map(lambda *a: jnp.stack(a), *kvs)
 
         x = RMSNorm(cfg.norm_eps, dt, pdt, name="norm")(x)
-        if mode == "train":
+        if mode in ("train", "verify"):
             h = x[:, n_prefix:]
         elif mode == "prefill":
             last = n_prefix + (jnp.full((b,), t - n_prefix) if lengths is None else lengths) - 1

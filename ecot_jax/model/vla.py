@@ -72,6 +72,11 @@ class VLA(nn.Module):
         (logits f32[B, V], new keys/values [layers, B, K, D])."""
         return self.lm(tokens[:, None], mode="decode", positions=positions, cache=cache)
 
+    def verify_step(self, tokens: jax.Array, positions: jax.Array, cache: Any):
+        """T tokens per row (tokens i32[B, T]) at absolute positions `positions[B]` + 0..T-1
+        against the KV cache -> (logits f32[B, T, V], new keys/values [layers, B, T, K, D])."""
+        return self.lm(tokens, mode="verify", positions=positions, cache=cache)
+
 
 def _check_inputs(images, tokens, text_mask) -> None:
     if images.ndim != 4 or images.shape[-1] != 3:
