@@ -273,6 +273,9 @@ class EvalConfig:
     tasks: tuple[str, ...] = ()  # empty -> every task of the suite
     max_new_tokens: int = opt(400, ge=1)
     temperature: float = opt(0.0, ge=0)
+    # greedy reasoning: tokens drafted per verify pass from each env's previous decision
+    # (model/speculative.py; the output equals plain decoding's); 0 = off
+    speculate: int = opt(0, ge=0, le=64, why="one verify pass feeds speculate + 1 tokens")
     video: int = opt(0, ge=0)
 
 

@@ -102,6 +102,8 @@ def evaluate(cfg: Config, policy_kind: str = "checkpoint", checkpoint: Optional[
             raise UserError(f"{name}={v} must be >= {lo}" + (" (0 = a whole scene at once)" if "batch" in name else ""))
     if ev.temperature < 0:
         raise UserError(f"eval.temperature={ev.temperature} must be >= 0 (0 = greedy)")
+    if ev.speculate < 0:
+        raise UserError(f"eval.speculate={ev.speculate} must be >= 0 (0 = off; else drafted tokens per verify pass)")
     if ev.mode != "auto":
         recipes.parse_mode(ev.mode)  # a bad --mode is an error with every policy
     if policy_kind not in POLICIES:
@@ -281,7 +283,8 @@ class _Prewarm:
         try:
             ev = self.cfg.eval
             self.policy = CheckpointPolicy(self.ckpt, mode=None if ev.mode == "auto" else ev.mode,
-                                           max_new_tokens=ev.max_new_tokens, temperature=ev.temperature)
+                                           max_new_tokens=ev.max_new_tokens, temperature=ev.temperature,
+                                           speculate=ev.speculate)
             waves = [w for g in self.groups for w in wave_instructions(self.suite, g, ev.seeds, ev.batch)]
             self.shapes = warm_policy(self.policy, waves, self.stop)
         except Exception as e:  # the workers compile for themselves
@@ -414,7 +417,8 @@ def add_batch1_timing(out: str, cfg: Config, policy_kind: str = "checkpoint", po
             policy = NoopPolicy()
         elif policy is None:
             policy = CheckpointPolicy(results["checkpoint"], mode=results.get("mode"), step=results.get("step"),
-                                      max_new_tokens=cfg.eval.max_new_tokens, temperature=cfg.eval.temperature)
+                                      max_new_tokens=cfg.eval.max_new_tokens, temperature=cfg.eval.temperature,
+                                      speculate=cfg.eval.speculate)
         results["timing"].update(policy_timing(policy, cfg, load_sample(out)))
         results["timing"]["batch1_timing_s"] = time.perf_counter() - t0
     write_results(out, results)

@@ -124,3 +124,25 @@ def test_fallbacks_and_errors(setup, monkeypatch):
     assert spec(params, images, prefix, lengths, rng, MAX_NEW, 0.0, MIN_NEW) == "plain"
     assert spec(params, images, prefix, lengths, rng, MAX_NEW, 1.5, MIN_NEW, draft=ref) == "plain"
     assert calls == [0.0, 1.5]
+
+
+def test_policy_drafts_from_each_rows_previous_decision():
+    """CheckpointPolicy's reference per row: its previous decision under the same instruction
+    (another instruction, or a reset, gives none); None when no row has one (the plain loop)."""
+    from types import SimpleNamespace
+
+    from ecot_jax.eval.policy import CheckpointPolicy
+
+    pol = CheckpointPolicy.__new__(CheckpointPolicy)  # the drafting logic alone, no checkpoint
+    pol.text, pol.max_new, pol._history = SimpleNamespace(eos_id=EOS), 6, {}
+    assert pol._drafts(["a", "b"], 3) is None
+    pol._history = {0: ("a", np.array([7, 8, 9, 5, 40, 41, 42, 43]), 5), 1: ("old", np.array([9] * 8), 8)}
+    ref, counts = pol._drafts(["a", "b"], 3)
+    np.testing.assert_array_equal(counts, [5, 0, 0])
+    np.testing.assert_array_equal(ref[0], [7, 8, 9, 5, 40, EOS])
+    assert np.all(ref[1:] == EOS)
+    ref, counts = pol._drafts(["a", "b"], 2, draft=(np.array([[1, 2, 3], [4, 5, 6]]), np.array([2, 9])))
+    np.testing.assert_array_equal(counts, [2, 3])  # an explicit draft wins; counts clipped to its length
+    np.testing.assert_array_equal(ref[1, :3], [4, 5, 6])
+    pol.reset_history()
+    assert pol._drafts(["a", "b"], 3) is None

@@ -10,6 +10,15 @@ bandwidth.
     python tools/bench_decode.py --presets minivla --bandwidth 3.35e12 --out bench.json
     python tools/bench_decode.py --presets minivla --set model.vision=vit     # minivla's ViT-B/16 instead
 
+With `--speculate K`, batch-1 reasoning is also timed with speculative decoding
+(model/speculative.py: K drafted tokens verified per forward pass), drafted from the plain
+decode's own output (a perfect draft: what a decision that repeats its predecessor's reasoning
+gets), from that output with each token replaced at random with probability 1 - m for each m
+of `--draft-match`, and from nothing (every draft wrong: the verify pass's overhead); each row
+says whether its tokens equal the plain decode's and the tokens kept per verify pass.
+
+    python tools/bench_decode.py --presets tiny --speculate 4 --draft-match 1,0.8,0.5,0 --batches ""
+
 `minivla` is MiniVLA's fused backbone (DINOv2-L/14 reg4 + SigLIP so400m/14 at 224, Prismatic's
 projector, Qwen2.5-0.5B); `--set model.KEY=VALUE` changes any model key of the presets (e.g.
 model.dinov2.depth=3 for a reduced shape).
@@ -35,7 +44,7 @@ from ecot_jax.errors import UserError  # noqa: E402
 from ecot_jax.cli import main_wrapper  # noqa: E402
 from ecot_jax.config import MODEL_PRESETS, PRESETS, load_config  # noqa: E402
 from ecot_jax.fsutil import atomic_write_json  # noqa: E402
-from ecot_jax.model import Decoder, init_params, param_breakdown  # noqa: E402
+from ecot_jax.model import Decoder, SpeculativeDecoder, init_params, param_breakdown  # noqa: E402
 from ecot_jax.model.layers import to_dtype  # noqa: E402
 
 
@@ -113,6 +122,9 @@ def bench_preset(name: str, args) -> list[dict]:
 
     run("direct", 1, 0)
     run("reason", 1, args.reasoning_tokens)
+    if args.speculate:
+        rows.extend(bench_speculative(name, args, cfg, vocab, image, params, (action_base, num_codes, marker, eos),
+                                      all_bytes, lm_bytes, rng))
     for n in args.thinking:
         run("think", 1, n)
     for b in args.batches:
@@ -120,6 +132,50 @@ def bench_preset(name: str, args) -> list[dict]:
         if args.batched_reasoning:
             for d in decs.values():
                 run("reason", b, args.reasoning_tokens, d)
+    return rows
+
+
+def bench_speculative(name, args, cfg, vocab, image, params, ids, all_bytes, lm_bytes, rng) -> list[dict]:
+    """Batch-1 reasoning, plain and speculative (`--speculate`) on the same input: drafts with
+    each `--draft-match` fraction of the plain output's tokens kept (1: the output itself)."""
+    action_base, num_codes, marker, eos = ids
+    k = args.speculate
+    seg = args.kv_segment[0]
+    plain = Decoder(cfg, vocab, image, action_base, num_codes, marker, eos, kv_segment=seg)
+    spec = SpeculativeDecoder(cfg, vocab, image, action_base, num_codes, marker, eos, kv_segment=seg, speculate=k)
+    n = args.reasoning_tokens
+    prefix = jnp.asarray(rng.integers(0, action_base - 8, (1, args.prompt_len)).astype(np.int32))
+    lengths = jnp.full((1,), args.prompt_len, jnp.int32)
+    images = jnp.asarray(rng.integers(0, 256, (1, image, image, 3)).astype(np.uint8))
+    key = jax.random.PRNGKey(1)
+    ref = jax.tree_util.tree_map(np.asarray, plain(params, images, prefix, lengths, key, n + 8, 0.0, n))
+    sec = _time(lambda: plain(params, images, prefix, lengths, key, n + 8, 0.0, n), args.repeats)
+    generated = int(ref.num_tokens[0])
+    rows = [dict(preset=name, mode="reason", speculate=0, draft_match=None, batch=1, generated=generated,
+                 latency_ms=sec * 1e3, decisions_per_s=1.0 / sec, ms_per_token=sec * 1e3 / generated,
+                 tokens_per_pass=1.0, identical=True, floor_ms=(all_bytes + (generated - 1) * lm_bytes) / args.bandwidth * 1e3,
+                 kv_segment=seg, sets=list(args.set))]
+    print(f"{name:<8} reason plain    B=1 gen={generated:<4} {sec * 1e3:9.2f} ms ({1 / sec:7.1f} dec/s, "
+          f"{sec * 1e3 / generated:.3f} ms/tok)", flush=True)
+    for m in args.draft_match:
+        draft = ref.tokens.copy()
+        wrong = rng.random(draft.shape) >= m
+        draft[wrong] = (draft[wrong] + 1 + rng.integers(0, vocab - 1, int(wrong.sum()))) % vocab  # another id
+        fn = lambda d=draft: spec(params, images, prefix, lengths, key, n + 8, 0.0, n, draft=d)  # noqa: E731
+        t0 = time.perf_counter()
+        out = jax.tree_util.tree_map(np.asarray, jax.block_until_ready(fn()))
+        first = time.perf_counter() - t0
+        s = _time(fn, args.repeats)
+        same = bool(np.array_equal(out.tokens, ref.tokens) and np.array_equal(out.codes, ref.codes))
+        per_pass = (generated - 1) / max(int(out.steps), 1)
+        row = dict(preset=name, mode="reason", speculate=k, draft_match=m, batch=1, generated=generated,
+                   latency_ms=s * 1e3, decisions_per_s=1.0 / s, ms_per_token=s * 1e3 / generated,
+                   verify_passes=int(out.steps), tokens_per_pass=per_pass, identical=same,
+                   speedup=sec / s, compile_s=first - s, kv_segment=seg, sets=list(args.set))
+        rows.append(row)
+        print(f"{name:<8} reason spec k={k} match={m:<4} gen={generated:<4} {s * 1e3:9.2f} ms ({1 / s:7.1f} dec/s, "
+              f"{s * 1e3 / generated:.3f} ms/tok) {per_pass:.2f} tok/pass over {int(out.steps)} passes, "
+              f"x{sec / s:.2f} vs plain, identical={same}  [compile {first - s:.1f}s]", flush=True)
     return rows
 
 
@@ -142,6 +198,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--set", action="append", default=[], metavar="model.KEY=VALUE",
                    help="a model key of every preset, e.g. model.vision=vit (repeatable)")
+    p.add_argument("--speculate", type=int, default=0,
+                   help="also time batch-1 reasoning with speculative decoding of K drafted tokens per pass")
+    p.add_argument("--draft-match", default="1,0.8,0",
+                   help="with --speculate: fractions of the plain output's tokens the drafts keep (comma-separated)")
     p.add_argument("--out", default=None, help="JSON file for the rows")
     args = p.parse_args(argv)
     presets = [x for x in args.presets.split(",") if x]
@@ -154,6 +214,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     args.thinking = _ints(args.thinking, "thinking") if args.thinking else []
     args.batches = _ints(args.batches, "batches") if args.batches else []
     args.kv_segment = _ints(args.kv_segment, "kv-segment", minimum=0)
+    try:
+        args.draft_match = [float(x) for x in args.draft_match.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--draft-match must be comma-separated fractions, got {args.draft_match!r}") from None
+    if args.speculate < 0 or not all(0 <= m <= 1 for m in args.draft_match):
+        raise UserError("--speculate must be >= 0 and --draft-match values in [0, 1]")
     if not args.kv_segment:
         raise UserError("--kv-segment needs at least one value (0: the whole cache)")
     if args.reasoning_tokens <= 0 or args.prompt_len <= 0 or args.repeats <= 0 or args.bandwidth <= 0:

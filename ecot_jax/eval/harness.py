@@ -103,6 +103,8 @@ def run_episodes(runner: SceneRunner, policy, task_idx: np.ndarray, seeds: np.nd
     rng = jax.random.PRNGKey(rng_seed)
     sample = None  # (the first image [1, H, W, 3], its instruction): what batch-1 timing decides on
     carry = policy.start(runner, state) if uses_state else None
+    if hasattr(policy, "reset_history"):  # new episodes: no previous decisions to draft from
+        policy.reset_history()
     while t < sim_cfg.max_steps:
         if uses_state:  # the experts read the state; a frame at each decision (the closed loop's: every 10 steps)
             if video and t % max(chunk, EXPERT_FRAME_EVERY) == 0:

@@ -31,6 +31,7 @@ from ecot_jax.config import Config, MeshConfig
 from ecot_jax.data.store import open_dataset
 from ecot_jax.errors import UserError
 from ecot_jax.model.decode import Decoder
+from ecot_jax.model.speculative import SpeculativeDecoder
 from ecot_jax.model.vla import VLA
 from ecot_jax.parallel import make_mesh
 from ecot_jax.runs import checkpoint_steps, load_run, restore_newest_params, restore_params, split_checkpoint
@@ -137,7 +138,7 @@ class CheckpointPolicy:
     uses_state = False
 
     def __init__(self, ckpt_dir: str, mode: Optional[str] = None, max_new_tokens: int = 400,
-                 temperature: float = 0.0, step: Optional[int] = None):
+                 temperature: float = 0.0, step: Optional[int] = None, speculate: int = 0):
         run_dir, path_step = split_checkpoint(ckpt_dir)
         step = path_step if step is None else step
         self.run = load_run(run_dir, f"--checkpoint {ckpt_dir}")
@@ -155,12 +156,23 @@ class CheckpointPolicy:
         self.model = VLA(spec.model, vocab_size=vocab, image_size=spec.image_size)
         self.run_dir = self.run.run_dir
         self._ckpt_arg = ckpt_dir
-        self.decoder = Decoder(spec.model, vocab, spec.image_size, action_base=int(self.text.action_ids[0]),
+        if speculate < 0:
+            raise UserError(f"eval.speculate={speculate} must be >= 0 (0 = off)")
+        # speculative decoding (model/speculative.py) drafts each row's reasoning from its
+        # previous decision's: greedy reasoning only, where its output equals plain decoding's
+        self.speculate = int(speculate) if (self.mode == "reason" and temperature == 0) else 0
+        if speculate and not self.speculate:
+            log.info("eval.speculate=%d is ignored: it drafts greedy reasoning only (mode %s, temperature %g)",
+                     speculate, self.mode, temperature)
+        dec_cls, extra = (SpeculativeDecoder, dict(speculate=self.speculate)) if self.speculate else (Decoder, {})
+        self.decoder = dec_cls(spec.model, vocab, spec.image_size, action_base=int(self.text.action_ids[0]),
                                num_codes=len(self.text.action_ids), marker_id=self.text.action_marker_id,
                                eos_id=self.text.eos_id,
                                # never generated: filler, padding, bos, and the vocabulary's padding rows
                                banned_ids=[self.text.think_id, self.text.pad_id, self.text.bos_id]
-                               + list(range(self.text.vocab_size, vocab)))
+                               + list(range(self.text.vocab_size, vocab)), **extra)
+        # with speculation: row -> (instruction, the row's last generated tokens, their count)
+        self._history: dict[int, tuple[str, np.ndarray, int]] = {}
         self.image_size = spec.image_size
         self._prefix_cache: dict[str, np.ndarray] = {}
         self._decode_actions = jax.jit(self.codec.decode)
@@ -206,7 +218,32 @@ class CheckpointPolicy:
         longest = max(len(self.prefix(s)) for s in instructions)
         return bp, int(2 ** math.ceil(math.log2(max(longest, 8))))
 
-    def __call__(self, images, instructions, rng) -> PolicyOutput:
+    def reset_history(self) -> None:
+        """Forget the rows' previous decisions (the drafts of speculative decoding): the
+        harness calls it when a wave of new episodes starts."""
+        self._history = {}
+
+    def _drafts(self, instructions, bp: int, draft=None):
+        """(tokens [bp, max_new], counts [bp]) to draft from, or None when no row has any:
+        `draft` (generated tokens and counts, e.g. a previous output's info) if given, else
+        each row's previous decision if it had the same instruction."""
+        ref = np.full((bp, self.max_new), self.text.eos_id, np.int32)
+        counts = np.zeros((bp,), np.int32)
+        for i, instr in enumerate(instructions):
+            if draft is not None:
+                toks, n = np.asarray(draft[0])[i], int(np.asarray(draft[1])[i])
+            elif i in self._history and self._history[i][0] == instr:
+                toks, n = self._history[i][1], self._history[i][2]
+            else:
+                continue
+            n = min(n, self.max_new, toks.shape[0])
+            ref[i, :n], counts[i] = toks[:n], n
+        return (ref, counts) if counts.any() else None
+
+    def __call__(self, images, instructions, rng, draft=None) -> PolicyOutput:
+        """Actions for a batch of images and instructions. With `speculate`, reasoning is
+        drafted from each row's previous decision (or from `draft`: (tokens [B, R], counts
+        [B]), as in a previous output's info["generated"] and info["tokens"])."""
         b = len(instructions)
         # the padding rows repeat the first one and are dropped from the outputs
         bp, plen = self.call_shape(instructions)
@@ -220,10 +257,19 @@ class CheckpointPolicy:
             images = jnp.asarray(images)
             images = jnp.concatenate([images, jnp.repeat(images[:1], bp - b, axis=0)])
         max_new = self.max_new if self.mode == "reason" else 8
+        extra = {}
+        if self.speculate:
+            refs = self._drafts(instructions, bp, draft)
+            if refs is not None:  # else the plain loop: nothing to draft from (a first decision)
+                extra = dict(draft=refs[0], draft_lengths=refs[1])
         out = self.decoder(self.params, images, toks, lengths, rng, max_new_tokens=max_new,
-                           temperature=self.temperature)
+                           temperature=self.temperature, **extra)
         actions = np.asarray(self._decode_actions(out.codes))[:b]
         info = {"tokens": np.asarray(out.num_tokens)[:b], "generated": out.tokens[:b]}
+        if self.speculate:
+            gen = np.asarray(out.tokens)
+            self._history = {i: (instructions[i], gen[i], int(info["tokens"][i])) for i in range(b)}
+            info["verify_steps"] = int(out.steps) if extra else 0  # 0: the plain loop ran
         return PolicyOutput(actions, info)
 
     def texts(self, generated, counts) -> list[str]:
@@ -249,8 +295,12 @@ def warm_policy(policy, waves: list[list[str]], stop=None, threads: int = 4) -> 
         shape, ws = item
         if stop is not None and stop.is_set():
             return None
-        out = policy(np.zeros((len(ws[0]), s, s, 3), np.uint8), ws[0], jax.random.PRNGKey(0))
+        blank = np.zeros((len(ws[0]), s, s, 3), np.uint8)
+        out = policy(blank, ws[0], jax.random.PRNGKey(0))
         jax.block_until_ready(out.actions)
+        if getattr(policy, "speculate", 0):  # later decisions run the speculative program
+            out = policy(blank, ws[0], jax.random.PRNGKey(0), draft=(out.info["generated"], out.info["tokens"]))
+            jax.block_until_ready(out.actions)
         return shape
 
     items = sorted(by_shape.items(), key=lambda kv: -len(kv[1]))
@@ -266,18 +316,35 @@ def policy_timing(policy, cfg: Config, sample=None, repeats: int = 5) -> dict:
         s = cfg.sim.image_size
         sample = (np.zeros((1, s, s, 3), np.uint8), "pick up the black bowl and place it on the plate")
     img, instr = np.asarray(sample[0]), [sample[1]]
-    policy(img, instr, jax.random.PRNGKey(0))  # compile
+    reset = getattr(policy, "reset_history", lambda: None)  # speculation: time a first decision
+    reset()
+    first = policy(img, instr, jax.random.PRNGKey(0))  # compile
     times, tokens = [], []
     for i in range(repeats):
+        reset()
         t0 = time.perf_counter()
         o = policy(img, instr, jax.random.PRNGKey(i))
         jax.block_until_ready(o.actions)
         times.append(time.perf_counter() - t0)
         tokens.append(int(np.asarray(o.info.get("tokens", [0]))[0]) if o.info else 0)
     lat = float(np.median(times))
-    return {"decision_latency_batch1_s": lat, "decision_hz_batch1": 1.0 / lat,
-            "control_hz_batch1": policy.chunk / lat, "actions_per_decision": policy.chunk,
-            "generated_tokens_batch1": float(np.mean(tokens))}
+    out = {"decision_latency_batch1_s": lat, "decision_hz_batch1": 1.0 / lat,
+           "control_hz_batch1": policy.chunk / lat, "actions_per_decision": policy.chunk,
+           "generated_tokens_batch1": float(np.mean(tokens))}
+    if getattr(policy, "speculate", 0):
+        # the same input again, drafted from its own previous output: a perfect draft, so the
+        # speculative program's best case (a rollout's decisions repeat less than this)
+        draft = (first.info["generated"], first.info["tokens"])
+        jax.block_until_ready(policy(img, instr, jax.random.PRNGKey(0), draft=draft).actions)  # compile
+        spec = []
+        for i in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(policy(img, instr, jax.random.PRNGKey(i), draft=draft).actions)
+            spec.append(time.perf_counter() - t0)
+        out["decision_latency_batch1_perfect_draft_s"] = float(np.median(spec))
+        out["speculate"] = policy.speculate
+        reset()
+    return out
 
 
 def make_policy(kind: str, cfg: Config, checkpoint: Optional[str] = None):
@@ -287,7 +354,8 @@ def make_policy(kind: str, cfg: Config, checkpoint: Optional[str] = None):
     ev = cfg.eval
     if kind == "checkpoint":
         return CheckpointPolicy(checkpoint, mode=None if ev.mode == "auto" else ev.mode,
-                                max_new_tokens=ev.max_new_tokens, temperature=ev.temperature)
+                                max_new_tokens=ev.max_new_tokens, temperature=ev.temperature,
+                                speculate=ev.speculate)
     if kind == "noop":
         return NoopPolicy()
     if kind == "expert":
