@@ -140,6 +140,31 @@ def test_reasoning_mode_generates_parsable_reasoning(ecot_ckpt):
     assert parsed >= 3, texts
 
 
+def test_speculative_policy_matches_plain(ecot_ckpt):
+    """eval.speculate: a decision drafted from the env's previous one decodes the same tokens
+    and actions as the plain policy, in fewer verify passes than tokens; a first decision (or
+    one after reset_history) runs the plain loop."""
+    import jax
+
+    from ecot_jax.data.store import open_dataset
+    from ecot_jax.eval.policy import CheckpointPolicy
+
+    run, data = ecot_ckpt
+    ds = open_dataset(data)
+    plain = CheckpointPolicy(run, mode="reason", max_new_tokens=384)
+    spec = CheckpointPolicy(run, mode="reason", max_new_tokens=384, speculate=4)
+    assert CheckpointPolicy(run, mode="direct", speculate=4).speculate == 0  # reasoning only
+    instr = [ds.step(i)["instruction"] for i in (0, 40)]
+    for idx in ([0, 40], [1, 41]):  # consecutive steps of the same episodes
+        imgs = np.stack([ds.step(i)["image"] for i in idx])
+        a, b = (p(imgs, instr, jax.random.PRNGKey(0)) for p in (plain, spec))
+        np.testing.assert_array_equal(np.asarray(a.info["generated"]), np.asarray(b.info["generated"]))
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert 0 < b.info["verify_steps"] < int(np.max(b.info["tokens"])) - 1
+    spec.reset_history()
+    assert spec(imgs, instr, jax.random.PRNGKey(0)).info["verify_steps"] == 0
+
+
 def test_checkpoint_path_may_name_a_step(ecot_ckpt):
     from ecot_jax.errors import UserError
     from ecot_jax.eval.policy import CheckpointPolicy

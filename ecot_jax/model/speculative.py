@@ -6,8 +6,10 @@ without a draft model: `SpeculativeDecoder` takes a reference sequence per row (
 row's previous generated tokens) and, at every loop step,
 
 1. drafts `speculate` = k tokens: it looks up the row's last `ngram` generated tokens in the
-   reference (the occurrence nearest to where the last lookup pointed) and copies the k
-   tokens that follow there; without a match, the tokens at the same offset as the last match;
+   reference and copies the k tokens that follow there, taking the occurrence nearest to
+   where the last draft ended, among those after the last rejected draft token if any (else
+   repetitive text keeps proposing the token just rejected); without a match, the tokens at
+   the same offset as the last draft's;
 2. feeds the last generated token and the k drafted ones in ONE forward pass over the KV
    cache (`VLA.verify_step`: k + 1 queries at consecutive positions, causal among themselves);
 3. chooses, position by position, the token plain greedy decoding would choose there under
@@ -82,10 +84,11 @@ class SpeculativeDecoder(Decoder):
         return super().compiled_count() + self._spec_jit._cache_size()
 
     # -- internals -------------------------------------------------------------------------
-    def _draft(self, out, n, ref, ref_len, shift):
+    def _draft(self, out, n, ref, ref_len, shift, rejected):
         """The next k tokens of every row: out [B, max_new] generated so far (n [B] of them),
         ref [B, R] the reference (ref_len [B] valid), shift [B] = reference index - generated
-        index of the last lookup. Returns (draft [B, k], new shift)."""
+        index of the last draft, rejected [B] = reference index of the last rejected draft
+        token (-1: none). Returns (draft [B, k], its reference index [B])."""
         k, g = self.speculate, self.ngram
         b, r = ref.shape
         rows = jnp.arange(b)[:, None]
@@ -93,19 +96,21 @@ class SpeculativeDecoder(Decoder):
         # match[b, q]: the g reference tokens before index q equal the last g generated ones
         padded = jnp.concatenate([jnp.full((b, g), -1, jnp.int32), jnp.where(
             jnp.arange(r)[None, :] < ref_len[:, None], ref, -1)], axis=1)  # [B, g + R]
-        q = jnp.arange(r + 1)
+        q = jnp.arange(r + 1)[None, :]
         match = jnp.ones((b, r + 1), bool)
         for t in range(g):
             match = match & (padded[:, t:t + r + 1] == key[:, t:t + 1])
         match = match & (n[:, None] >= g)
-        target = n + shift
-        dist = jnp.where(match, jnp.abs(q[None, :] - target[:, None]), r + 2 + jnp.abs(n)[:, None])
+        target = (n + shift)[:, None]
+        far = 2 * (r + 2)  # behind the last rejection: only when nothing after it matches
+        dist = jnp.abs(q - target) + jnp.where(q > rejected[:, None], 0, far)
+        dist = jnp.where(match, dist, 2 * far)
         best = jnp.argmin(dist, axis=1).astype(jnp.int32)
-        start = jnp.where(jnp.any(match, axis=1), best, jnp.clip(target, 0, r))
+        start = jnp.where(jnp.any(match, axis=1), best, jnp.clip(target[:, 0], 0, r))
         idx = start[:, None] + jnp.arange(k)[None, :]
         tokens = ref[rows, jnp.clip(idx, 0, r - 1)]
         tokens = jnp.where(idx < ref_len[:, None], jnp.clip(tokens, 0, self.vocab_size - 1), self.eos_id)
-        return tokens, start - n
+        return tokens, start
 
     def _speculate(self, params, images, prefix, lengths, rng, ref, ref_len, *, max_new_tokens, min_new_tokens):
         params = self._cast(params)
@@ -117,16 +122,17 @@ class SpeculativeDecoder(Decoder):
         offsets = jnp.arange(k + 1)
 
         def body(carry):
-            steps, st, shift, cache = carry
+            steps, st, shift, rejected, cache = carry
             n = st["n_gen"]  # tokens generated; the last one, st["token"], is fed first
-            draft, shift = self._draft(st["out"], n, ref, ref_len, shift)
+            draft, at = self._draft(st["out"], n, ref, ref_len, shift, rejected)
             start = p + lengths + n - 1
             feed = jnp.concatenate([st["token"][:, None], draft], axis=1)  # [B, k + 1]
             logits, (k_new, v_new) = self.model.apply(params, feed, start, cache, method=VLA.verify_step)
             slots = start[:, None] + offsets[None, :]
             cache = (cache[0].at[:, rows[:, None], slots].set(k_new.astype(cache[0].dtype), mode="drop"),
                      cache[1].at[:, rows[:, None], slots].set(v_new.astype(cache[1].dtype), mode="drop"))
-            live = ~st["done"]
+            live = started = ~st["done"]
+            accepted = jnp.zeros_like(n)
             for j in range(k + 1):  # token n + j, valid while the draft so far was accepted
                 masked = self._masked(logits[:, j], st, n + j, min_new_tokens)
                 token = jnp.argmax(masked, axis=-1).astype(jnp.int32)
@@ -135,10 +141,14 @@ class SpeculativeDecoder(Decoder):
                     lambda a, c: jnp.where(live.reshape((-1,) + (1,) * (a.ndim - 1)), a, c), new, st)
                 if j < k:
                     live = live & (new["token"] == draft[:, j])
-            return steps + 1, st, shift, cache
+                    accepted = accepted + live.astype(jnp.int32)
+            rejected = jnp.where(started & ~live, at + accepted, rejected)
+            # the reference pointer moves past the tokens kept (a rejected one counts as replaced)
+            shift = jnp.where(started, at - n, shift)
+            return steps + 1, st, shift, rejected, cache
 
         # a step feeds slots up to p + len + n - 1 + k: with n <= end, p + lp + end + k slots
-        steps, shift = jnp.int32(0), jnp.zeros((b,), jnp.int32)
+        steps, shift, rejected = jnp.int32(0), jnp.zeros((b,), jnp.int32), jnp.full((b,), -1, jnp.int32)
         for end in self.segments(max_new_tokens):
             cache = _grow(cache, p + lp + end + k)
 
@@ -146,5 +156,5 @@ class SpeculativeDecoder(Decoder):
                 st = carry[1]
                 return ~jnp.all(st["done"]) & jnp.all(st["done"] | (st["n_gen"] <= end))
 
-            steps, st, shift, cache = jax.lax.while_loop(cond, body, (steps, st, shift, cache))
+            steps, st, shift, rejected, cache = jax.lax.while_loop(cond, body, (steps, st, shift, rejected, cache))
         return Decoded(tokens=st["out"], num_tokens=st["n_gen"], codes=st["codes"], steps=steps)
