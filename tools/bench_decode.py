@@ -153,8 +153,8 @@ def bench_speculative(name, args, cfg, vocab, image, params, ids, all_bytes, lm_
     generated = int(ref.num_tokens[0])
     rows = [dict(preset=name, mode="reason", speculate=0, draft_match=None, batch=1, generated=generated,
                  latency_ms=sec * 1e3, decisions_per_s=1.0 / sec, ms_per_token=sec * 1e3 / generated,
-                 tokens_per_pass=1.0, identical=True, floor_ms=(all_bytes + (generated - 1) * lm_bytes) / args.bandwidth * 1e3,
-                 kv_segment=seg, sets=list(args.set))]
+                 tokens_per_pass=1.0, identical=True, kv_segment=seg, sets=list(args.set),
+                 floor_ms=(all_bytes + (generated - 1) * lm_bytes) / args.bandwidth * 1e3)]
     print(f"{name:<8} reason plain    B=1 gen={generated:<4} {sec * 1e3:9.2f} ms ({1 / sec:7.1f} dec/s, "
           f"{sec * 1e3 / generated:.3f} ms/tok)", flush=True)
     for m in args.draft_match:
