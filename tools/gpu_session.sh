@@ -120,8 +120,8 @@ stage_decodecb() {
   local b="python3 tools/bench_decode.py --presets minivla --thinking '' --batches 1 --reasoning-tokens 300 --repeats 3"
   run decodecb "${T_DECODECB:-300}" bash -c "echo '## default'; $b --out $OUT/decodecb/default.json; \
     echo '## cb'; XLA_FLAGS='$CB' $b --out $OUT/decodecb/cb.json; \
-    echo '## speculative, k=4 (perfect and 80% drafts)'; $b --speculate 4 --out $OUT/decodecb/spec4.json; \
-    $b --speculate 4 --draft-match 0.8 --out $OUT/decodecb/spec4_m08.json"
+    echo '## speculative, k=4 (drafts 100%, 80%, 0% right)'; $b --speculate 4 --draft-match 1,0.8,0 \
+    --out $OUT/decodecb/spec4.json"
 }
 # sequence packing (issue 34) on the card: packed against unpacked rows, `small` at batch 64 (the
 # study's shape) and `minivla` at batch 32, padding, samples/s and tokens/s per recipe
