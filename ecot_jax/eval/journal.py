@@ -36,7 +36,10 @@ def journal_key(cfg: Config, results: dict, wanted) -> dict:
             "tasks": sorted(wanted), "batch": int(ev.batch),
             "max_new_tokens": int(ev.max_new_tokens), "temperature": float(ev.temperature),
             "rng_seed": int(cfg.train.seed), "sim": json.loads(json.dumps(dataclasses.asdict(cfg.sim))),
-            **{k: results[k] for k in ("action_tokenizer", "tokenizer_source") if k in results}}
+            **{k: results[k] for k in ("action_tokenizer", "tokenizer_source") if k in results},
+            # speculative decoding keeps greedy's tokens up to float rounding: a key of its own, named
+            # only when on, so that the journals of plain evaluations keep their key
+            **({"speculate": int(ev.speculate)} if getattr(ev, "speculate", 0) else {})}
 
 
 class WaveJournal:
