@@ -650,6 +650,8 @@ def run_references(plan: dict, out: str, evaluate_missing: bool = True) -> dict[
             if plan["eval"].get("reference_seeds"):
                 ecfg = apply_override(ecfg, f"eval.seeds={plan['eval']['reference_seeds']}")
             stale = os.path.exists(res_file) and _stale_eval(res_file, ecfg, plan)
+            # the experts decode nothing: their results record no mode
+            stale = stale and "; ".join(d for d in stale.split("; ") if not d.startswith("mode "))
             if evaluate_missing and (stale or not os.path.exists(res_file)):
                 evaluate(ecfg, policy_kind=pol, out=d, progress=False, batch1_timing=False, resume="auto")
         if os.path.exists(res_file):

@@ -201,3 +201,27 @@ def test_study_cpu_slice(tmp_path, capsys):
     assert main([str(exp), "--only", "vla", "scaffold", "--out", str(out)]) == 0  # all done: nothing again
     assert before == {p: p.stat().st_mtime for p in out.rglob("results.json")}
     capsys.readouterr()
+
+    # Another machine: what the device snapshot brings back (tools/gpu_pack.sh: no checkpoints,
+    # no arrays), merged by tools/gpu_carry.py, put back at the same path. vla's evaluation was
+    # cut off there after two of its waves: its run is trained again (no checkpoint came back)
+    # and the evaluation resumes from the journal, to the same results.
+    snap, state = tmp_path / "snap.tgz", tmp_path / "carried.tgz"
+    subprocess.run(["bash", "-c", f'. "{ROOT}/tools/gpu_pack.sh" && pack_results "{tmp_path}" "{snap}"'], check=True)
+    subprocess.run([sys.executable, os.path.join(ROOT, "tools", "gpu_carry.py"), str(state), str(snap)], check=True,
+                   capture_output=True)
+    done = json.loads((out / "runs" / "vla" / "eval_direct" / "results.json").read_text())
+    os.rename(out, tmp_path / "first_machine")
+    with tarfile.open(state) as t:
+        t.extractall(tmp_path / "carried", filter="data")
+    os.rename(tmp_path / "carried" / "sweep_runs", out)
+    assert not (out / "runs" / "vla" / "checkpoints").exists()
+    ev = out / "runs" / "vla" / "eval_direct"
+    os.remove(ev / "results.json")
+    os.remove(out / "runs" / "vla" / "sweep_record.json")
+    journal = (ev / "progress.jsonl").read_text().splitlines()
+    (ev / "progress.jsonl").write_text("\n".join(journal[:3]) + "\n")  # the key and two waves
+    assert main([str(exp), "--only", "vla", "scaffold", "--out", str(out)]) == 0
+    again = json.loads((ev / "results.json").read_text())
+    assert again["splits"] == done["splits"] and again["timing"]["resumed_episodes"] == 2
+    assert (out / "runs" / "vla" / "train_summary.earlier.json").exists()
