@@ -24,6 +24,14 @@ from ecot_jax.errors import ConfigError
 from ecot_jax.typed import coerce, deep_merge, field_type, from_plain, hints, nearest_hint, set_path, to_plain
 
 SPLITS = ("standard", "perturb", "perturb_distractors")  # the suites' initial-state splits (sim.tasks)
+SPLIT_LABELS = {"perturb_distractors": "perturb + distractors"}  # the paper's names, where they differ
+RENAMED_SPLITS = {"distractors": "perturb_distractors"}  # earlier names, for the error message
+
+
+def renamed_split_hint(name: str) -> str:
+    """' (`old` is now `new` ...)' for a split's earlier name, else ''."""
+    new = RENAMED_SPLITS.get(name)
+    return f" (`{name}` is now `{new}`: the paper's {SPLIT_LABELS.get(new, new)})" if new else ""
 # the names some keys take (model.layers maps them to dtypes and jax.checkpoint policies)
 DTYPE_NAMES = ("float32", "bfloat16", "float16")
 REMAT_POLICIES = ("none", "full", "save_dots", "save_dots_attn", "save_attn_out")
@@ -525,8 +533,7 @@ def parse_splits(value: str, key: str = "eval.split") -> tuple[str, ...]:
     out: list[str] = []
     for n in [s for p in names for s in (SPLITS if p == "all" else (p,))]:
         if n not in SPLITS:
-            hint = (" (`distractors` is now `perturb_distractors`: the paper's perturb + distractors)"
-                    if n == "distractors" else nearest_hint(n, SPLITS + ("all",)))
+            hint = renamed_split_hint(n) or nearest_hint(n, SPLITS + ("all",))
             raise ConfigError(f"{key}={value!r}: {n!r} is not a split; valid: {', '.join(SPLITS)}, all, or a "
                               "comma-separated list such as standard,perturb" + hint)
         if n not in out:

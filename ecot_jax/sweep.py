@@ -284,6 +284,11 @@ def _eval_cfg(cfg: Config, plan: dict, mode: str) -> Config:
     return cfg
 
 
+def eval_dir_of(run_dir: str, mode: str) -> str:
+    """Where a run's evaluation in `mode` lives: RUN/eval_MODE (`:` as `_`, e.g. eval_thinking_100)."""
+    return os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
+
+
 def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_timing: bool = True) -> dict | None:
     """Train (or resume) one run, then evaluate each of its modes; skips finished parts.
 
@@ -308,8 +313,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
             raise UserError(f"{plan['path']}: run {run['name']}: {run_dir} holds a run trained with other "
                             f"settings than the file's ({e.diffs}); delete {run_dir} to train it again, or "
                             f"use another --out") from None
-    evals_left = [m for m in run["modes"]
-                  if not os.path.exists(os.path.join(run_dir, "eval_" + m.replace(":", "_"), "results.json"))]
+    evals_left = [m for m in run["modes"] if not os.path.exists(os.path.join(eval_dir_of(run_dir, m), "results.json"))]
     if os.path.exists(summary_file) and not train_only and evals_left and \
             not os.path.isdir(os.path.join(run_dir, "checkpoints")):
         # carried from another machine (tools/gpu_carry.sh) without its checkpoint, with modes left to
@@ -335,7 +339,7 @@ def run_one(plan: dict, run: dict, out: str, train_only: bool = False, batch1_ti
     t_eval = time.time()
     evals = {}
     for mode in run["modes"]:
-        eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
+        eval_dir = eval_dir_of(run_dir, mode)
         res_file = os.path.join(eval_dir, "results.json")
         ecfg = _eval_cfg(cfg, plan, mode)
         stale = os.path.exists(res_file) and _stale_eval(res_file, ecfg, plan)
@@ -376,7 +380,7 @@ def retime_runs(plan: dict, out: str) -> int:
             record = json.load(f)
         changed = False
         for mode in run["modes"]:
-            eval_dir = os.path.join(run_dir, "eval_" + mode.replace(":", "_"))
+            eval_dir = eval_dir_of(run_dir, mode)
             timing = record.get("evals", {}).get(mode, {}).get("timing", {})
             if "decision_latency_batch1_s" in timing or not os.path.exists(os.path.join(eval_dir, "results.json")):
                 continue
@@ -396,7 +400,8 @@ def _stale_eval(res_file: str, ecfg: Config, plan: dict) -> str:
         res = json.load(f)
     want = {"suite": ecfg.sim.suite, "mode": ecfg.eval.mode, "seeds": ecfg.eval.seeds,
             "seed_start": ecfg.eval.seed_start}
-    diff = [f"{k} {res.get(k)!r} -> {v!r}" for k, v in want.items() if k in res and res.get(k) != v]
+    # a setting the results do not record (None: an expert's mode) cannot differ
+    diff = [f"{k} {res[k]!r} -> {v!r}" for k, v in want.items() if res.get(k) is not None and res[k] != v]
     if set(res.get("splits", {})) != set(plan["splits"]):
         diff.append(f"splits {sorted(res.get('splits', {}))} -> {sorted(plan['splits'])}")
     if ecfg.eval.tasks:
@@ -650,8 +655,6 @@ def run_references(plan: dict, out: str, evaluate_missing: bool = True) -> dict[
             if plan["eval"].get("reference_seeds"):
                 ecfg = apply_override(ecfg, f"eval.seeds={plan['eval']['reference_seeds']}")
             stale = os.path.exists(res_file) and _stale_eval(res_file, ecfg, plan)
-            # the experts decode nothing: their results record no mode
-            stale = stale and "; ".join(d for d in stale.split("; ") if not d.startswith("mode "))
             if evaluate_missing and (stale or not os.path.exists(res_file)):
                 evaluate(ecfg, policy_kind=pol, out=d, progress=False, batch1_timing=False, resume="auto")
         if os.path.exists(res_file):

@@ -18,7 +18,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from ecot_jax import recipes
-from ecot_jax.config import SPLITS
+from ecot_jax.config import SPLIT_LABELS, SPLITS
 from ecot_jax.data import schema
 from ecot_jax.fsutil import atomic_file, atomic_savez, atomic_write_text
 
@@ -255,7 +255,7 @@ def build_report(plan: dict, records: list[dict], out: str, extra_lines: list[st
                             for rec, mode, _ in cols]
     rows = []
     for split in splits + ["average"]:
-        row = [split if split != "perturb_distractors" else "perturb + distractors"]
+        row = [SPLIT_LABELS.get(split, split)]
         for rec, mode, res in cols:
             paper = PAPER.get((rec["recipe"], mode), {}).get(split)
             if split == "average":

@@ -30,6 +30,7 @@ from typing import Optional
 
 import numpy as np
 
+from ecot_jax.config import SPLIT_LABELS
 from ecot_jax.errors import UserError
 from ecot_jax.fsutil import atomic_file, atomic_write_text
 
@@ -40,7 +41,6 @@ CLAIM_KEYS = {"text", "a", "b", "relation", "margin"}
 REFERENCE_POLICIES = ("expert", "expert-chunk")
 REFERENCE_NAMES = {"expert": "expert (closed loop, the simulator's state)",
                    "expert-chunk": "ceiling (expert-chunk: the expert's chunks through the VQ)"}
-SPLIT_NAMES = {"perturb_distractors": "perturb + distractors"}
 
 
 def column_id(run: str, mode: str) -> str:
@@ -182,7 +182,7 @@ def study_lines(plan: dict, records: list[dict], references: dict[str, dict]) ->
     splits = plan["splits"]
     cols = study_columns(records)
     base = study.get("baseline")
-    names = [SPLIT_NAMES.get(s, s) for s in splits]
+    names = [SPLIT_LABELS.get(s, s) for s in splits]
     out = ["", "## Per split (success %, mean ± standard error over tasks)", "",
            "| column | " + " | ".join(names) + " |", "|---|" + "---:|" * len(splits)]
     for c, res in cols.items():

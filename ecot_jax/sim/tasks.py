@@ -31,6 +31,7 @@ Primitives: pick_place(obj, target), open(drawer), close(drawer), turn_on(knob),
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import math
 import zlib
@@ -39,7 +40,7 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from ecot_jax.config import SPLITS, ConfigError
+from ecot_jax.config import SPLITS, ConfigError, renamed_split_hint
 from ecot_jax.sim.assets import (BLACK, BLUE, BROWN, DARK_GREY, GREEN, ORANGE, RED, SILVER, WHITE, WOOD, YELLOW,
                                  Item)
 from ecot_jax.sim.scenes import SceneSpec, display_names, get_scene, register_scene
@@ -113,11 +114,14 @@ class TaskSpec:
         """Hash-free stable id (crc32 of the name) used to seed init states."""
         return zlib.crc32(self.name.encode())
 
+    @functools.cached_property
+    def _named(self) -> frozenset[str]:
+        return frozenset({x for a in self.goal for x in a.args} | {x for p in self.program for x in (p.obj, p.target) if x})
+
     def is_relevant(self, entity: str) -> bool:
         """Whether the goal or the expert's program names `entity` or one of its parts (the
         paper's "task-relevant objects"; a part is named `{entity}_...`)."""
-        named = {x for a in self.goal for x in a.args} | {x for p in self.program for x in (p.obj, p.target) if x}
-        return any(n == entity or n.startswith(entity + "_") for n in named)
+        return any(n == entity or n.startswith(entity + "_") for n in self._named)
 
     def regions(self, split: str) -> tuple[Place, ...]:
         """Each placed object's init box in `split`: the task's own (standard), or 1.2x wider
@@ -140,9 +144,7 @@ def uses_pool(split: str) -> bool:
 
 def check_split(split: str) -> None:
     if split not in SPLITS:
-        hint = "; `distractors` is now `perturb_distractors` (the paper's perturb + distractors)" \
-            if split == "distractors" else ""
-        raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(SPLITS)}{hint}")
+        raise ValueError(f"unknown split {split!r}; valid splits: {', '.join(SPLITS)}{renamed_split_hint(split)}")
 
 
 # --------------------------------------------------------------------------------------
